@@ -1,0 +1,1 @@
+"""Launch files, parameter YAML and the recorder/replay nodes of slip-stack."""

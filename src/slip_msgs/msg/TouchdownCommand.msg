@@ -1,0 +1,12 @@
+# Control for one step, answered by the controller to an ApexState.
+
+std_msgs/Header header
+uint64 step                        # echoes ApexState.step
+float64 touchdown_angle            # rad, theta: leg angle from the downward vertical
+float64 azimuth                    # rad, phi: leg azimuth, 0 = +x
+float64 stiffness_compression      # N/m, k_c until the bottom (maximum compression)
+float64 stiffness_decompression    # N/m, k_d after the bottom
+string controller                  # name of the controller that produced it
+float64 solve_time                 # s, wall-clock solve time
+float64 predicted_cost             # one-step cost the controller predicted
+bool fallback                      # true when this is the controller's declared fallback law

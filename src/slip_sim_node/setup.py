@@ -1,0 +1,20 @@
+from setuptools import find_packages, setup
+
+package_name = "slip_sim_node"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="slip-stack maintainers",
+    maintainer_email="maintainers@slip-stack.org",
+    description=open("package.xml").read().split("<description>")[1].split("</description>")[0],
+    license="Apache-2.0",
+    entry_points={"console_scripts": ["slip_sim = slip_sim_node.node:main"]},
+)
