@@ -219,7 +219,9 @@ def fit_sprinter_gait(
             return [1e3, 1e3, 1e3]
         return [(c - contact_time) / contact_time, (s - contact_speed) / contact_speed, dv / contact_speed]
 
-    sol = least_squares(resid, x0=[math.asin(min(0.9, contact_speed * contact_time / (2 * leg_length))), 20_000.0, contact_speed], x_scale=[0.1, 5_000.0, 1.0], xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    theta_guess = math.asin(min(0.9, contact_speed * contact_time / (2 * leg_length)))  # contact length / 2
+    sol = least_squares(resid, x0=[theta_guess, 20_000.0, contact_speed], x_scale=[0.1, 5_000.0, 1.0],
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
     theta, k, vx = sol.x
     prm = SlipParams(mass=mass, leg_length=leg_length, stiffness=float(k), gravity=gravity, min_apex_height_ratio=0.0)
     z = leg_length * math.cos(theta) + 0.5 * gravity * (flight_time / 2) ** 2

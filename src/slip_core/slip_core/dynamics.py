@@ -3,7 +3,8 @@
 Method.  Flight is ballistic and solved in closed form (touchdown time
 ``sqrt(2 (z0 - l0 cos(theta)) / g)``, apex from the lift-off vertical speed).  Stance is
 integrated in Cartesian coordinates relative to the foot, ``r'' = (k/m)(l0/|r| - 1) r - g e_z``,
-with the classical fourth-order Runge-Kutta method at a fixed step ``h = c / max(omega, |v|/l0)``
+with the classical fourth-order Runge-Kutta method, step ``h = c / max(omega, |v|/|r|)`` taken
+from the current state
 (``omega = sqrt(max(k_c, k_d)/m)``, ``c`` = ``STEP_FRACTION``), compiled with numba.  The two
 stance events, bottom (``r . v = 0``, where the stiffness switches from k_c to k_d) and
 lift-off (``|r| = l0``), are located exactly on the integrator's own polynomial: the crossing
@@ -24,7 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 #: RK4 step as a fraction of the fastest time scale (see module docstring).
-STEP_FRACTION = 0.01
+STEP_FRACTION = 0.006
 #: Stance longer than this many natural periods is a failure (STANCE_TIMEOUT).
 MAX_STANCE_PERIODS = 20.0
 
@@ -113,8 +114,6 @@ def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
     """
     w2 = kc / m
     omega = math.sqrt(max(kc, kd) / m)
-    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-    h = STEP_FRACTION / max(omega, speed / l0)
     t_max = MAX_STANCE_PERIODS * 2.0 * math.pi / math.sqrt(min(kc, kd) / m)
     t = 0.0
     kind = 0
@@ -132,6 +131,10 @@ def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
         return _NO_TOUCHDOWN, nrec  # the leg would lengthen at contact: no stance
     code = _NONE
     while True:
+        # step scaled to the fastest current time scale: spring (omega) or rotation (|v|/|r|)
+        leg = math.sqrt(rx * rx + ry * ry + rz * rz)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        h = STEP_FRACTION / max(omega, speed / leg)
         s = _rk4(rx, ry, rz, vx, vy, vz, h, w2, l0, g)
         g_new = _event(kind, s[0], s[1], s[2], s[3], s[4], s[5], l0)
         step = h

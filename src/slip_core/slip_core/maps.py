@@ -141,7 +141,9 @@ def step(state, control, params: SlipParams) -> StepResult:
     return _result(code, out)
 
 
-def step_unchecked(state5: np.ndarray, control4: tuple[float, float, float, float], params: SlipParams) -> tuple[int, np.ndarray]:
+def step_unchecked(
+    state5: np.ndarray, control4: tuple[float, float, float, float], params: SlipParams
+) -> tuple[int, np.ndarray]:
     """Return (failure code, output row) without validation; NaN input gives NON_FINITE."""
     out = np.empty(dyn.N_OUT)
     s, c = state5, control4

@@ -32,7 +32,7 @@ class SlipParams:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "SlipParams":
+    def from_dict(cls, d: dict) -> SlipParams:
         """Return parameters from a dict written by :meth:`to_dict` (unknown keys are an error)."""
         known = set(cls.__dataclass_fields__)
         extra = set(d) - known
@@ -40,12 +40,12 @@ class SlipParams:
             raise ValueError(f"unknown SlipParams fields: {sorted(extra)}")
         return cls(**d)
 
-    def matches(self, other: "SlipParams", rtol: float = 1e-12) -> bool:
+    def matches(self, other: SlipParams, rtol: float = 1e-12) -> bool:
         """Return True when every field equals the other's to relative tolerance rtol."""
         a, b = self.to_dict(), other.to_dict()
         return all(math.isclose(a[k], b[k], rel_tol=rtol, abs_tol=0.0) for k in a)
 
-    def with_(self, **changes: float) -> "SlipParams":
+    def with_(self, **changes: float) -> SlipParams:
         """Return a copy with the given fields changed."""
         return replace(self, **changes)
 

@@ -1,1 +1,1 @@
-"""ROS 2 simulator node of the SLIP hopper: publishes apex states with deadlines, applies touchdown commands, reports step outcomes."""
+"""ROS 2 simulator node of the SLIP hopper: apex states out, touchdown commands in, step outcomes."""

@@ -1,0 +1,35 @@
+"""Issue 3: fixed point, linearisation and the sprinter gait against the papers."""
+
+import math
+
+import numpy as np
+import pytest
+from slip_core.analysis import fit_sprinter_gait, fixed_point_2d, linearize_2d
+from slip_core.maps import step
+
+
+def test_fixed_point_at_20_degrees(paper):
+    fp = fixed_point_2d(paper, math.radians(20), z=1.038)
+    assert fp.vx == pytest.approx(2.04, abs=0.005)  # paper: (2.04, 1.038)
+    assert fp.residual < 1e-10
+    fp2 = fixed_point_2d(paper, math.radians(20), z=None, vx=2.04)
+    assert fp2.z == pytest.approx(1.038, abs=0.001)
+
+
+def test_linearization_matches_paper(paper):
+    fp = fixed_point_2d(paper, math.radians(20))
+    lin = linearize_2d(paper, fp.state, np.array([fp.touchdown_angle]))
+    np.testing.assert_allclose(lin.A, [[2.503, -2.568], [-0.312, 1.534]], rtol=5e-3)
+    np.testing.assert_allclose(lin.B[:, 0], [-11.663, 2.426], rtol=5e-3)
+    ev = lin.eigenvalues
+    assert ev[0] == pytest.approx(1.0, abs=1e-6)  # energy conservation
+    assert ev[1] == pytest.approx(3.03, abs=0.01)
+
+
+def test_sprinter_gait_reproduces_measurements():
+    g = fit_sprinter_gait()
+    assert g.contact_time == pytest.approx(0.110, abs=1e-9)
+    assert g.flight_time == pytest.approx(0.141, abs=1e-9)
+    assert g.mean_contact_speed == pytest.approx(8.1, abs=1e-9)
+    r = step(g.state(), g.control(), g.params)
+    np.testing.assert_allclose(r.apex[1:], g.state()[1:], atol=1e-9)  # period one, no lateral motion

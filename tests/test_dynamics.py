@@ -1,0 +1,96 @@
+"""Issue 3: the exact step map agrees with a tight reference and conserves energy."""
+
+import math
+
+import numpy as np
+import pytest
+from slip_core.datasets import paper_grid
+from slip_core.failures import Failure
+from slip_core.maps import energy, step, step_batch, trajectory
+from slip_core.params import SPRINTER_3D
+from slip_core.reference import reference_step
+
+
+def test_whole_paper_grid_matches_reference(paper):
+    """Every one of the 1080 inputs: same failure code, and next apex within 1e-8 relative."""
+    s, c = paper_grid()
+    res = step_batch(s, c, paper)
+    worst = 0.0
+    for i in range(len(s)):
+        f, ref = reference_step((0.0, s[i, 0], 0.0, 0.0, s[i, 1]), (c[i, 0], 0.0, paper.stiffness, paper.stiffness),
+                                paper, rtol=1e-13, atol=1e-13)
+        assert int(f) == res.codes[i], (s[i], c[i], f, res.codes[i])
+        if f == Failure.NONE:
+            rel = np.abs(res.apex[i] - ref) / np.maximum(np.abs(ref), 1e-12)
+            worst = max(worst, float(rel[[1, 4]].max()), float(rel[0]))
+    assert worst < 1e-8
+    assert int((res.codes == 0).sum()) == 164  # the paper's count
+
+
+def test_energy_conserved_when_stiffness_constant(paper):
+    s, c = paper_grid()
+    res = step_batch(s, c, paper)
+    ok = res.codes == 0
+    e0 = np.array([energy(x, paper) for x in s[ok]])
+    e1 = np.array([energy(a, paper) for a in res.apex[ok]])
+    assert np.max(np.abs(e1 - e0) / e0) < 1e-9
+
+
+def test_stiffness_switch_changes_energy_by_half_dk_delta_squared(paper):
+    kc, kd = 10_000.0, 12_000.0
+    r = step((2.04, 1.038), (math.radians(20), 0.0, kc, kd), paper)
+    assert r.success
+    delta = paper.leg_length - r.min_leg_length
+    de = energy(r.apex, paper) - energy((2.04, 1.038), paper)
+    assert de == pytest.approx(0.5 * (kd - kc) * delta**2, rel=1e-7)
+
+
+def test_3d_step_matches_reference_off_plane():
+    x = (0.1, 8.2, 0.05, 0.2, 0.9)
+    u = (0.47, 0.08, 19_000.0, 18_000.0)
+    r = step(x, u, SPRINTER_3D)
+    f, ref = reference_step(x, u, SPRINTER_3D)
+    assert r.success and f == Failure.NONE
+    np.testing.assert_allclose(r.apex, ref, rtol=1e-8, atol=1e-9)
+
+
+def test_2d_is_3d_in_the_plane(paper):
+    a = step((2.5, 1.075), 0.4, paper)
+    b = step((0.0, 2.5, 0.0, 0.0, 1.075), (0.4, 0.0, paper.stiffness, paper.stiffness), paper)
+    np.testing.assert_array_equal(a.apex, b.apex)
+    assert a.apex[2] == 0.0 and a.apex[3] == 0.0
+
+
+def test_failures_are_values(paper):
+    assert step((1.0, 0.9), math.radians(5), paper).failure == Failure.NO_TOUCHDOWN  # z < l0 cos(theta)
+    assert step((0.5, 1.15), math.radians(60), paper).failure != Failure.NONE
+    b = step_batch(np.array([[np.nan, 1.0], [2.04, 1.038]]), np.array([0.35, 0.35]), paper)
+    assert b.codes[0] == Failure.NON_FINITE and b.codes[1] == Failure.NONE
+
+
+@pytest.mark.parametrize(
+    "state,control,match",
+    [((np.nan, 1.0), 0.3, "finite"), ((2.0, np.inf), 0.3, "finite"), ((2.0, 1.0), 1.7, r"\(-pi/2, pi/2\)"),
+     ((2.0, 1.0), (0.3, 0.0, -1.0, 1e4), "positive"), ((2.0, 1.0), float("nan"), "finite")],
+)
+def test_bad_input_raises_value_error(paper, state, control, match):
+    with pytest.raises(ValueError, match=match):
+        step(state, control, paper)
+
+
+def test_zero_mass_rejected(paper):
+    with pytest.raises(ValueError, match="mass"):
+        paper.with_(mass=0.0)
+
+
+def test_trajectory_events_consistent(paper):
+    tr = trajectory((2.04, 1.038), math.radians(20), paper)
+    r = tr.result
+    assert tr.t[0] == 0.0 and tr.t[-1] == pytest.approx(r.t_apex)
+    assert set(np.unique(tr.phase)) == {0, 1, 2, 3}
+    stance = (tr.phase == 1) | (tr.phase == 2)
+    foot = np.array([r.foot[0], 0.0, 0.0])
+    legs = np.linalg.norm(tr.position[stance] - foot, axis=1)
+    assert legs.max() <= paper.leg_length + 1e-9
+    assert legs.min() == pytest.approx(r.min_leg_length)
+    np.testing.assert_allclose(tr.position[-1][[0, 2]], r.apex[[0, 4]], rtol=1e-12)
