@@ -1,0 +1,316 @@
+"""Surrogate step maps x_{i+1} ~ F(x_i, u_i): P2, GP and NN fitted with scikit-learn.
+
+A surrogate is fitted with scikit-learn (``fit``) and then exported to plain arrays: the
+model file is an ``.npz`` read with ``allow_pickle=False`` plus a JSON header, so loading a
+model never executes code from the file.  Prediction evaluates the fitted model from those
+arrays (polynomial features times coefficients; the GP posterior mean k(x, X) alpha; the MLP's
+forward pass); ``tests/test_surrogates.py`` checks it against scikit-learn's own ``predict``.
+
+Inputs are the state columns then the control columns (names in ``input_names``), standardised
+with the training mean and scale; each output is its own model, as in the paper.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+
+from .params import SlipParams
+
+FORMAT = "slip-surrogate/1"
+KINDS = ("p2", "gp", "nn")
+
+
+@njit(cache=True)
+def _gp_mean(z, xt, alpha, inv_ls, amp, const):
+    """Posterior mean of one GP output at standardised inputs z (N, d)."""
+    n, d = z.shape
+    m = xt.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            r2 = 0.0
+            for k in range(d):
+                t = (z[i, k] - xt[j, k]) * inv_ls[k]
+                r2 += t * t
+            acc += (amp * math.exp(-0.5 * r2) + const) * alpha[j]
+        out[i] = acc
+    return out
+
+
+def _poly2(z: np.ndarray) -> np.ndarray:
+    """Return degree-2 polynomial features [1, z_i, z_i z_j (i <= j)] in sklearn's order."""
+    n, d = z.shape
+    cols = [np.ones(n)] + [z[:, i] for i in range(d)]
+    cols += [z[:, i] * z[:, j] for i in range(d) for j in range(i, d)]
+    return np.column_stack(cols)
+
+
+@dataclass
+class Surrogate:
+    """A fitted surrogate of the step map, evaluated from plain arrays."""
+
+    kind: str
+    state_names: tuple[str, ...]
+    control_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    params: SlipParams
+    domain: np.ndarray  # (n_inputs, 2) box of the training inputs
+    arrays: dict[str, np.ndarray]
+    info: dict = field(default_factory=dict)
+    estimators: list = field(default_factory=list, repr=False, compare=False)  # sklearn objects, never saved
+
+    # ------------------------------------------------------------------ prediction
+    @property
+    def input_names(self) -> tuple[str, ...]:
+        """Return the input column names: states then controls."""
+        return self.state_names + self.control_names
+
+    def predict(self, inputs: np.ndarray) -> np.ndarray:
+        """Return predicted next states (N, n_out) for inputs (N, n_in) in SI units."""
+        x = np.atleast_2d(np.asarray(inputs, dtype=float))
+        if x.shape[1] != len(self.input_names):
+            raise ValueError(f"{self.kind} surrogate takes {len(self.input_names)} inputs {self.input_names}, "
+                             f"got {x.shape[1]}")
+        a = self.arrays
+        z = (x - a["x_mean"]) / a["x_scale"]
+        if self.kind == "p2":
+            y = _poly2(z) @ a["coef"].T + a["intercept"]
+        elif self.kind == "gp":
+            zc = np.ascontiguousarray(z)
+            y = np.column_stack([
+                _gp_mean(zc, a["x_train"], a["alpha"][o], a["inv_length_scale"][o], float(a["amplitude"][o]),
+                         float(a["constant"][o]))
+                for o in range(len(self.output_names))
+            ])
+        elif self.kind == "nn":
+            h = np.tanh(np.einsum("nd,odh->onh", z, a["w1"]) + a["b1"][:, None, :])
+            y = (np.einsum("onh,oh->no", h, a["w2"]) + a["b2"])
+        else:  # pragma: no cover - guarded by load()
+            raise ValueError(f"unknown surrogate kind {self.kind!r}")
+        return y * a["y_scale"] + a["y_mean"]
+
+    def predict_controls(self, state: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """Return predictions (N, n_out) for one state and a batch of candidate controls (N, n_u)."""
+        u = np.atleast_2d(np.asarray(controls, dtype=float))
+        if u.shape[1] != len(self.control_names) and u.shape[0] == len(self.control_names):
+            u = u.T
+        s = np.broadcast_to(np.asarray(state, dtype=float), (u.shape[0], len(self.state_names)))
+        return self.predict(np.hstack([s, u]))
+
+    def in_domain(self, state: np.ndarray, control: np.ndarray | None = None, margin: float = 0.0) -> bool:
+        """Return True when the state (and control, if given) lie in the training box."""
+        s = np.asarray(state, dtype=float).ravel()
+        ns = len(self.state_names)
+        if not np.all(np.isfinite(s)):
+            return False
+        lo, hi = self.domain[:, 0], self.domain[:, 1]
+        span = hi - lo
+        ok = np.all(s >= lo[:ns] - margin * span[:ns]) and np.all(s <= hi[:ns] + margin * span[:ns])
+        if control is not None:
+            u = np.asarray(control, dtype=float).ravel()
+            ok = ok and np.all(np.isfinite(u)) and np.all(u >= lo[ns:] - 1e-12) and np.all(u <= hi[ns:] + 1e-12)
+        return bool(ok)
+
+    def n_constants(self) -> int:
+        """Return the number of fitted constants per output (the paper counts these)."""
+        a = self.arrays
+        if self.kind == "p2":
+            return int(a["coef"].shape[1])
+        if self.kind == "nn":
+            return int(a["w1"][0].size + a["b1"][0].size + a["w2"][0].size + 1)
+        return int(a["inv_length_scale"].shape[1] + 2)  # hyper-parameters: length scales, amplitude, constant
+
+    # ------------------------------------------------------------------ files
+    def header(self) -> dict:
+        """Return the JSON header stored in the model file."""
+        return {"format": FORMAT, "kind": self.kind, "state_names": list(self.state_names),
+                "control_names": list(self.control_names), "output_names": list(self.output_names),
+                "params": self.params.to_dict(), "domain": self.domain.tolist(), "info": self.info}
+
+    def save(self, path: str) -> str:
+        """Write the model atomically (temporary file, then rename); return the file's sha256."""
+        d = os.path.dirname(os.path.abspath(path))
+        os.makedirs(d, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".partial")
+        os.close(fd)
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, header=np.array(json.dumps(self.header(), sort_keys=True)),
+                         **{f"a_{k}": v for k, v in sorted(self.arrays.items())})
+            sha = file_sha256(tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return sha
+
+
+def file_sha256(path: str) -> str:
+    """Return the hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+_REQUIRED = {
+    "p2": ("x_mean", "x_scale", "y_mean", "y_scale", "coef", "intercept"),
+    "gp": ("x_mean", "x_scale", "y_mean", "y_scale", "x_train", "alpha", "inv_length_scale", "amplitude", "constant"),
+    "nn": ("x_mean", "x_scale", "y_mean", "y_scale", "w1", "b1", "w2", "b2"),
+}
+
+
+class ModelFileError(ValueError):
+    """A model file is missing, altered, of an unknown format or for other parameters."""
+
+
+def load_surrogate(path: str, expected_sha256: str | None = None, params: SlipParams | None = None) -> Surrogate:
+    """Return the surrogate in path; refuses (ModelFileError) a hash, format or parameter mismatch."""
+    name = os.path.basename(path)
+    if not os.path.isfile(path):
+        raise ModelFileError(f"model file {path} is missing")
+    if expected_sha256 is not None:
+        got = file_sha256(path)
+        if got != expected_sha256:
+            raise ModelFileError(f"model file {name}: sha256 {got[:12]}... does not match the manifest's "
+                                 f"{expected_sha256[:12]}... (file altered or replaced)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(str(z["header"]))
+            arrays = {k[2:]: np.array(z[k]) for k in z.files if k.startswith("a_")}
+    except Exception as e:  # noqa: BLE001 - any parse failure is a format error
+        raise ModelFileError(f"model file {name}: not a slip model file ({type(e).__name__}: {e})") from None
+    if header.get("format") != FORMAT:
+        raise ModelFileError(f"model file {name}: format {header.get('format')!r}, expected {FORMAT!r}")
+    kind = header.get("kind")
+    if kind not in KINDS:
+        raise ModelFileError(f"model file {name}: unknown kind {kind!r}")
+    missing = [k for k in _REQUIRED[kind] if k not in arrays]
+    if missing:
+        raise ModelFileError(f"model file {name}: missing arrays {missing}")
+    for k, v in arrays.items():
+        if v.dtype.kind not in "fi" or not np.all(np.isfinite(v)):
+            raise ModelFileError(f"model file {name}: array {k} is not finite numeric data")
+    try:
+        file_params = SlipParams.from_dict(header["params"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelFileError(f"model file {name}: bad physical parameters ({e})") from None
+    if params is not None and not file_params.matches(params):
+        raise ModelFileError(f"model file {name}: trained for {file_params.to_dict()}, requested {params.to_dict()}")
+    s = Surrogate(kind, tuple(header["state_names"]), tuple(header["control_names"]), tuple(header["output_names"]),
+                  file_params, np.asarray(header["domain"], dtype=float), arrays, header.get("info", {}))
+    n_in, n_out = len(s.input_names), len(s.output_names)
+    shapes_ok = (s.domain.shape == (n_in, 2) and arrays["x_mean"].shape == (n_in,)
+                 and arrays["y_mean"].shape == (n_out,))
+    if not shapes_ok:
+        raise ModelFileError(f"model file {name}: array shapes do not match its {n_in} inputs / {n_out} outputs")
+    return s
+
+
+# ---------------------------------------------------------------------------------------------- fitting
+def fit_surrogate(
+    kind: str,
+    x: np.ndarray,
+    y: np.ndarray,
+    state_names: tuple[str, ...],
+    control_names: tuple[str, ...],
+    output_names: tuple[str, ...],
+    params: SlipParams,
+    seed: int = 0,
+    nn_hidden: int = 14,
+) -> Surrogate:
+    """Return a surrogate of the given kind fitted with scikit-learn on inputs x and outputs y."""
+    from sklearn.exceptions import ConvergenceWarning
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+    from sklearn.gaussian_process.kernels import ConstantKernel as C
+    from sklearn.linear_model import LinearRegression
+    from sklearn.neural_network import MLPRegressor
+    from sklearn.preprocessing import PolynomialFeatures
+
+    if kind not in KINDS:
+        raise ValueError(f"unknown surrogate kind {kind!r}; known: {KINDS}")
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.ndim != 2 or y.ndim != 2 or x.shape[0] != y.shape[0]:
+        raise ValueError(f"inputs {x.shape} and outputs {y.shape} do not pair up")
+    if x.shape[0] < 2 * x.shape[1] + 2:
+        raise ValueError(f"too few successful steps to fit ({x.shape[0]} rows for {x.shape[1]} inputs)")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("training data contain NaN or inf")
+    x_mean, x_scale = x.mean(0), x.std(0)
+    x_scale[x_scale == 0] = 1.0
+    y_mean, y_scale = y.mean(0), y.std(0)
+    y_scale[y_scale == 0] = 1.0
+    z = (x - x_mean) / x_scale
+    t = (y - y_mean) / y_scale
+    arrays: dict[str, np.ndarray] = {"x_mean": x_mean, "x_scale": x_scale, "y_mean": y_mean, "y_scale": y_scale}
+    info: dict = {"n_train": int(x.shape[0]), "seed": int(seed)}
+    d = x.shape[1]
+    estimators: list = []
+    notes: list[str] = []
+    if kind == "p2":
+        feats = PolynomialFeatures(degree=2, include_bias=True)
+        phi = feats.fit_transform(z)
+        lr = LinearRegression(fit_intercept=False).fit(phi, t)
+        estimators.append(lr)
+        arrays["coef"] = np.atleast_2d(lr.coef_)
+        arrays["intercept"] = np.zeros(y.shape[1])
+        info["estimator"] = "PolynomialFeatures(degree=2) + LinearRegression (least squares)"
+    elif kind == "gp":
+        alphas, inv_ls, amps, consts, kernels = [], [], [], [], []
+        for o in range(y.shape[1]):
+            kernel = (C(1.0, (1e-3, 1e3)) * RBF(np.ones(d), (1e-2, 1e3)) + C(0.1, (1e-8, 1e3))
+                      + WhiteKernel(1e-6, (1e-12, 1e-1)))
+            restarts = 2 if z.shape[0] <= 300 else 0  # O(n^3) per restart: keep training under a minute
+            gp = GaussianProcessRegressor(kernel, normalize_y=False, n_restarts_optimizer=restarts, random_state=seed)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", ConvergenceWarning)
+                gp.fit(z, t[:, o])
+            notes += [f"{output_names[o]}: {w.message}".splitlines()[0] for w in caught]
+            estimators.append(gp)
+            k = gp.kernel_
+            amps.append(float(k.k1.k1.k1.constant_value))
+            inv_ls.append(1.0 / np.atleast_1d(k.k1.k1.k2.length_scale).astype(float) * np.ones(d))
+            consts.append(float(k.k1.k2.constant_value))
+            alphas.append(gp.alpha_.ravel())
+            kernels.append(str(k))
+        arrays.update(x_train=z.copy(), alpha=np.array(alphas), inv_length_scale=np.array(inv_ls),
+                      amplitude=np.array(amps), constant=np.array(consts))
+        info["estimator"] = "GaussianProcessRegressor(C*RBF(ARD) + C + White)"
+        info["kernels"] = kernels
+    else:
+        w1, b1, w2, b2 = [], [], [], []
+        for o in range(y.shape[1]):
+            mlp = MLPRegressor(hidden_layer_sizes=(nn_hidden,), activation="tanh", solver="lbfgs", max_iter=5000,
+                               alpha=1e-4, random_state=seed, tol=1e-10)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", ConvergenceWarning)
+                mlp.fit(z, t[:, o])
+            notes += [f"{output_names[o]}: {w.message}".splitlines()[0] for w in caught]
+            estimators.append(mlp)
+            w1.append(mlp.coefs_[0])
+            b1.append(mlp.intercepts_[0])
+            w2.append(mlp.coefs_[1][:, 0])
+            b2.append(float(mlp.intercepts_[1][0]))
+        arrays.update(w1=np.array(w1), b1=np.array(b1), w2=np.array(w2), b2=np.array(b2))
+        info["estimator"] = f"MLPRegressor(hidden=({nn_hidden},), tanh, lbfgs)"
+    if notes:
+        info["fit_warnings"] = notes
+    domain = np.column_stack([x.min(0), x.max(0)])
+    s = Surrogate(kind, tuple(state_names), tuple(control_names), tuple(output_names), params, domain, arrays, info,
+                  estimators)
+    info["constants_per_output"] = s.n_constants()
+    return s

@@ -1,0 +1,255 @@
+"""Offline trainer: simulate step datasets, fit surrogates, write model files and the manifest.
+
+``models/manifest.json`` lists every artefact with its kind, state/control definitions and
+training domain, physical parameters, training-data hash, seed, test metrics, library versions
+and the sha256 of the file.  Files are written to a temporary name and renamed, so a failed
+run leaves no partial model behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .datasets import Dataset, paper_dataset, simulate, sobol_design
+from .params import PAPER_2D, ControlBounds, SlipParams
+from .surrogates import KINDS, ModelFileError, Surrogate, file_sha256, fit_surrogate, load_surrogate
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "slip-models/1"
+#: Relative error counted as "within 90 % accuracy" (Bhounsule et al., sec. 5).
+ACCURACY_TOLERANCE = 0.10
+TEST_FRACTION = 0.25
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """One artefact to train: a name, a surrogate kind and the dataset design it is fitted on."""
+
+    name: str
+    kind: str
+    design: str  # "paper-grid" (theta) or "sobol-kd" (theta, k_d)
+
+
+DEFAULT_SPECS = (
+    ModelSpec("p2", "p2", "paper-grid"),
+    ModelSpec("gp", "gp", "paper-grid"),
+    ModelSpec("nn", "nn", "paper-grid"),
+    ModelSpec("p2-kd", "p2", "sobol-kd"),
+    ModelSpec("gp-kd", "gp", "sobol-kd"),
+    ModelSpec("nn-kd", "nn", "sobol-kd"),
+)
+
+#: Sobol design of the stiffness-controlled 2D map: apex box of the paper, theta 5..60 deg, k_d.
+SOBOL_KD_LOG2 = 12
+
+
+def make_dataset(design: str, params: SlipParams, seed: int, progress: bool = True) -> Dataset:
+    """Return the simulated dataset of a design name."""
+    if design == "paper-grid":
+        return paper_dataset(params, progress=progress)
+    if design == "sobol-kd":
+        b = ControlBounds()
+        bounds = np.array([[0.5, 5.0], [0.95 * params.leg_length, 1.15 * params.leg_length],
+                           list(b.touchdown_angle), list(b.stiffness_decompression)])
+        pts = sobol_design(bounds, 2**SOBOL_KD_LOG2, seed)
+        return simulate(pts[:, :2], pts[:, 2:], ("touchdown_angle", "stiffness_decompression"), params,
+                        "sobol-kd", progress=progress)
+    raise ValueError(f"unknown design {design!r}; known: paper-grid, sobol-kd")
+
+
+def split(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (train, test) index arrays, 75 % / 25 %, shuffled with the seed."""
+    from sklearn.model_selection import train_test_split
+
+    idx = np.arange(n)
+    tr, te = train_test_split(idx, test_size=TEST_FRACTION, random_state=seed, shuffle=True)
+    return np.sort(tr), np.sort(te)
+
+
+def metrics(y_true: np.ndarray, y_pred: np.ndarray, names: tuple[str, ...]) -> dict:
+    """Return per-output RMSE, max abs error and the share within 90 % accuracy (percent)."""
+    out = {}
+    for j, n in enumerate(names):
+        e = y_pred[:, j] - y_true[:, j]
+        rel = np.abs(e) / np.maximum(np.abs(y_true[:, j]), 1e-12)
+        out[n] = {"rmse": float(np.sqrt(np.mean(e**2))), "max_error": float(np.max(np.abs(e))),
+                  "within_90pct_accuracy": float(100.0 * np.mean(rel <= ACCURACY_TOLERANCE))}
+    return out
+
+
+def library_versions() -> dict:
+    """Return versions of the libraries that produce and evaluate the models."""
+    import numba
+    import scipy
+    import sklearn
+
+    return {"numpy": np.__version__, "scipy": scipy.__version__, "scikit-learn": sklearn.__version__,
+            "numba": numba.__version__}
+
+
+def _write_json_atomic(path: str, data: dict) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=".partial")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2, sort_keys=True, allow_nan=False)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_manifest(models_dir: str) -> dict:
+    """Return the manifest of a models directory (ModelFileError if missing or unreadable)."""
+    path = os.path.join(models_dir, MANIFEST)
+    if not os.path.isfile(path):
+        raise ModelFileError(f"no {MANIFEST} in {models_dir} (run `slip train`)")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            m = json.load(fh)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ModelFileError(f"{path}: unreadable manifest ({e})") from None
+    if m.get("format") != MANIFEST_FORMAT:
+        raise ModelFileError(f"{path}: format {m.get('format')!r}, expected {MANIFEST_FORMAT!r}")
+    return m
+
+
+def update_manifest(models_dir: str, entries: dict, datasets: dict, seed: int) -> dict:
+    """Merge entries into the manifest (creating it) and write it atomically; return it."""
+    path = os.path.join(models_dir, MANIFEST)
+    try:
+        m = read_manifest(models_dir)
+    except ModelFileError:
+        m = {"format": MANIFEST_FORMAT, "models": {}, "datasets": {}}
+    m["models"].update(entries)
+    m["datasets"].update(datasets)
+    m["seed"] = seed
+    m["library_versions"] = library_versions()
+    _write_json_atomic(path, m)
+    return m
+
+
+def load_model(name: str, models_dir: str, params: SlipParams | None = None) -> Surrogate:
+    """Return the named surrogate from models_dir, verified against the manifest."""
+    m = read_manifest(models_dir)
+    entry = m["models"].get(name)
+    if entry is None:
+        raise ModelFileError(f"model {name!r} is not in {models_dir}/{MANIFEST}; known: {sorted(m['models'])}")
+    if entry.get("kind") not in KINDS:
+        raise ModelFileError(f"model {name!r} is a {entry.get('kind')!r}, not a surrogate")
+    path = os.path.join(models_dir, entry["file"])
+    s = load_surrogate(path, expected_sha256=entry["sha256"], params=params)
+    if s.kind != entry["kind"]:
+        raise ModelFileError(f"model file {entry['file']}: kind {s.kind!r}, manifest says {entry['kind']!r}")
+    return s
+
+
+def train(
+    specs: tuple[ModelSpec, ...] = DEFAULT_SPECS,
+    models_dir: str = "models",
+    params: SlipParams = PAPER_2D,
+    seed: int = 0,
+    progress: bool = True,
+    dataset_path: str | None = None,
+) -> dict:
+    """Train the given specs, write their files and the manifest; return {name: manifest entry}."""
+    from tqdm import tqdm
+
+    datasets: dict[str, Dataset] = {}
+    if dataset_path is not None:
+        ds = Dataset.load(dataset_path)
+        if not ds.params.matches(params):
+            raise ValueError(f"{dataset_path}: dataset was simulated with {ds.params.to_dict()}, "
+                             f"but training was asked for {params.to_dict()}")
+        datasets[ds.design] = ds
+    entries, ds_info = {}, {}
+    with tqdm(total=len(specs), desc="training", unit="model", disable=not progress) as bar:
+        for spec in specs:
+            if spec.design not in datasets:
+                datasets[spec.design] = make_dataset(spec.design, params, seed, progress)
+            ds = datasets[spec.design]
+            ok = np.flatnonzero(ds.success)
+            if ok.size == 0:
+                raise ValueError(f"dataset {spec.design}: no successful steps to fit")
+            x = np.hstack([ds.states[ok], ds.controls[ok]])
+            y = ds.next_states[ok]
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+                raise ValueError(f"dataset {spec.design}: NaN or inf among the successful steps")
+            tr, te = split(ok.size, seed)
+            bar.set_postfix_str(f"{spec.name} on {tr.size} steps")
+            t0 = time.perf_counter()
+            model = fit_surrogate(spec.kind, x[tr], y[tr], ds.state_names, ds.control_names, ds.state_names,
+                                  params, seed=seed)
+            fit_s = time.perf_counter() - t0
+            met = metrics(y[te], model.predict(x[te]), ds.state_names)
+            met_train = metrics(y[tr], model.predict(x[tr]), ds.state_names)
+            model.info.update(name=spec.name, design=spec.design, dataset_sha256=ds.sha256())
+            fname = f"{spec.name}.npz"
+            sha = model.save(os.path.join(models_dir, fname))
+            entries[spec.name] = {
+                "file": fname, "sha256": sha, "kind": spec.kind, "design": spec.design,
+                "state_names": list(ds.state_names), "control_names": list(ds.control_names),
+                "output_names": list(ds.state_names), "domain": model.domain.tolist(),
+                "params": params.to_dict(), "dataset_sha256": ds.sha256(), "seed": seed,
+                "n_train": int(tr.size), "n_test": int(te.size), "constants_per_output": model.n_constants(),
+                "estimator": model.info["estimator"], "fit_seconds": round(fit_s, 3),
+                "metrics_test": met, "metrics_train": met_train, "bytes": os.path.getsize(os.path.join(models_dir, fname)),
+            }
+            ds_info[spec.design] = {"sha256": ds.sha256(), "inputs": int(ds.codes.size),
+                                    "successes": int(ds.success.sum())}
+            bar.update(1)
+    update_manifest(models_dir, entries, ds_info, seed)
+    return entries
+
+
+def verify_models(models_dir: str) -> list[dict]:
+    """Return one row per manifest entry: name, kind, ok, problem (hash/format/params checks)."""
+    m = read_manifest(models_dir)
+    rows = []
+    for name, e in sorted(m["models"].items()):
+        row = {"name": name, "kind": e.get("kind"), "file": e.get("file"), "ok": True, "problem": ""}
+        try:
+            path = os.path.join(models_dir, e["file"])
+            if e.get("kind") in KINDS:
+                load_model(name, models_dir, SlipParams.from_dict(e["params"]))
+            else:
+                from .deadbeat import load_law  # deadbeat tables
+
+                load_law(name, models_dir)
+            row["sha256"] = file_sha256(path)
+        except (ModelFileError, KeyError, ValueError) as err:
+            row["ok"], row["problem"] = False, str(err)
+        row["metrics_test"] = e.get("metrics_test", {})
+        row["bytes"] = e.get("bytes")
+        rows.append(row)
+    return rows
+
+
+def paper_accuracy_table(entries: dict) -> list[dict]:
+    """Return rows comparing the within-90 % accuracy of p2/gp/nn with the paper's numbers."""
+    paper = {"p2": (87.0, 100.0), "gp": (91.0, 100.0), "nn": (91.0, 100.0)}
+    rows = []
+    for name, (pvx, pz) in paper.items():
+        e = entries.get(name)
+        if not e:
+            continue
+        mt = e["metrics_test"]
+        rows.append({"model": name, "vx_ours": mt["vx"]["within_90pct_accuracy"], "vx_paper": pvx,
+                     "z_ours": mt["z"]["within_90pct_accuracy"], "z_paper": pz,
+                     "rmse_vx": mt["vx"]["rmse"], "rmse_z": mt["z"]["rmse"],
+                     "max_err_vx": mt["vx"]["max_error"], "max_err_z": mt["z"]["max_error"]})
+    return rows
+
+
+__all__ = ["ModelSpec", "DEFAULT_SPECS", "train", "load_model", "read_manifest", "verify_models", "metrics",
+           "split", "make_dataset", "paper_accuracy_table", "math"]
