@@ -46,7 +46,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     def text(d):
         lines = [f"models written to {d['models_dir']}"]
         for n, e in d.get("models", {}).items():
-            acc = ", ".join(f"{o} {m['within_90pct_accuracy']:.1f}% rmse {m['rmse']:.4f}" for o, m in e["metrics_test"].items())
+            acc = ", ".join(f"{o} {m['within_90pct_accuracy']:.1f}% rmse {m['rmse']:.4f}"
+                            for o, m in e["metrics_test"].items())
             lines.append(f"  {n:8s} n_train {e['n_train']:4d}  fit {e['fit_seconds']:7.2f} s  test: {acc}")
         if d.get("paper_comparison"):
             lines.append("  within 90 % accuracy (test set), ours vs paper:")

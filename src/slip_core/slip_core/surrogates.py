@@ -47,6 +47,56 @@ def _gp_mean(z, xt, alpha, inv_ls, amp, const):
     return out
 
 
+@njit(cache=True)
+def _standardise(state, controls, x_mean, x_scale):
+    n, nu = controls.shape
+    ns = state.shape[0]
+    z = np.empty((n, ns + nu))
+    for i in range(n):
+        for k in range(ns):
+            z[i, k] = (state[k] - x_mean[k]) / x_scale[k]
+        for k in range(nu):
+            z[i, ns + k] = (controls[i, k] - x_mean[ns + k]) / x_scale[ns + k]
+    return z
+
+
+@njit(cache=True)
+def _p2_kernel(z, coef, intercept, y_mean, y_scale):
+    n, d = z.shape
+    n_out = coef.shape[0]
+    out = np.empty((n, n_out))
+    for i in range(n):
+        for o in range(n_out):
+            acc = coef[o, 0] + intercept[o]
+            c = 1
+            for a in range(d):
+                acc += coef[o, 1 + a] * z[i, a]
+            c = 1 + d
+            for a in range(d):
+                for b in range(a, d):
+                    acc += coef[o, c] * z[i, a] * z[i, b]
+                    c += 1
+            out[i, o] = acc * y_scale[o] + y_mean[o]
+    return out
+
+
+@njit(cache=True)
+def _nn_kernel(z, w1, b1, w2, b2, y_mean, y_scale):
+    n, d = z.shape
+    n_out, _, h = w1.shape
+    out = np.empty((n, n_out))
+    for i in range(n):
+        for o in range(n_out):
+            acc = b2[o]
+            for j in range(h):
+                a = b1[o, j]
+                for k in range(d):
+                    a += z[i, k] * w1[o, k, j]
+                acc += math.tanh(a) * w2[o, j]
+            out[i, o] = acc * y_scale[o] + y_mean[o]
+    return out
+
+
 def _poly2(z: np.ndarray) -> np.ndarray:
     """Return degree-2 polynomial features [1, z_i, z_i z_j (i <= j)] in sklearn's order."""
     n, d = z.shape
@@ -69,6 +119,9 @@ class Surrogate:
     info: dict = field(default_factory=dict)
     estimators: list = field(default_factory=list, repr=False, compare=False)  # sklearn objects, never saved
 
+    def __post_init__(self) -> None:
+        self.arrays = {k: np.ascontiguousarray(v, dtype=float) for k, v in self.arrays.items()}
+
     # ------------------------------------------------------------------ prediction
     @property
     def input_names(self) -> tuple[str, ...]:
@@ -81,31 +134,33 @@ class Surrogate:
         if x.shape[1] != len(self.input_names):
             raise ValueError(f"{self.kind} surrogate takes {len(self.input_names)} inputs {self.input_names}, "
                              f"got {x.shape[1]}")
-        a = self.arrays
-        z = (x - a["x_mean"]) / a["x_scale"]
-        if self.kind == "p2":
-            y = _poly2(z) @ a["coef"].T + a["intercept"]
-        elif self.kind == "gp":
-            zc = np.ascontiguousarray(z)
-            y = np.column_stack([
-                _gp_mean(zc, a["x_train"], a["alpha"][o], a["inv_length_scale"][o], float(a["amplitude"][o]),
-                         float(a["constant"][o]))
-                for o in range(len(self.output_names))
-            ])
-        elif self.kind == "nn":
-            h = np.tanh(np.einsum("nd,odh->onh", z, a["w1"]) + a["b1"][:, None, :])
-            y = (np.einsum("onh,oh->no", h, a["w2"]) + a["b2"])
-        else:  # pragma: no cover - guarded by load()
-            raise ValueError(f"unknown surrogate kind {self.kind!r}")
-        return y * a["y_scale"] + a["y_mean"]
+        return self._evaluate(x)
 
     def predict_controls(self, state: np.ndarray, controls: np.ndarray) -> np.ndarray:
         """Return predictions (N, n_out) for one state and a batch of candidate controls (N, n_u)."""
-        u = np.atleast_2d(np.asarray(controls, dtype=float))
-        if u.shape[1] != len(self.control_names) and u.shape[0] == len(self.control_names):
-            u = u.T
-        s = np.broadcast_to(np.asarray(state, dtype=float), (u.shape[0], len(self.state_names)))
-        return self.predict(np.hstack([s, u]))
+        u = np.ascontiguousarray(np.atleast_2d(np.asarray(controls, dtype=float)))
+        if u.shape[1] != len(self.control_names):
+            raise ValueError(f"{self.kind} surrogate takes {len(self.control_names)} controls, got {u.shape[1]}")
+        s = np.ascontiguousarray(np.asarray(state, dtype=float).ravel())
+        a = self.arrays
+        return self._from_standardised(_standardise(s, u, a["x_mean"], a["x_scale"]))
+
+    def _evaluate(self, x: np.ndarray) -> np.ndarray:
+        a = self.arrays
+        z = np.ascontiguousarray((x - a["x_mean"]) / a["x_scale"])
+        return self._from_standardised(z)
+
+    def _from_standardised(self, z: np.ndarray) -> np.ndarray:
+        a = self.arrays
+        if self.kind == "p2":
+            return _p2_kernel(z, a["coef"], a["intercept"], a["y_mean"], a["y_scale"])
+        if self.kind == "nn":
+            return _nn_kernel(z, a["w1"], a["b1"], a["w2"], a["b2"], a["y_mean"], a["y_scale"])
+        y = np.empty((z.shape[0], len(self.output_names)))
+        for o in range(len(self.output_names)):
+            y[:, o] = _gp_mean(z, a["x_train"], a["alpha"][o], a["inv_length_scale"][o], float(a["amplitude"][o]),
+                               float(a["constant"][o]))
+        return y * a["y_scale"] + a["y_mean"]
 
     def in_domain(self, state: np.ndarray, control: np.ndarray | None = None, margin: float = 0.0) -> bool:
         """Return True when the state (and control, if given) lie in the training box."""
@@ -230,6 +285,7 @@ def fit_surrogate(
     params: SlipParams,
     seed: int = 0,
     nn_hidden: int = 14,
+    gp_ard: bool = False,
 ) -> Surrogate:
     """Return a surrogate of the given kind fitted with scikit-learn on inputs x and outputs y."""
     from sklearn.exceptions import ConvergenceWarning
@@ -272,7 +328,8 @@ def fit_surrogate(
     elif kind == "gp":
         alphas, inv_ls, amps, consts, kernels = [], [], [], [], []
         for o in range(y.shape[1]):
-            kernel = (C(1.0, (1e-3, 1e3)) * RBF(np.ones(d), (1e-2, 1e3)) + C(0.1, (1e-8, 1e3))
+            length = np.ones(d) if gp_ard else 1.0  # isotropic: MATLAB fitrgp default, as in the paper
+            kernel = (C(1.0, (1e-3, 1e3)) * RBF(length, (1e-2, 1e3)) + C(0.1, (1e-8, 1e3))
                       + WhiteKernel(1e-6, (1e-12, 1e-1)))
             restarts = 2 if z.shape[0] <= 300 else 0  # O(n^3) per restart: keep training under a minute
             gp = GaussianProcessRegressor(kernel, normalize_y=False, n_restarts_optimizer=restarts, random_state=seed)
@@ -289,7 +346,7 @@ def fit_surrogate(
             kernels.append(str(k))
         arrays.update(x_train=z.copy(), alpha=np.array(alphas), inv_length_scale=np.array(inv_ls),
                       amplitude=np.array(amps), constant=np.array(consts))
-        info["estimator"] = "GaussianProcessRegressor(C*RBF(ARD) + C + White)"
+        info["estimator"] = f"GaussianProcessRegressor(C*RBF({'ARD' if gp_ard else 'isotropic'}) + C + White)"
         info["kernels"] = kernels
     else:
         w1, b1, w2, b2 = [], [], [], []

@@ -203,7 +203,8 @@ def train(
                 "params": params.to_dict(), "dataset_sha256": ds.sha256(), "seed": seed,
                 "n_train": int(tr.size), "n_test": int(te.size), "constants_per_output": model.n_constants(),
                 "estimator": model.info["estimator"], "fit_seconds": round(fit_s, 3),
-                "metrics_test": met, "metrics_train": met_train, "bytes": os.path.getsize(os.path.join(models_dir, fname)),
+                "metrics_test": met, "metrics_train": met_train,
+                "bytes": os.path.getsize(os.path.join(models_dir, fname)),
             }
             ds_info[spec.design] = {"sha256": ds.sha256(), "inputs": int(ds.codes.size),
                                     "successes": int(ds.success.sum())}
