@@ -1,2 +1,238 @@
-def main():
-    raise SystemExit("not yet")
+"""slip_controller: answers every ApexState with a TouchdownCommand before the step's deadline.
+
+The solve (a slip_core controller) runs on a worker thread with a budget of
+``deadline - now - transport_margin``; a watchdog timer on the executor publishes the declared
+fallback (DLQR) at the budget if the solve has not answered, so the executor is never blocked
+and a command always leaves in time.  Health (misses, fallbacks, solve-time and latency
+percentiles) goes to /diagnostics with levels set by parameters.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from slip_core.controllers import CONTROLLER_NAMES, DLQR, make_controller, paper_regulator
+from slip_core.monitoring import DeadlineMonitor, Thresholds
+from slip_core.params import PAPER_2D, SPRINTER_3D
+
+from slip_msgs.msg import ApexState, TouchdownCommand
+
+QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+def _desc(text: str, lo: float | None = None, hi: float | None = None) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text)
+    if lo is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    return d
+
+
+PARAMETERS = [
+    ("controller", "nlqr-p2", _desc(f"one of: {', '.join(CONTROLLER_NAMES)}")),
+    ("model", "2d", _desc("'2d' or '3d'")),
+    ("models_dir", os.environ.get("SLIP_MODELS", "models"), _desc("directory with manifest.json and the models")),
+    ("transport_margin", 0.002, _desc("time reserved for the command to reach the simulator, s", 0.0, 0.5)),
+    ("executor", "single", _desc("'single' (SingleThreadedExecutor) or 'events' (rclpy.experimental)")),
+    ("warn_miss_ratio", 0.001, _desc("WARN when the share of missed budgets reaches this", 0.0, 1.0)),
+    ("error_miss_ratio", 0.05, _desc("ERROR when the share of missed budgets reaches this", 0.0, 1.0)),
+    ("warn_solve_p99", 0.050, _desc("WARN when the solve time p99 reaches this, s", 0.0, 10.0)),
+    ("error_solve_p99", 0.100, _desc("ERROR when the solve time p99 reaches this, s", 0.0, 10.0)),
+    ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
+    ("summary_path", "", _desc("write a JSON summary here at exit")),
+    ("slow_answer_log", 0.005, _desc("log answers slower than this, with where the time went, s", 0.0, 10.0)),
+    ("test_stall", 0.0, _desc("TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0)),
+    ("test_solve_delay", 0.0, _desc("TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0)),
+]
+
+
+class SlipController(Node):
+    """ROS 2 adapter of the slip_core controllers with deadline monitoring."""
+
+    def __init__(self) -> None:
+        super().__init__("slip_controller")
+        self.declare_parameters("", PARAMETERS)
+        g = lambda n: self.get_parameter(n).value  # noqa: E731
+        self.model = g("model")
+        params = SPRINTER_3D if self.model == "3d" else PAPER_2D
+        name = g("controller")
+        self.ctl = make_controller(name, g("models_dir"), params, stall=g("test_solve_delay"))
+        self.fallback = DLQR(paper_regulator(params))
+        self.name = name
+        self.margin = float(g("transport_margin"))
+        self.stall = float(g("test_stall"))
+        self.summary_path = g("summary_path")
+        self.executor_kind = g("executor")
+        self.slow_answer = float(g("slow_answer_log"))
+        self.monitor = DeadlineMonitor(Thresholds(g("warn_miss_ratio"), g("error_miss_ratio"), g("warn_solve_p99"),
+                                                  g("error_solve_p99")))
+        self.pub_cmd = self.create_publisher(TouchdownCommand, "/slip/touchdown_command", QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", QOS)
+        self.create_subscription(ApexState, "/slip/apex_state", self.on_apex, QOS)
+        self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solve")
+        self.lock = threading.Lock()
+        self.pending: dict | None = None  # the apex being answered
+        self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
+        self.ctl.solve([2.04, 1.038], math.inf)  # warm up (JIT, caches) before the first real apex
+        self.ctl.reset()
+        self.get_logger().info(f"slip_controller ready: {name} ({self.model}), models {g('models_dir')}")
+
+    # ------------------------------------------------------------------ per apex
+    def on_apex(self, msg: ApexState) -> None:
+        """Start the solve for this apex and arm the watchdog at its budget."""
+        if self.stall > 0:
+            time.sleep(self.stall)  # test hook: a hung controller
+        try:
+            t_now = self.get_clock().now().nanoseconds * 1e-9
+            deadline = msg.deadline.sec + msg.deadline.nanosec * 1e-9
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            state = [float(msg.vx), float(msg.z)]
+            budget = deadline - t_now - self.margin
+            job = {"step": int(msg.step), "stamp": stamp, "state": state, "budget": budget, "answered": False,
+                   "t0": time.perf_counter()}
+        except Exception as e:  # noqa: BLE001 - a malformed message must not kill the node
+            self.get_logger().error(f"bad apex message ignored: {e}")
+            self.monitor.counts["bad_inputs"] += 1
+            return
+        self.monitor.counts["apexes"] += 1
+        if not all(math.isfinite(v) for v in state):
+            self.monitor.counts["bad_inputs"] += 1
+        with self.lock:
+            if self.pending is not None and not self.pending["answered"]:
+                self.pending["answered"] = True  # a newer apex supersedes the old one
+            self.pending = job
+        if budget <= 0:
+            self._answer_fallback(job, "no time left when the apex arrived")
+            return
+        self._watchdog.cancel()
+        self._watchdog.timer_period_ns = max(int(budget * 1e9), 50_000)
+        self._watchdog.reset()
+        fut = self.pool.submit(self._solve, job)
+        fut.add_done_callback(lambda f, job=job: self._on_solved(job, f))
+
+    def _solve(self, job: dict):
+        job["t_started"] = time.perf_counter()
+        return self.ctl.solve(job["state"], job["budget"] - (job["t_started"] - job["t0"]))
+
+    def _on_solved(self, job: dict, fut) -> None:
+        try:
+            cmd = fut.result()
+        except Exception as e:  # noqa: BLE001 - a solver bug must not kill the node
+            self.get_logger().error(f"step {job['step']}: solver raised {type(e).__name__}: {e}")
+            self._answer_fallback(job, "solver error")
+            return
+        with self.lock:
+            if job["answered"]:
+                return  # the watchdog already answered with the fallback
+            job["answered"] = True
+        self._publish(job, cmd)
+
+    def _on_watchdog(self) -> None:
+        self._watchdog.cancel()
+        job = self.pending
+        if job is not None:
+            self._answer_fallback(job, "solve overran its budget")
+
+    def _answer_fallback(self, job: dict, reason: str) -> None:
+        with self.lock:
+            if job["answered"]:
+                return
+            job["answered"] = True
+        cmd = self.fallback.solve(job["state"], math.inf)
+        self.get_logger().warn(f"step {job['step']}: {reason}; published the DLQR fallback")
+        self._publish(job, cmd, fallback=True, missed=True)
+
+    def _publish(self, job: dict, cmd, fallback: bool = False, missed: bool = False) -> None:
+        m = TouchdownCommand()
+        now = self.get_clock().now()
+        m.header.stamp = now.to_msg()
+        m.header.frame_id = "world"
+        m.step = job["step"]
+        m.touchdown_angle = cmd.touchdown_angle
+        m.azimuth = cmd.azimuth
+        m.stiffness_compression = cmd.stiffness_compression
+        m.stiffness_decompression = cmd.stiffness_decompression
+        m.controller = self.name
+        solve_time = time.perf_counter() - job["t0"]
+        m.solve_time = solve_time
+        m.predicted_cost = float(cmd.predicted_cost) if math.isfinite(cmd.predicted_cost) else math.nan
+        m.fallback = bool(fallback or cmd.fallback)
+        self.pub_cmd.publish(m)
+        if not missed and solve_time > job["budget"]:
+            missed = True
+            self.get_logger().warn(f"step {job['step']}: answered {1e3 * (solve_time - job['budget']):.2f} ms "
+                                   "after its budget")
+        latency = now.nanoseconds * 1e-9 - job["stamp"]
+        if solve_time > self.slow_answer:
+            queued = job.get("t_started", job["t0"]) - job["t0"]
+            self.get_logger().warn(f"step {job['step']}: slow answer {solve_time * 1e3:.2f} ms (queued "
+                                   f"{queued * 1e3:.2f} ms, solve {cmd.solve_time * 1e3:.2f} ms)")
+        self.monitor.record(job["step"], solve_time, latency, missed, m.fallback)
+
+    # ------------------------------------------------------------------ health / exit
+    def summary(self) -> dict:
+        """Return the controller's counts and percentiles."""
+        d = {"controller": self.name, "executor": self.executor_kind}
+        d.update(self.monitor.values())
+        return d
+
+    def publish_diagnostics(self) -> None:
+        """Publish the deadline monitor on /diagnostics."""
+        level, message = self.monitor.level()
+        st = DiagnosticStatus(name=f"slip_controller: {self.name}", hardware_id=self.name, level=bytes([level]),
+                              message=message)
+        st.values = [KeyValue(key=k, value=v) for k, v in self.monitor.values().items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+    def write_summary(self) -> None:
+        """Write the JSON summary if a path was given."""
+        if self.summary_path:
+            with open(self.summary_path, "w", encoding="utf-8") as fh:
+                json.dump(self.summary(), fh, indent=2)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the controller node; refuse to start (exit 1) if its model cannot be loaded."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    try:
+        node = SlipController()
+    except (ValueError, OSError) as e:  # ModelFileError is a ValueError
+        print(f"slip_controller: refusing to start: {e}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
+    if node.executor_kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        ex = EventsExecutor()
+    else:
+        ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        ex.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.write_summary()
+        node.pool.shutdown(wait=False, cancel_futures=True)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

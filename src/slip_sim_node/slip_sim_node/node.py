@@ -1,2 +1,343 @@
-def main():
-    raise SystemExit("not yet")
+"""slip_sim: steps the true SLIP dynamics in real time and asks for a command at every apex.
+
+Topics: publishes /slip/apex_state, /slip/step_outcome, /diagnostics; subscribes
+/slip/touchdown_command and /slip/perturb (std_msgs/Float64MultiArray: (dvx, dz) or
+(dx, dvx, dy, dvy, dz), applied at the next apex).  All physics and rules live in
+slip_core.simulation; this node owns the clock and the messages.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from slip_core.monitoring import Rolling
+from slip_core.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
+from slip_core.simulation import SimConfig, Simulator
+from std_msgs.msg import Float64MultiArray
+
+from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
+
+QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+def _desc(text: str, lo: float | None = None, hi: float | None = None, integer: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text)
+    if lo is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    return d
+
+
+PARAMETERS = [
+    ("model", "2d", _desc("'2d' (Bhounsule et al.) or '3d' (Carver et al. sprinter)")),
+    ("run_id", "", _desc("run identifier stamped on every message (default: time-based)")),
+    ("real_time_factor", 1.0, _desc("sim seconds per wall second (1.0 = real time)", 0.01, 100.0)),
+    ("lockstep", False, _desc("run as fast as the controller answers (the deadline still applies)")),
+    ("steps", 0, _desc("stop after this many steps (0 = run until shut down)", 0, 10_000_000, True)),
+    ("initial_vx", 2.5, _desc("initial apex forward speed, m/s", 0.0, 20.0)),
+    ("initial_z", 1.075, _desc("initial apex height, m", 0.1, 5.0)),
+    ("initial_y", 0.0, _desc("initial lateral position, m (3D)", -10.0, 10.0)),
+    ("initial_vy", 0.0, _desc("initial lateral speed, m/s (3D)", -5.0, 5.0)),
+    ("actuation_margin", 0.010, _desc("leg placement time subtracted from the fall time, s", 0.0, 0.5)),
+    ("min_budget", 0.020, _desc("the controller always gets at least this long, s", 0.0, 1.0)),
+    ("fallback", "hold_last", _desc("command applied on a miss: 'hold_last' or 'nominal'")),
+    ("on_fall", "reset", _desc("after a fall: 'reset' to the initial state or 'stop'")),
+    ("perturb_every", 0, _desc("random apex perturbation every N steps (0 = none)", 0, 1_000_000, True)),
+    ("perturb_std_vx", 0.1, _desc("std of random vx perturbations, m/s", 0.0, 5.0)),
+    ("perturb_std_z", 0.01, _desc("std of random z perturbations, m", 0.0, 1.0)),
+    ("perturb_std_vy", 0.0, _desc("std of random vy perturbations, m/s (3D)", 0.0, 5.0)),
+    ("perturb_seed", 0, _desc("seed of the random perturbations", 0, 2**31 - 1, True)),
+    ("perturb_schedule", "", _desc("scheduled perturbations 'step:dvx:dz[,step:dvx:dz]' (2D) or "
+                                   "'step:dx:dvx:dy:dvy:dz' (3D)")),
+    ("wait_for_controller", 10.0, _desc("wait this long for a controller before the first apex, s", 0.0, 600.0)),
+    ("startup_settle", 0.5, _desc("wait this long after the controller is discovered, s", 0.0, 60.0)),
+    ("summary_path", "", _desc("write a JSON summary here at exit")),
+    ("progress_path", "", _desc("keep the number of completed steps in this file")),
+    ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
+]
+
+
+class SlipSim(Node):
+    """ROS 2 adapter of slip_core.simulation.Simulator."""
+
+    def __init__(self) -> None:
+        super().__init__("slip_sim")
+        self.declare_parameters("", PARAMETERS)
+        g = lambda n: self.get_parameter(n).value  # noqa: E731
+        model = g("model")
+        params = SPRINTER_3D if model == "3d" else PAPER_2D
+        if model == "3d":
+            from slip_core.analysis import fit_sprinter_gait
+
+            gait = fit_sprinter_gait()
+            nominal = gait.control()
+            theta_min = math.radians(5.0)
+        else:
+            nominal = (PAPER_THETA0, 0.0, params.stiffness, params.stiffness)
+            theta_min = math.radians(5.0)
+        self.cfg = SimConfig(
+            params=params, model=model,
+            initial_state=(0.0, g("initial_vx"), g("initial_y"), g("initial_vy"), g("initial_z")),
+            nominal_control=nominal, fallback=g("fallback"), on_fall=g("on_fall"),
+            actuation_margin=g("actuation_margin"), min_budget=g("min_budget"), earliest_angle=theta_min,
+            perturb_every=g("perturb_every"),
+            perturb_std=(0.0, g("perturb_std_vx"), 0.0, g("perturb_std_vy"), g("perturb_std_z")),
+            perturb_seed=g("perturb_seed"))
+        self.sim = Simulator(self.cfg)
+        self.schedule = self._parse_schedule(g("perturb_schedule"))
+        self.rtf = float(g("real_time_factor"))
+        self.lockstep = bool(g("lockstep"))
+        self.max_steps = int(g("steps"))
+        self.run_id = g("run_id") or time.strftime("run-%Y%m%d-%H%M%S")
+        self.summary_path = g("summary_path")
+        self.progress_path = g("progress_path")
+        self.wait_for_controller = float(g("wait_for_controller"))
+        self.pub_apex = self.create_publisher(ApexState, "/slip/apex_state", QOS)
+        self.pub_outcome = self.create_publisher(StepOutcome, "/slip/step_outcome", QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", QOS)
+        self.sub_cmd = self.create_subscription(TouchdownCommand, "/slip/touchdown_command", self.on_command, QOS)
+        self.create_subscription(Float64MultiArray, "/slip/perturb", self.on_perturb, QOS)
+        self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
+        self.latency = Rolling(100_000)
+        self.late_commands = 0
+        self.done = False
+        self._awaiting: tuple[int, float] | None = None  # (step, deadline wall time)
+        self._received = None
+        self._rejected = False
+        self._apex_wall = 0.0
+        self._event_cb = None
+        self._event = self.create_timer(1.0, self._on_event, autostart=False)
+        self._t_start = time.monotonic()
+        self._matched_at: float | None = None
+        self.settle = float(g("startup_settle"))
+        self._start_timer = self.create_timer(0.05, self._wait_then_start)
+        self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor {self.rtf}, "
+                               f"lockstep {self.lockstep}, steps {self.max_steps or 'unlimited'}")
+
+    # ------------------------------------------------------------------ helpers
+    def _parse_schedule(self, text: str) -> dict[int, np.ndarray]:
+        out: dict[int, np.ndarray] = {}
+        for item in filter(None, (s.strip() for s in text.split(","))):
+            parts = [float(v) for v in item.split(":")]
+            if len(parts) not in (3, 6):
+                raise ValueError(f"perturb_schedule item {item!r}: expected step:dvx:dz or step:dx:dvx:dy:dvy:dz")
+            out[int(parts[0])] = np.array(parts[1:])
+        return out
+
+    def _one_shot(self, delay: float, cb) -> None:
+        """Arm the single event timer to call cb once after delay (s); re-arming replaces it."""
+        self._event_cb = cb
+        self._event.cancel()
+        self._event.timer_period_ns = max(int(delay * 1e9), 50_000)
+        self._event.reset()
+
+    def _on_event(self) -> None:
+        self._event.cancel()
+        cb, self._event_cb = self._event_cb, None
+        if cb is not None:
+            cb()
+
+    def _wall(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    # ------------------------------------------------------------------ apex / deadline
+    def _wait_then_start(self) -> None:
+        # matched endpoints (DDS level), not just graph discovery: the first apex must not wait for a match
+        ready = self.pub_apex.get_subscription_count() > 0 and self.sub_cmd.get_publisher_count() > 0
+        now = time.monotonic()
+        if ready and self._matched_at is None:
+            self._matched_at = now  # discovery done; let the connections settle before the first apex
+        settled = self._matched_at is not None and now - self._matched_at >= self.settle
+        if settled or now - self._t_start > self.wait_for_controller:
+            if not ready:
+                self.get_logger().warn("no controller found; starting anyway (every step will use the fallback)")
+            self._start_timer.cancel()
+            self.publish_apex()
+
+    def publish_apex(self) -> None:
+        """Publish the current apex and arm the deadline."""
+        k = self.sim.step_index
+        if k in self.schedule:
+            self.sim.inject(self.schedule.pop(k))
+            self.sim._maybe_perturb()
+        a = self.sim.apex()
+        now = self.get_clock().now()
+        self._apex_wall = now.nanoseconds * 1e-9
+        wall_budget = a.budget / self.rtf
+        deadline_ns = now.nanoseconds + int(wall_budget * 1e9)
+        msg = ApexState()
+        msg.header.stamp = now.to_msg()
+        msg.header.frame_id = "world"
+        msg.step = a.step
+        msg.run_id = self.run_id
+        msg.x, msg.vx, msg.y, msg.vy, msg.z = (float(v) for v in a.state)
+        msg.deadline.sec, msg.deadline.nanosec = divmod(deadline_ns, 1_000_000_000)
+        msg.time_to_touchdown = a.time_to_touchdown
+        self._awaiting = (a.step, deadline_ns * 1e-9)
+        self._received, self._rejected = None, False
+        self.pub_apex.publish(msg)
+        self._one_shot(wall_budget, self.on_deadline)
+
+    def on_command(self, msg: TouchdownCommand) -> None:
+        """Accept the step's first valid command received before its deadline."""
+        now = self._wall()
+        try:
+            control = (float(msg.touchdown_angle), float(msg.azimuth), float(msg.stiffness_compression),
+                       float(msg.stiffness_decompression))
+            step = int(msg.step)
+        except (TypeError, ValueError):
+            self._rejected = True
+            return
+        if self._awaiting is None or step < self._awaiting[0]:
+            self.late_commands += 1
+            self.get_logger().warn(f"late command for step {step} (current {self.sim.step_index}) ignored")
+            return
+        if self._received is not None:
+            return  # already have this step's command
+        reason = self.sim.check(step, control)
+        if reason:
+            self._rejected = True
+            self.get_logger().warn(f"step {self.sim.step_index}: command rejected: {reason}")
+            return
+        if now > self._awaiting[1]:
+            self.late_commands += 1
+            return
+        latency = now - self._apex_wall
+        self._received = (control, msg.controller, latency)
+        self.latency.add(latency)
+        if self.lockstep:
+            self._one_shot(0.0, self.on_deadline)
+
+    def on_deadline(self) -> None:
+        """Apply the received command (or the fallback), publish the outcome, schedule the next apex."""
+        if self._awaiting is None:
+            return
+        self._awaiting = None
+        if self._received is not None:
+            control, controller, latency = self._received
+            out = self.sim.advance(control, controller, self._rejected, latency)
+        else:
+            out = self.sim.advance(None, "", self._rejected)
+            self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}")
+        self.publish_outcome(out)
+        if self.progress_path:
+            with open(self.progress_path, "w", encoding="ascii") as fh:
+                fh.write(str(self.sim.step_index))
+        if out.failure:
+            self.get_logger().warn(f"step {out.step}: fell ({out.failure.name})"
+                                   + ("; reset to the initial state" if out.reset else ""))
+        if self.sim.stopped or (self.max_steps and self.sim.step_index >= self.max_steps):
+            self.finish()
+            return
+        if self.lockstep:
+            delay = 0.0
+        else:
+            delay = self._apex_wall + out.duration / self.rtf - self._wall()
+        self._one_shot(delay, self.publish_apex)
+
+    def publish_outcome(self, out) -> None:
+        """Publish a StepOutcome for one step."""
+        m = StepOutcome()
+        m.header.stamp = self.get_clock().now().to_msg()
+        m.header.frame_id = "world"
+        m.step = out.step
+        m.run_id = self.run_id
+        m.success = out.success
+        m.failure = int(out.failure)
+        m.failure_detail = out.failure.detail
+        m.touchdown_angle, m.azimuth, m.stiffness_compression, m.stiffness_decompression = out.control
+        m.controller = out.controller
+        m.fallback_applied = out.fallback_applied
+        m.deadline_missed = out.deadline_missed
+        m.rejected = out.rejected
+        m.command_latency = float(out.command_latency)
+        ns = out.next_state
+        m.next_x, m.next_vx, m.next_y, m.next_vy, m.next_z = (float(v) for v in ns)
+        self.pub_outcome.publish(m)
+
+    def on_perturb(self, msg: Float64MultiArray) -> None:
+        """Queue a perturbation for the next apex (bad messages are logged and dropped)."""
+        try:
+            self.sim.inject(np.asarray(msg.data, dtype=float))
+        except ValueError as e:
+            self.get_logger().warn(f"perturbation ignored: {e}")
+
+    # ------------------------------------------------------------------ health / exit
+    def summary(self) -> dict:
+        """Return the run's counts and command-latency percentiles (ms)."""
+        c = dict(self.sim.counts)
+        ms = lambda v: None if not math.isfinite(v) else v * 1e3  # noqa: E731
+        c.update(run_id=self.run_id, late_commands=self.late_commands,
+                 latency_p50_ms=ms(self.latency.percentile(50)), latency_p99_ms=ms(self.latency.percentile(99)),
+                 latency_max_ms=ms(self.latency.max) if self.latency.count else None,
+                 latency_n=self.latency.count, final_state=[float(v) for v in self.sim.state],
+                 latency_ms_last=[round(v * 1e3, 4) for v in list(self.latency.values)[-1000:]])
+        return c
+
+    def publish_diagnostics(self) -> None:
+        """Publish the simulator's counters on /diagnostics."""
+        s = self.summary()
+        st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id)
+        n = max(1, s["steps"])
+        ratio = s["deadline_misses"] / n
+        st.level = DiagnosticStatus.ERROR if ratio > 0.05 else (DiagnosticStatus.WARN if s["deadline_misses"]
+                                                                else DiagnosticStatus.OK)
+        st.message = f"{s['steps']} steps, {s['falls']} falls, {s['deadline_misses']} deadline misses"
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items() if k not in ("final_state", "latency_ms_last")]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self.pub_diag.publish(arr)
+
+    def finish(self) -> None:
+        """Publish final diagnostics, write the summary, and stop spinning."""
+        self.publish_diagnostics()
+        if self.summary_path:
+            with open(self.summary_path, "w", encoding="utf-8") as fh:
+                json.dump(self.summary(), fh, indent=2)
+        self.get_logger().info(f"done: {json.dumps(self.summary())}")
+        self.done = True
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the simulator node until its steps are done or it is shut down."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    try:
+        node = SlipSim()
+    except (ValueError, OSError) as e:
+        print(f"slip_sim: error: {e}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        while rclpy.ok() and not node.done:
+            ex.spin_once(timeout_sec=0.1)
+        if node.done:  # let the last messages leave before the process ends
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end:
+                ex.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        if node.summary_path:
+            with open(node.summary_path, "w", encoding="utf-8") as fh:
+                json.dump(node.summary(), fh, indent=2)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,85 @@
+"""Deadline-miss monitoring: rolling percentiles, counters and diagnostic levels (no ROS here)."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
+
+
+class Rolling:
+    """The last ``window`` values of a quantity, with percentiles (NaN when empty)."""
+
+    def __init__(self, window: int = 1000) -> None:
+        self.values: deque[float] = deque(maxlen=window)
+        self.count = 0
+        self.max = -math.inf
+
+    def add(self, v: float) -> None:
+        """Record one value."""
+        if math.isfinite(v):
+            self.values.append(v)
+            self.count += 1
+            self.max = max(self.max, v)
+
+    def percentile(self, q: float) -> float:
+        """Return the q-th percentile of the window (NaN when empty)."""
+        return float(np.percentile(np.fromiter(self.values, float), q)) if self.values else math.nan
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Levels for the diagnostics: miss ratio (0..1) and solve time p99 (s)."""
+
+    warn_miss_ratio: float = 0.001
+    error_miss_ratio: float = 0.05
+    warn_solve_p99: float = 0.050
+    error_solve_p99: float = 0.100
+
+
+class DeadlineMonitor:
+    """Counts answers, misses and fallbacks; keeps solve-time and latency percentiles."""
+
+    def __init__(self, thresholds: Thresholds = Thresholds(), window: int = 1000) -> None:
+        self.thresholds = thresholds
+        self.solve = Rolling(window)
+        self.latency = Rolling(window)
+        self.counts = {"apexes": 0, "commands": 0, "misses": 0, "fallbacks": 0, "bad_inputs": 0}
+        self.missed_steps: deque[int] = deque(maxlen=50)
+
+    def record(self, step: int, solve_time: float, latency: float, missed: bool, fallback: bool) -> None:
+        """Record one answered apex."""
+        self.counts["commands"] += 1
+        self.solve.add(solve_time)
+        self.latency.add(latency)
+        if missed:
+            self.counts["misses"] += 1
+            self.missed_steps.append(step)
+        if fallback:
+            self.counts["fallbacks"] += 1
+
+    def level(self) -> tuple[int, str]:
+        """Return (level, message) from the thresholds."""
+        n = max(1, self.counts["commands"])
+        ratio = self.counts["misses"] / n
+        p99 = self.solve.percentile(99)
+        t = self.thresholds
+        if ratio >= t.error_miss_ratio or (math.isfinite(p99) and p99 >= t.error_solve_p99):
+            return ERROR, f"deadline misses {ratio:.1%}, solve p99 {p99 * 1e3:.2f} ms"
+        if ratio >= t.warn_miss_ratio or (math.isfinite(p99) and p99 >= t.warn_solve_p99):
+            return WARN, f"deadline misses {ratio:.1%}, solve p99 {p99 * 1e3:.2f} ms"
+        return OK, f"{self.counts['commands']} commands, no deadline trouble"
+
+    def values(self) -> dict[str, str]:
+        """Return the key/value pairs published on /diagnostics."""
+        ms = lambda v: f"{v * 1e3:.3f}" if math.isfinite(v) else "nan"  # noqa: E731
+        d = {k: str(v) for k, v in self.counts.items()}
+        d.update(solve_p50_ms=ms(self.solve.percentile(50)), solve_p99_ms=ms(self.solve.percentile(99)),
+                 solve_max_ms=ms(self.solve.max), latency_p50_ms=ms(self.latency.percentile(50)),
+                 latency_p99_ms=ms(self.latency.percentile(99)), latency_max_ms=ms(self.latency.max),
+                 missed_steps=",".join(str(s) for s in self.missed_steps))
+        return d
