@@ -1,2 +1,89 @@
-def main():
-    raise SystemExit("not yet")
+"""slip_recorder: records the run's topics into a rosbag2 MCAP bag (slip_core.bags).
+
+Subscribes to the slip topics, /diagnostics and /rosout with raw (serialized) callbacks, so
+recording never deserializes and never blocks the control loop; a timer flushes the open
+chunk every ``flush_period`` seconds, so a crash or ``kill -9`` loses at most that much.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import FloatingPointRange, Log, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from slip_core.bags import TOPICS, BagWriter, qos_profiles
+
+from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
+
+QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+TYPES = {"/slip/apex_state": ApexState, "/slip/touchdown_command": TouchdownCommand,
+         "/slip/step_outcome": StepOutcome, "/diagnostics": DiagnosticArray, "/rosout": Log}
+
+
+class Recorder(Node):
+    """Writes every message of the run's topics to one bag."""
+
+    def __init__(self) -> None:
+        super().__init__("slip_recorder")
+        self.declare_parameters("", [
+            ("bag_dir", "", ParameterDescriptor(description="bag directory to create (must not exist)")),
+            ("run_id", "", ParameterDescriptor(description="run identifier, stored as metadata")),
+            ("run_parameters", "{}", ParameterDescriptor(description="JSON of the run's parameters, stored")),
+            ("models_dir", os.environ.get("SLIP_MODELS", "models"),
+             ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
+            ("flush_period", 0.5, ParameterDescriptor(
+                description="flush the open chunk this often, s (bounds what a crash loses)",
+                floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
+        ])
+        g = lambda n: self.get_parameter(n).value  # noqa: E731
+        bag_dir = g("bag_dir") or os.path.join("bags", g("run_id") or "run")
+        meta = {"slip_run": {"run_id": g("run_id"), "parameters": g("run_parameters")}}
+        manifest = os.path.join(g("models_dir"), "manifest.json")
+        if os.path.isfile(manifest):
+            with open(manifest, encoding="utf-8") as fh:
+                meta["slip_models"] = {"manifest": fh.read()}
+        self.bag = BagWriter(bag_dir, meta)
+        for topic, type_name in TOPICS.items():
+            depth = 1000 if topic == "/rosout" else 10
+            self.bag.add_topic(topic, type_name, qos_profiles(depth))
+            self.create_subscription(TYPES[topic], topic, self._cb(topic), QOS, raw=True)
+        self.create_timer(g("flush_period"), self.bag.flush)
+        self.get_logger().info(f"recording {len(TOPICS)} topics to {bag_dir}")
+
+    def _cb(self, topic: str):
+        def cb(data: bytes, info) -> None:
+            self.bag.write(topic, data, int(info["received_timestamp"]), int(info["source_timestamp"]))
+        return cb
+
+
+def main(args: list[str] | None = None) -> int:
+    """Record until shut down; close the bag cleanly on SIGINT."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    try:
+        node = Recorder()
+    except (ValueError, OSError) as e:
+        print(f"slip_recorder: error: {e}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    try:
+        ex.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.bag.close()
+        print(json.dumps({"bag": node.bag.dir, "messages": {t: v.count for t, v in node.bag.topics.items()}}))
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

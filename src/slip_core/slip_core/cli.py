@@ -259,7 +259,7 @@ _EXTRA_VERBS: list[Callable[[argparse._SubParsersAction], None]] = []
 def _load_extra_verbs() -> None:
     import importlib
 
-    for mod in ("slip_core.cli_models", "slip_core.cli_eval", "slip_core.cli_run"):
+    for mod in ("slip_core.cli_models", "slip_core.cli_eval", "slip_core.cli_run", "slip_core.cli_bag"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:

@@ -6,6 +6,8 @@ import argparse
 import os
 import time
 
+import yaml
+
 from .cli import CliError, _emit
 
 
@@ -49,7 +51,7 @@ def _kv(items: list[str] | None) -> dict:
         if "=" not in it:
             raise CliError(f"parameter {it!r} must be NAME=VALUE")
         k, v = it.split("=", 1)
-        out[k] = v
+        out[k] = yaml.safe_load(v)  # typed like a ROS parameter: 0.5 -> float, true -> bool
     return out
 
 

@@ -34,8 +34,8 @@ def ros_args(params: dict) -> list[str]:
     for k, v in params.items():
         if isinstance(v, bool):
             v = "true" if v else "false"
-        elif isinstance(v, str) and v == "":
-            v = "''"
+        elif isinstance(v, str):
+            v = "'" + v.replace("'", "''") + "'"  # a YAML single-quoted string: stays a string
         out += ["-p", f"{k}:={v}"]
     return out
 
@@ -134,9 +134,10 @@ def run_demo(opts: dict, progress: bool = True) -> dict:
 
         with tqdm(total=opts["steps"], desc=f"demo {opts['controller']}", unit="step", disable=not progress) as bar:
             while sim.popen.poll() is None:
-                ctl = next(p for p in launch.procs if p.name == "controller")
-                if ctl.popen.poll() not in (None, 0) and not opts.get("allow_controller_exit"):
-                    raise RuntimeError("controller exited: " + launch.tail("controller").strip().splitlines()[-1])
+                for p in launch.procs:
+                    if p.name != "sim" and p.popen.poll() not in (None, 0) and not opts.get("allow_exit"):
+                        last_line = (launch.tail(p.name).strip().splitlines() or ["(no output)"])[-1]
+                        raise RuntimeError(f"{p.name} exited with status {p.popen.returncode}: {last_line}")
                 if time.monotonic() > t_end:
                     raise RuntimeError("demo timed out")
                 n = _read_progress(progress)
