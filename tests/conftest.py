@@ -1,17 +1,30 @@
-"""Shared fixtures. Tests run inside the workspace environment (make test sources env.sh)."""
+"""Shared fixtures. Tests run inside the workspace environment (``make test`` sources env.sh)."""
 
 import os
+import random
 import sys
 
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WS = os.path.join(ROOT, "ros2_ws")
+HELPERS = os.path.join(ROOT, "tests", "helpers")
+MODELS = os.path.join(ROOT, "models")
+
+# Every ROS process a test starts inherits this: a domain of its own, discovery on loopback only.
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("MPLBACKEND", "Agg")
 
 
 @pytest.fixture(scope="session")
 def root() -> str:
     return ROOT
+
+
+@pytest.fixture(scope="session")
+def models_dir() -> str:
+    return MODELS
 
 
 @pytest.fixture(scope="session")
@@ -22,4 +35,5 @@ def paper():
 
 
 def pytest_report_header(config):
-    return f"slip-stack tests, python {sys.version.split()[0]}, workspace {WS}"
+    return (f"slip-stack tests, python {sys.version.split()[0]}, workspace {WS}, "
+            f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}")

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from slip_core.analysis import fit_sprinter_gait, fixed_point_2d, linearize_2d
 from slip_core.maps import step
 

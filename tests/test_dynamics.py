@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from slip_core.datasets import paper_grid
 from slip_core.failures import Failure
 from slip_core.maps import energy, step, step_batch, trajectory

@@ -17,8 +17,8 @@ from rcl_interfaces.msg import FloatingPointRange, Log, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from slip_core.bags import TOPICS, BagWriter, qos_profiles
 
+from slip_core.bags import TOPICS, BagWriter, qos_profiles
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)

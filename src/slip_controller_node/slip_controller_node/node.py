@@ -23,10 +23,10 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
 from slip_core.controllers import CONTROLLER_NAMES, DLQR, make_controller, paper_regulator
 from slip_core.monitoring import DeadlineMonitor, Thresholds
 from slip_core.params import PAPER_2D, SPRINTER_3D
-
 from slip_msgs.msg import ApexState, TouchdownCommand
 
 QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)

@@ -288,5 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # delegate, so that CliError is one class whatever imported it
+    from slip_core.cli import main as _main
+
+    sys.exit(_main())

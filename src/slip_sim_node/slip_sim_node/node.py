@@ -20,11 +20,11 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64MultiArray
+
 from slip_core.monitoring import Rolling
 from slip_core.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.simulation import SimConfig, Simulator
-from std_msgs.msg import Float64MultiArray
-
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)

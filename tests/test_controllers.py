@@ -1,0 +1,116 @@
+"""Issue 5: controllers answer every state, within budget, and correct the gait."""
+
+import math
+
+import numpy as np
+import pytest
+
+from slip_core.controllers import DLQR, make_controller, paper_regulator
+from slip_core.deadbeat import Deadbeat2D
+from slip_core.maps import step, step_batch
+from slip_core.params import PAPER_2D
+
+
+@pytest.fixture(scope="module")
+def ctls(models_dir):
+    names = ["dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat", "nlqr-nn-kd"]
+    return {n: make_controller(n, models_dir, PAPER_2D) for n in names}
+
+
+def test_dlqr_gain_is_the_one_step_lqr():
+    reg = paper_regulator(PAPER_2D)
+    c = DLQR(reg)
+    q, r = np.diag([1.0, 100.0]), np.array([[0.1]])
+    k = np.linalg.inv(c.B.T @ q @ c.B + r) @ c.B.T @ q @ c.A
+    np.testing.assert_allclose(c.K, k)
+    cmd = c.solve(reg.x0)
+    assert cmd.touchdown_angle == pytest.approx(math.radians(20))
+
+
+@pytest.mark.parametrize("name", ["dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat", "nlqr-nn-kd"])
+@pytest.mark.parametrize("bad", [[np.nan, 1.0], [2.0, np.inf], [40.0, 3.0], [2.0, -1.0]])
+def test_bad_states_get_a_declared_fallback_never_an_exception(ctls, name, bad):
+    cmd = ctls[name].solve(bad, 0.1)
+    assert all(math.isfinite(v) for v in cmd.control())
+    if not all(math.isfinite(v) for v in bad) or bad[1] <= 0:
+        assert cmd.fallback and cmd.reason
+
+
+@pytest.mark.parametrize("name", ["nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact"])
+def test_nlqr_stabilises_paper_rollout(ctls, name):
+    x = np.array([2.5, 1.075])
+    ctl = ctls[name]
+    ctl.reset()
+    for _ in range(5):
+        cmd = ctl.solve(x, 0.14)
+        assert 5.0 <= math.degrees(cmd.touchdown_angle) <= 60.0
+        r = step(x, cmd.control(), PAPER_2D)
+        assert r.success, r.failure
+        x = r.apex_2d
+    assert cmd.met_budget
+
+
+def test_exact_nlqr_finds_the_narrow_window(ctls):
+    """At (1.0, 0.95) the feasible theta window is ~0.6 deg wide; the search must land in it."""
+    th = np.radians(np.linspace(5, 60, 20001))
+    ok = step_batch(np.tile([1.0, 0.95], (th.size, 1)), th, PAPER_2D).codes == 0
+    width = math.degrees(th[ok].max() - th[ok].min())
+    assert 0.3 < width < 1.0
+    cmd = ctls["nlqr-exact"].solve([1.0, 0.95], 0.14)
+    assert step([1.0, 0.95], cmd.control(), PAPER_2D).success
+
+
+def test_two_paper_conditions_admit_no_step_at_all():
+    """(0.5, 0.95) and (0.5, 0.975): no theta in 1..75 deg and no k_c, k_d in 2.5..40 kN/m works."""
+    import itertools
+
+    g = np.array(list(itertools.product(np.radians(np.linspace(1, 75, 150)), np.linspace(2500, 40000, 16),
+                                        np.linspace(2500, 40000, 16))))
+    full = np.column_stack([g[:, 0], np.zeros(len(g)), g[:, 1], g[:, 2]])
+    for x in ([0.5, 0.95], [0.5, 0.975]):
+        assert not np.any(step_batch(np.tile(x, (len(g), 1)), full, PAPER_2D).codes == 0)
+
+
+def test_budget_is_respected_with_best_answer_so_far(ctls):
+    cmd = ctls["nlqr-exact"].solve([2.5, 1.075], budget=0.002)
+    assert math.isfinite(cmd.touchdown_angle)
+    assert cmd.solve_time < 0.05  # stops after the stage that used up the budget
+
+
+def test_deadbeat_newton_corrects_in_one_step():
+    db = Deadbeat2D()
+    for x in ([2.5, 1.075], [1.6, 1.0], [3.0, 1.1]):
+        r = db.solve(np.array(x))
+        assert r.ok, r.reason
+        nxt = step(x, tuple(r.control), PAPER_2D)
+        np.testing.assert_allclose(nxt.apex_2d, db.x_star, atol=1e-8)
+        assert r.control[2] + r.control[3] == pytest.approx(2 * PAPER_2D.stiffness)  # the synergy
+
+
+def test_deadbeat_law_converges_within_two_steps(ctls):
+    ctl = ctls["deadbeat"]
+    x_star = ctl.x_star
+    for x0 in ([2.5, 1.075], [1.5, 1.0], [3.5, 1.05]):
+        x = np.array(x0)
+        for _ in range(2):
+            cmd = ctl.solve(x)
+            assert not cmd.fallback
+            x = step(x, cmd.control(), PAPER_2D).apex_2d
+        assert np.all(np.abs(x - x_star) <= 0.01 * x_star)
+
+
+def test_deadbeat_outside_domain_falls_back_to_nlqr(ctls):
+    cmd = ctls["deadbeat"].solve([7.0, 1.05])  # beyond the tabulated box (vx <= 5.5)
+    assert cmd.fallback and "domain" in cmd.reason
+
+
+def test_stiffness_nlqr_uses_stiffness(ctls):
+    cmd = ctls["nlqr-nn-kd"].solve([2.5, 1.075])
+    assert cmd.stiffness_decompression != pytest.approx(PAPER_2D.stiffness, rel=1e-3)
+
+
+def test_model_of_other_parameters_is_refused(models_dir):
+    from slip_core.surrogates import ModelFileError
+
+    with pytest.raises(ModelFileError):
+        make_controller("nlqr-p2", models_dir, PAPER_2D.with_(mass=90.0))

@@ -1,0 +1,165 @@
+"""Issue 4: surrogates fitted with scikit-learn, safe model files, manifest checks, reproducibility."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from slip_core.datasets import Dataset, paper_dataset
+from slip_core.surrogates import ModelFileError, fit_surrogate, load_surrogate
+from slip_core.training import DEFAULT_SPECS, ModelSpec, load_model, read_manifest, split, train, verify_models
+
+
+@pytest.fixture(scope="module")
+def grid(paper):
+    ds = paper_dataset(paper, progress=False)
+    ok = ds.success
+    return np.hstack([ds.states[ok], ds.controls[ok]]), ds.next_states[ok]
+
+
+@pytest.mark.parametrize("kind", ["p2", "gp", "nn"])
+def test_array_predictor_equals_sklearn(paper, grid, kind):
+    x, y = grid
+    tr, te = split(len(x), 0)
+    s = fit_surrogate(kind, x[tr], y[tr], ("vx", "z"), ("touchdown_angle",), ("vx", "z"), paper)
+    z = (x[te] - s.arrays["x_mean"]) / s.arrays["x_scale"]
+    if kind == "p2":
+        from sklearn.preprocessing import PolynomialFeatures
+
+        ref = s.estimators[0].predict(PolynomialFeatures(2).fit_transform(z))
+    else:
+        ref = np.column_stack([e.predict(z) for e in s.estimators])
+    ref = ref * s.arrays["y_scale"] + s.arrays["y_mean"]
+    # GP: sklearn scales inputs before differencing, we difference then scale; with a near-singular
+    # kernel matrix the weights alpha are large and amplify that rounding to ~1e-8
+    tol = 1e-7 if kind == "gp" else 1e-10
+    np.testing.assert_allclose(s.predict(x[te]), ref, rtol=tol, atol=tol)
+    # the batch path used by the controllers gives the same numbers
+    np.testing.assert_allclose(s.predict_controls(x[te[0], :2], x[te, 2:3]),
+                               s.predict(np.column_stack([np.tile(x[te[0], :2], (len(te), 1)), x[te, 2:3]])),
+                               rtol=1e-12)
+
+
+def test_constants_per_output_match_paper(models_dir):
+    m = read_manifest(models_dir)["models"]
+    assert m["p2"]["constants_per_output"] == 10  # paper: 10
+    assert m["nn"]["constants_per_output"] == 71  # paper: 71 (one hidden layer of 14 tanh units)
+
+
+def test_committed_models_verify_and_are_small(models_dir):
+    rows = verify_models(models_dir)
+    assert rows and all(r["ok"] for r in rows), rows
+    total = sum(os.path.getsize(os.path.join(models_dir, f)) for f in os.listdir(models_dir))
+    assert total < 5 * 2**20
+
+
+def test_committed_accuracy_near_paper(models_dir):
+    m = read_manifest(models_dir)["models"]
+    for name, paper_vx in (("p2", 87.0), ("gp", 91.0), ("nn", 91.0)):
+        acc = m[name]["metrics_test"]
+        assert abs(acc["vx"]["within_90pct_accuracy"] - paper_vx) <= 10.0
+        assert acc["z"]["within_90pct_accuracy"] >= 95.0
+
+
+def test_retraining_reproduces_committed_models(tmp_path, models_dir, paper):
+    specs = tuple(s for s in DEFAULT_SPECS if s.design == "paper-grid")
+    train(specs, str(tmp_path), paper, seed=0, progress=False)
+    rng = np.random.default_rng(1)
+    x = np.column_stack([rng.uniform(0.5, 5, 200), rng.uniform(0.95, 1.15, 200), rng.uniform(0.1, 1.0, 200)])
+    for s in specs:
+        a = load_model(s.name, models_dir, paper).predict(x)
+        b = load_model(s.name, str(tmp_path), paper).predict(x)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
+def _copy_models(models_dir, tmp_path):
+    d = tmp_path / "models"
+    shutil.copytree(models_dir, d)
+    return d
+
+
+def test_tampered_file_refused_with_name_and_reason(models_dir, tmp_path, paper):
+    d = _copy_models(models_dir, tmp_path)
+    raw = bytearray((d / "p2.npz").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    (d / "p2.npz").write_bytes(bytes(raw))
+    with pytest.raises(ModelFileError, match=r"p2\.npz.*sha256"):
+        load_model("p2", str(d), paper)
+    r = subprocess.run([sys.executable, "-m", "slip_core", "models", "--dir", str(d)], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "p2" in r.stderr and "REFUSED" in r.stdout
+
+
+def test_missing_file_and_wrong_params_refused(models_dir, tmp_path, paper):
+    d = _copy_models(models_dir, tmp_path)
+    os.remove(d / "nn.npz")
+    with pytest.raises(ModelFileError, match="missing"):
+        load_model("nn", str(d), paper)
+    with pytest.raises(ModelFileError, match="trained for"):
+        load_model("p2", str(d), paper.with_(mass=80.0))
+
+
+def test_model_file_never_unpickles(tmp_path, paper):
+    """A file carrying a pickled object is refused as a format error, and nothing is executed."""
+    marker = tmp_path / "executed"
+    path = tmp_path / "evil.npz"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    np.savez(path, header=np.array(json.dumps({"format": "slip-surrogate/1", "kind": "p2"})),
+             a_coef=np.array([Evil()], dtype=object))
+    with pytest.raises(ModelFileError):
+        load_surrogate(str(path))
+    assert not marker.exists()
+
+
+def test_in_domain(models_dir, paper):
+    m = load_model("p2", models_dir, paper)
+    assert m.in_domain([2.0, 1.05])
+    assert not m.in_domain([9.0, 1.05])
+    assert not m.in_domain([np.nan, 1.05])
+
+
+def test_empty_or_all_failure_dataset_refused_without_leftovers(tmp_path, paper):
+    ds = paper_dataset(paper, progress=False)
+    bad = Dataset(ds.states, ds.controls, ds.next_states, np.full_like(ds.codes, 4), ds.state_names,
+                  ds.control_names, paper, "paper-grid")
+    bad.save(str(tmp_path / "bad.npz"))
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match="no successful steps"):
+        train((ModelSpec("p2", "p2", "paper-grid"),), str(out), paper, dataset_path=str(tmp_path / "bad.npz"),
+              progress=False)
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_dataset_of_other_parameters_refused(tmp_path, paper):
+    ds = paper_dataset(paper.with_(stiffness=12_000.0), progress=False)
+    ds.save(str(tmp_path / "other.npz"))
+    with pytest.raises(ValueError, match="simulated with"):
+        train((ModelSpec("p2", "p2", "paper-grid"),), str(tmp_path / "o"), paper,
+              dataset_path=str(tmp_path / "other.npz"), progress=False)
+
+
+def test_nan_in_training_data_refused(paper, grid):
+    x, y = grid
+    y = y.copy()
+    y[3, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        fit_surrogate("p2", x, y, ("vx", "z"), ("touchdown_angle",), ("vx", "z"), paper)
+
+
+def test_altered_dataset_file_refused(tmp_path, paper):
+    ds = paper_dataset(paper, progress=False)
+    p = tmp_path / "d.npz"
+    ds.save(str(p))
+    z = dict(np.load(p, allow_pickle=False))
+    z["states"] = z["states"] + 1e-3
+    np.savez(p, **z)
+    with pytest.raises(ValueError, match="hash"):
+        Dataset.load(str(p))
