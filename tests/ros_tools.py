@@ -1,0 +1,50 @@
+"""Helpers for tests that run the real node processes (the same launcher `slip demo` uses)."""
+
+import json
+import os
+import time
+
+from conftest import MODELS, ROOT
+from slip_core.launcher import Launch, read_json, run_demo
+
+
+def demo(tmp_path, steps=10, controller="nlqr-p2", record=False, **kw):
+    """Run simulator + controller (+ recorder) and return the demo summary."""
+    opts = {"run_id": kw.pop("run_id", f"test-{controller}-{time.monotonic_ns()}"), "controller": controller,
+            "model": kw.pop("model", "2d"), "steps": steps, "initial_vx": kw.pop("initial_vx", 2.5),
+            "initial_z": kw.pop("initial_z", 1.075), "models_dir": MODELS, "record": record,
+            "bags_dir": str(tmp_path / "bags"), "run_dir": str(tmp_path / "run"), **kw}
+    return run_demo(opts, progress=False)
+
+
+def wait_progress(path, n, timeout=120.0):
+    """Wait until the simulator's progress file reaches n steps; return the count."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            with open(path) as fh:
+                k = int(fh.read().strip() or 0)
+            if k >= n:
+                return k
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+    raise TimeoutError(f"progress {path} did not reach {n}")
+
+
+def start_stack(tmp_path, steps, sim_params=None, ctl_params=None, record=True):
+    """Start recorder, controller and simulator as separate processes; return (launch, paths)."""
+    run = tmp_path / "run"
+    launch = Launch(str(run))
+    paths = {"bag": str(tmp_path / "bag"), "progress": str(run / "progress"), "sim": str(run / "sim.json")}
+    if record:
+        launch.start("recorder", "slip_bringup", "slip_recorder", {"bag_dir": paths["bag"], "run_id": "t"})
+    launch.start("controller", "slip_controller_node", "slip_controller",
+                 {"controller": "nlqr-p2", "models_dir": MODELS, **(ctl_params or {})})
+    launch.start("sim", "slip_sim_node", "slip_sim",
+                 {"steps": steps, "run_id": "t", "summary_path": paths["sim"], "progress_path": paths["progress"],
+                  "wait_for_controller": 60.0, **(sim_params or {})})
+    return launch, paths
+
+
+__all__ = ["demo", "wait_progress", "start_stack", "read_json", "json", "os", "ROOT"]

@@ -1,0 +1,113 @@
+"""Issue 6: the simulator and controller as real processes over DDS."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from ros_tools import demo, read_json, start_stack, wait_progress
+
+from conftest import HELPERS, MODELS, WS
+from slip_core.bags import read_bag
+from slip_core.launcher import Launch
+
+pytestmark = pytest.mark.ros
+
+
+def test_paper_initial_condition_20_steps_real_time(tmp_path):
+    s = demo(tmp_path, steps=20, controller="nlqr-p2")
+    assert s["steps"] == 20 and s["falls"] == 0
+    assert s["deadline_misses"] == 0 and s["fallbacks"] == 0 and s["rejected"] == 0
+    vx, z = s["final_state"][1], s["final_state"][4]
+    assert abs(vx - 2.5) < 0.1 and abs(z - 1.075) < 0.01  # stabilised (theta-only: its own energy level)
+
+
+def test_stalled_controller_gives_misses_and_the_simulator_keeps_going(tmp_path):
+    t0 = time.monotonic()
+    s = demo(tmp_path, steps=6, lockstep=True, record=True, controller_params={"test_stall": 0.3})
+    assert s["steps"] == 6 and s["deadline_misses"] == 6 and s["sim_fallbacks"] == 6
+    assert time.monotonic() - t0 < 60  # never waits for the controller beyond the deadline
+    outs = read_bag(s["bag"]).messages["/slip/step_outcome"]
+    assert [o.step for o in outs] == list(range(6))
+    assert all(o.deadline_missed and o.fallback_applied for o in outs)
+
+
+def test_slow_solve_is_answered_by_the_controllers_fallback_in_time(tmp_path):
+    s = demo(tmp_path, steps=5, lockstep=True, controller_params={"test_solve_delay": 0.5})
+    assert s["deadline_misses"] == 0  # the watchdog answered before the deadline
+    assert s["controller_fallbacks"] == 5
+
+
+def test_killing_and_restarting_the_controller_loses_no_step(tmp_path):
+    # start on the fixed point, so that the simulator's fallback (hold the last command) keeps it up
+    launch, p = start_stack(tmp_path, steps=36, sim_params={"real_time_factor": 2.0, "initial_vx": 2.040249,
+                                                           "initial_z": 1.038})
+    try:
+        wait_progress(p["progress"], 6)
+        ctl = next(x for x in launch.procs if x.name == "controller")
+        os.killpg(ctl.popen.pid, signal.SIGKILL)
+        ctl.popen.wait()
+        wait_progress(p["progress"], 10)
+        launch.start("controller2", "slip_controller_node", "slip_controller",
+                     {"controller": "nlqr-p2", "models_dir": MODELS})
+        restarted_at = wait_progress(p["progress"], 10)
+        sim = next(x for x in launch.procs if x.name == "sim")
+        sim.popen.wait(180)
+    finally:
+        launch.stop()
+    outs = sorted(read_bag(p["bag"]).messages["/slip/step_outcome"], key=lambda o: o.step)
+    assert [o.step for o in outs] == list(range(36))  # every step has its record, none lost or repeated
+    missed = [o.step for o in outs if o.deadline_missed]
+    assert missed and min(missed) >= 6  # misses start with the kill...
+    assert max(missed) < restarted_at + 12  # ...and end once the new controller is discovered
+    assert not outs[-1].deadline_missed and outs[-1].controller == "nlqr-p2"
+    # holding one command open-loop on an unstable gait (eigenvalue 3.03) may fall during the
+    # outage; once the controller is back every step succeeds again
+    assert all(o.success for o in outs[-8:])
+
+
+def test_nan_and_wrong_step_commands_are_rejected_and_counted(tmp_path):
+    launch = Launch(str(tmp_path / "run"))
+    summary = tmp_path / "sim.json"
+    bad = subprocess.Popen([sys.executable, os.path.join(HELPERS, "bad_controller.py")])
+    try:
+        launch.start("sim", "slip_sim_node", "slip_sim", {"steps": 6, "lockstep": True, "initial_vx": 2.040249,
+                                                          "initial_z": 1.038, "summary_path": str(summary),
+                                                          "wait_for_controller": 60.0})
+        launch.procs[0].popen.wait(120)
+    finally:
+        bad.terminate()
+        bad.wait()
+        launch.stop()
+    s = read_json(str(summary))
+    assert s["steps"] == 6 and s["rejected"] == 6 and s["deadline_misses"] == 6 and s["falls"] == 0
+
+
+def test_controller_refuses_to_start_on_a_tampered_model(tmp_path):
+    d = tmp_path / "models"
+    shutil.copytree(MODELS, d)
+    raw = bytearray((d / "p2.npz").read_bytes())
+    raw[100] ^= 0x55
+    (d / "p2.npz").write_bytes(bytes(raw))
+    exe = os.path.join(WS, "install", "slip_controller_node", "lib", "slip_controller_node", "slip_controller")
+    r = subprocess.run([exe, "--ros-args", "-p", "controller:=nlqr-p2", "-p", f"models_dir:={d}"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    assert "refusing to start" in r.stderr and "p2.npz" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_demo_cli_json(tmp_path):
+    env = {**os.environ, "SLIP_ROOT": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "slip_core", "demo", "--steps", "5", "--lockstep", "--json",
+                        "--models-dir", MODELS], capture_output=True, text=True, timeout=180, env=env)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    s = json.loads(r.stdout)
+    for k in ("steps", "falls", "deadline_misses", "fallbacks", "solve_p99_ms", "latency_p50_ms", "latency_p99_ms",
+              "latency_max_ms", "bag"):
+        assert k in s
+    assert s["steps"] == 5 and os.path.isdir(s["bag"])
