@@ -1,0 +1,168 @@
+"""Issue 7: bags in the rosbag2 MCAP layout, readable by an independent library, robust to crashes."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from ros_tools import demo, start_stack, wait_progress
+
+from conftest import HELPERS
+from slip_core.bags import BagError, BagWriter, analyze, read_bag, unique_bag_dir
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory):
+    s = demo(tmp_path_factory.mktemp("rec"), steps=12, lockstep=True, record=True)
+    assert s["steps"] == 12
+    return s["bag"]
+
+
+def test_independent_reader_sees_topics_counts_types_and_values(bag):
+    from rosbags.highlevel import AnyReader
+
+    ours = read_bag(bag)
+    with AnyReader([Path(bag)]) as r:
+        conns = {c.topic: c for c in r.connections}
+        assert conns["/slip/apex_state"].msgtype == "slip_msgs/msg/ApexState"
+        assert conns["/slip/step_outcome"].msgcount == 12
+        assert conns["/slip/touchdown_command"].msgcount == 12
+        assert conns["/diagnostics"].msgtype == "diagnostic_msgs/msg/DiagnosticArray"
+        outs = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=[conns["/slip/step_outcome"]])]
+    assert [o.step for o in outs] == list(range(12))
+    mine = ours.messages["/slip/step_outcome"]
+    for a, b in zip(outs, mine):
+        assert (a.next_vx, a.next_z, a.touchdown_angle, a.controller) == (b.next_vx, b.next_z, b.touchdown_angle,
+                                                                          b.controller)
+
+
+def test_metadata_yaml_has_what_ros2_bag_info_needs(bag):
+    info = yaml.safe_load(open(os.path.join(bag, "metadata.yaml")))["rosbag2_bagfile_information"]
+    assert info["version"] == 9 and info["storage_identifier"] == "mcap"
+    assert info["duration"]["nanoseconds"] > 0 and info["starting_time"]["nanoseconds_since_epoch"] > 0
+    topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
+    assert topics["/slip/apex_state"]["message_count"] == 12
+    assert info["message_count"] == sum(t["message_count"] for t in topics.values())
+    qos = topics["/slip/apex_state"]["topic_metadata"]["offered_qos_profiles"][0]
+    assert qos["reliability"] == "reliable" and qos["history"] == "keep_last"
+    assert info["relative_file_paths"] == [os.path.basename(bag) + "_0.mcap"]
+
+
+def test_mcap_file_layout(bag):
+    from mcap.reader import make_reader
+
+    with open(os.path.join(bag, os.path.basename(bag) + "_0.mcap"), "rb") as fh:
+        r = make_reader(fh)
+        header = r.get_header()
+        summary = r.get_summary()
+        meta = {m.name: m for m in r.iter_metadata()}
+    assert header.profile == "ros2"
+    assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+    assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+    assert all("offered_qos_profiles" in c.metadata for c in summary.channels.values())
+    apex_schema = next(s for s in summary.schemas.values() if s.name == "slip_msgs/msg/ApexState")
+    assert b"MSG: std_msgs/Header" in apex_schema.data and b"MSG: builtin_interfaces/Time" in apex_schema.data
+    assert summary.statistics.message_count > 36
+    assert {"rosbag2", "slip_run", "slip_models"} <= set(meta)
+    assert json.loads(meta["slip_run"].metadata["parameters"])["controller"] == "nlqr-p2"
+
+
+def test_kill_9_recorder_keeps_everything_but_the_last_flush(tmp_path):
+    launch, p = start_stack(tmp_path, steps=200, sim_params={"real_time_factor": 10.0})
+    try:
+        wait_progress(p["progress"], 25)
+        rec = next(x for x in launch.procs if x.name == "recorder")
+        os.killpg(rec.popen.pid, signal.SIGKILL)
+        rec.popen.wait()
+        at_kill = wait_progress(p["progress"], 25)
+    finally:
+        launch.stop()
+    c = read_bag(p["bag"])
+    steps = sorted(o.step for o in c.messages["/slip/step_outcome"])
+    assert steps == list(range(len(steps)))  # a contiguous prefix of the run
+    # flush period 0.5 s at real_time_factor 10 (~15 steps/s): at most ~8 steps, allow 12
+    assert len(steps) >= at_kill - 12
+    assert os.path.isfile(os.path.join(p["bag"], "metadata.yaml"))  # refreshed at every flush
+
+
+def test_truncated_bag_is_read_up_to_the_last_chunk(bag, tmp_path):
+    d = tmp_path / "cut"
+    shutil.copytree(bag, d)
+    f = d / (os.path.basename(bag) + "_0.mcap")
+    data = f.read_bytes()
+    f.write_bytes(data[: int(len(data) * 0.6)])
+    c = read_bag(str(d))
+    assert c.truncated and any("ends early" in p for p in c.problems)
+    rep = analyze(c)
+    assert 0 < rep["steps"] <= 12
+    r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "analyze", str(d)], capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and "ends early" in r.stdout
+
+
+def test_bag_without_metadata_yaml_still_reads(bag, tmp_path):
+    d = tmp_path / "nometa"
+    shutil.copytree(bag, d)
+    os.remove(d / "metadata.yaml")
+    c = read_bag(str(d))
+    assert c.count("/slip/step_outcome") == 12 and any("metadata.yaml" in p for p in c.problems)
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap file at all"])
+def test_empty_or_non_mcap_file_is_a_one_line_error(tmp_path, content):
+    f = tmp_path / "x.mcap"
+    f.write_bytes(content)
+    with pytest.raises(BagError, match="not an MCAP file"):
+        read_bag(str(f))
+    r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "info", str(f)], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+
+
+def test_bags_are_never_overwritten(tmp_path):
+    (tmp_path / "run").mkdir()
+    assert unique_bag_dir(str(tmp_path), "run") == str(tmp_path / "run-1")
+    with pytest.raises(BagError, match="never overwritten"):
+        BagWriter(str(tmp_path / "run"))
+
+
+def test_info_and_analyze_cli(bag):
+    r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "info", bag, "--json"], capture_output=True,
+                       text=True)
+    d = json.loads(r.stdout)
+    assert d["topics"]["/slip/apex_state"]["count"] == 12 and d["run_parameters"]["steps"] == 12
+    r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "analyze", bag, bag, "--json"], capture_output=True,
+                       text=True)
+    d = json.loads(r.stdout)
+    assert len(d["runs"]) == 2 and d["runs"][0]["steps"] == 12 and d["runs"][0]["deadline_misses"] == 0
+
+
+def test_analyze_writes_plots(bag, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "analyze", bag, "--plot", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0
+    assert (tmp_path / "run_report.png").stat().st_size > 10_000
+
+
+def test_rerun_controller_matches_recorded_commands(bag):
+    r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "replay", bag, "--rerun-controller", "nlqr-p2",
+                        "--json"], capture_output=True, text=True)
+    d = json.loads(r.stdout)
+    assert d["compared"] == 12 and d["max_abs_d_touchdown_angle"] < 1e-6
+
+
+def test_replay_republishes_over_ros(bag):
+    lis = subprocess.Popen([sys.executable, os.path.join(HELPERS, "count_listener.py"), "8"], stdout=subprocess.PIPE,
+                           text=True)
+    assert lis.stdout.readline().strip() == "ready"
+    r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "replay", bag, "--rate", "0"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(lis.communicate(timeout=30)[0].strip().splitlines()[-1])
+    assert out["steps"] == list(range(12))
