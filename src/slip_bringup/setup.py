@@ -24,6 +24,7 @@ setup(
         "console_scripts": [
             "slip_recorder = slip_bringup.recorder:main",
             "slip_replay = slip_bringup.replay:main",
+            "slip_ping = slip_bringup.ping:main",
         ]
     },
 )

@@ -89,3 +89,166 @@ def format_section(name: str, res: dict) -> str:
         else:
             lines.append(f"  {k:44s} {v}")
     return "\n".join(lines)
+
+
+def bench_surrogate(repeat: int = 2000) -> dict:
+    """Return per-point prediction time (us) in a batch of 64 and single-point call time per model."""
+    import os
+
+    from .training import load_model
+
+    models = os.environ.get("SLIP_MODELS", "models")
+    out: dict = {}
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0.1, 1.0, (64, 1))
+    for name, target in (("p2", 5.0), ("gp", 50.0), ("nn", 50.0)):
+        m = load_model(name, models, PAPER_2D)
+        batch = timings(lambda m=m: m.predict_controls([2.5, 1.075], u), repeat)
+        single = timings(lambda m=m: m.predict_controls([2.5, 1.075], u[:1]), repeat)
+        out[f"{name}_per_point_batch64"] = summary(batch / 64)
+        out[f"{name}_single_call"] = summary(single)
+        out[f"{name}_target_per_point_us"] = target
+    return out
+
+
+def _sklearn_p2_baseline(models: str):
+    """Return a grid + Brent P2 NLQR that uses scikit-learn's pipeline predict and scipy (the baseline)."""
+    from scipy.optimize import minimize_scalar
+    from sklearn.linear_model import LinearRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import PolynomialFeatures, StandardScaler
+
+    from .controllers import paper_regulator
+    from .datasets import paper_dataset
+    from .training import split
+
+    ds = paper_dataset(PAPER_2D, progress=False)
+    ok = ds.success
+    x = np.hstack([ds.states[ok], ds.controls[ok]])
+    y = ds.next_states[ok]
+    tr, _ = split(len(x), 0)
+    pipe = make_pipeline(StandardScaler(), PolynomialFeatures(2), LinearRegression()).fit(x[tr], y[tr])
+    reg = paper_regulator(PAPER_2D)
+    lo, hi = reg.bounds[0]
+
+    def solve(state):
+        grid = np.linspace(lo, hi, 12)
+        xs = np.column_stack([np.tile(state, (grid.size, 1)), grid])
+        j = reg.cost(pipe.predict(xs), grid[:, None])
+        k = int(np.argmin(j))
+        a, b = grid[max(0, k - 1)], grid[min(grid.size - 1, k + 1)]
+        f = lambda th: float(reg.cost(pipe.predict(np.array([[state[0], state[1], th]])), np.array([[th]]))[0])  # noqa: E731
+        return minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-6}).x
+
+    return solve
+
+
+def _scipy_exact_baseline():
+    """Return an exact-map NLQR using solve_ivp steps and scipy's bounded scalar minimiser (the baseline)."""
+    from scipy.optimize import minimize_scalar
+
+    from .controllers import paper_regulator
+    from .reference import reference_step
+
+    reg = paper_regulator(PAPER_2D)
+    lo, hi = reg.bounds[0]
+    p = PAPER_2D
+
+    def cost(state, th):
+        f, nxt = reference_step((0.0, state[0], 0.0, 0.0, state[1]), (th, 0.0, p.stiffness, p.stiffness), p,
+                                rtol=1e-12, atol=1e-12)
+        if f != 0:
+            return 1e6
+        return float(reg.cost(nxt[[1, 4]][None, :], np.array([[th]]))[0])
+
+    def solve(state):
+        return minimize_scalar(lambda th: cost(state, th), bounds=(lo, hi), method="bounded",
+                               options={"xatol": 1e-5}).x
+
+    return solve
+
+
+def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat: int = 5) -> dict:
+    """Return solve-time percentiles (ms) per controller, with same-run baselines and ratios."""
+    import os
+
+    from .controllers import CONTROLLER_NAMES, make_controller
+    from .evaluation import initial_conditions
+
+    models = os.environ.get("SLIP_MODELS", "models")
+    ics = initial_conditions()
+    rng = np.random.default_rng(0)
+    out: dict = {}
+    for name in CONTROLLER_NAMES:
+        ctl = make_controller(name, models, PAPER_2D)
+        n = exact_repeat if name in ("nlqr-exact", "nlqr-gp-kd") else repeat
+        states = [np.array(ics[i]) for i in rng.integers(0, len(ics), n)]
+        it = iter(states * 2)
+        ctl.solve(states[0])
+        t = timings(lambda ctl=ctl, it=it: ctl.solve(next(it), 0.14), n - 3)
+        out[name] = summary(t, 1e3, "ms")
+    if hasattr(make_controller("deadbeat", models, PAPER_2D), "law"):
+        law = make_controller("deadbeat", models, PAPER_2D).law
+        out["deadbeat_law_read"] = summary(timings(lambda: law([2.5, 1.075]), 2000), 1e3, "ms")
+    p2_base = _sklearn_p2_baseline(models)
+    ex_base = _scipy_exact_baseline()
+    out["baseline_p2_sklearn_grid_brent"] = summary(timings(lambda: p2_base(np.array([2.5, 1.075])), 200), 1e3, "ms")
+    out["baseline_exact_solve_ivp_brent"] = summary(
+        timings(lambda: ex_base(np.array([2.5, 1.075])), baseline_repeat, warmup=1), 1e3, "ms")
+    out["ratio_p2_baseline_over_ours_p50"] = out["baseline_p2_sklearn_grid_brent"]["p50"] / out["nlqr-p2"]["p50"]
+    out["ratio_exact_baseline_over_ours_p50"] = (out["baseline_exact_solve_ivp_brent"]["p50"]
+                                                / out["nlqr-exact"]["p50"])
+    out["targets_p99_ms"] = {"nlqr-p2": 0.3, "nlqr-gp": 3.0, "nlqr-nn": 3.0, "nlqr-exact": 20.0,
+                             "deadbeat_law_read": 0.1}
+    return out
+
+
+def bench_ros(args=None) -> dict:
+    """Return real-time end-to-end latency over ROS 2 for nlqr-p2 and nlqr-exact, the transport floor,
+    recording on vs off, and SingleThreaded vs Events executor (separate processes, real DDS)."""
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    from .launcher import find_executable, ros_args, run_demo
+
+    steps = getattr(args, "ros_steps", None) or 1000
+    rtf = getattr(args, "ros_real_time_factor", None) or 1.0
+    root = os.environ.get("SLIP_ROOT", os.getcwd())
+    models = os.environ.get("SLIP_MODELS", os.path.join(root, "models"))
+    tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
+    out: dict = {"steps_per_run": steps, "real_time_factor": rtf}
+    # transport floor: ping-pong between two processes
+    pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"), *ros_args({"mode": "pong"})],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        rtt_file = os.path.join(tmp, "rtt.json")
+        subprocess.run([find_executable("slip_bringup", "slip_ping"),
+                        *ros_args({"mode": "ping", "count": 1000, "out": rtt_file})], check=True, timeout=120,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with open(rtt_file) as fh:
+            out["transport_round_trip"] = summary(np.array(json.load(fh)), 1e3, "ms")
+    finally:
+        pong.terminate()
+        pong.wait()
+    runs = [("nlqr-p2", "single", True), ("nlqr-p2", "single", False), ("nlqr-p2", "events", True),
+            ("nlqr-exact", "single", True)]
+    for ctl, ex, rec in runs:
+        key = f"{ctl}/{ex}/{'record' if rec else 'no-record'}"
+        opts = {"run_id": f"bench-{ctl}-{ex}-{int(rec)}", "controller": ctl, "model": "2d", "steps": steps,
+                "initial_vx": 2.5, "initial_z": 1.075, "models_dir": models, "record": rec,
+                "bags_dir": os.path.join(tmp, "bags"), "run_dir": os.path.join(tmp, key.replace("/", "_")),
+                "real_time_factor": rtf, "executor": ex, "timeout": 3600.0,
+                "sim_params": {"perturb_every": 5, "perturb_std_vx": 0.05, "perturb_std_z": 0.005}}
+        s = run_demo(opts, progress=True)
+        out[key] = {k: s[k] for k in ("steps", "falls", "deadline_misses", "fallbacks", "solve_p50_ms",
+                                      "solve_p99_ms", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")}
+    p2r, p2n = out["nlqr-p2/single/record"], out["nlqr-p2/single/no-record"]
+    out["recording_latency_p99_delta_ms"] = p2r["latency_p99_ms"] - p2n["latency_p99_ms"]
+    out["targets"] = {"nlqr-p2 latency_p99_ms": 5.0, "nlqr-exact latency_p99_ms": 25.0, "misses": 0,
+                      "recording_latency_p99_delta_ms": 0.5}
+    return out
+
+
+SECTIONS.update({"surrogate": bench_surrogate, "controller": bench_controller, "ros": bench_ros})

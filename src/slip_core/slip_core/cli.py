@@ -177,7 +177,9 @@ def cmd_bench(args: argparse.Namespace) -> None:
     """Run benchmark sections and print percentiles and ratios."""
     from .bench import SECTIONS, format_section
 
-    names = args.only.split(",") if args.only else list(SECTIONS)
+    names = args.only.split(",") if args.only else [n for n in SECTIONS if n != "ros"]
+    if args.ros and "ros" not in names:
+        names.append("ros")
     unknown = [n for n in names if n not in SECTIONS]
     if unknown:
         raise CliError(f"unknown bench section(s) {unknown}; known: {sorted(SECTIONS)}")
@@ -243,7 +245,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_dataset, model="2d")
 
     p = sub.add_parser("bench", help="benchmarks with percentiles and baselines")
-    p.add_argument("--only", help="comma-separated sections (default: all)")
+    p.add_argument("--only", help="comma-separated sections: step, surrogate, controller, ros "
+                                  "(default: all but ros)")
+    p.add_argument("--ros", action="store_true", help="also run the ROS 2 section (real-time runs, minutes)")
+    p.add_argument("--ros-steps", type=int, help="steps per real-time run in the ros section (default 1000)")
+    p.add_argument("--ros-real-time-factor", type=float, help="real_time_factor of those runs (default 1.0)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_bench)
 
@@ -259,7 +265,8 @@ _EXTRA_VERBS: list[Callable[[argparse._SubParsersAction], None]] = []
 def _load_extra_verbs() -> None:
     import importlib
 
-    for mod in ("slip_core.cli_models", "slip_core.cli_eval", "slip_core.cli_run", "slip_core.cli_bag"):
+    for mod in ("slip_core.cli_models", "slip_core.cli_eval", "slip_core.cli_run", "slip_core.cli_bag",
+                "slip_core.cli_deadbeat"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:

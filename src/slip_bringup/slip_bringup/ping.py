@@ -1,0 +1,64 @@
+"""slip_ping: measures the rclpy transport round trip (the floor under the controller's latency).
+
+mode:=pong echoes every ApexState on /slip_ping/ping back on /slip_ping/pong; mode:=ping sends
+``count`` messages, one at a time, and writes the round-trip times (s) as JSON to ``out``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from slip_msgs.msg import ApexState
+
+QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run as pong (until shut down) or ping (count round trips, then exit)."""
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = rclpy.create_node("slip_ping")
+    node.declare_parameters("", [("mode", "ping", ParameterDescriptor(description="ping or pong")),
+                                 ("count", 1000, ParameterDescriptor(description="round trips to time")),
+                                 ("out", "", ParameterDescriptor(description="JSON output file"))])
+    mode = node.get_parameter("mode").value
+    try:
+        if mode == "pong":
+            pub = node.create_publisher(ApexState, "/slip_ping/pong", QOS)
+            node.create_subscription(ApexState, "/slip_ping/ping", pub.publish, QOS)
+            rclpy.spin(node)
+            return 0
+        pub = node.create_publisher(ApexState, "/slip_ping/ping", QOS)
+        got: list[int] = []
+        node.create_subscription(ApexState, "/slip_ping/pong", lambda m: got.append(int(m.step)), QOS)
+        end = time.monotonic() + 30
+        while (pub.get_subscription_count() == 0 or node.count_publishers("/slip_ping/pong") == 0) \
+                and time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        time.sleep(0.5)
+        rtts = []
+        for k in range(int(node.get_parameter("count").value) + 20):
+            t0 = time.perf_counter()
+            pub.publish(ApexState(step=k))
+            deadline = t0 + 1.0
+            while (not got or got[-1] != k) and time.perf_counter() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.01)
+            if k >= 20:  # the first ones warm the connection
+                rtts.append(time.perf_counter() - t0)
+        with open(node.get_parameter("out").value, "w", encoding="utf-8") as fh:
+            json.dump(rtts, fh)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""Issue 8: Carver et al.'s two-step deadbeat control on the 3D SLIP."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from slip_core.deadbeat3d import Deadbeat3D, apply_first_step_policy, rank_analysis
+from slip_core.maps import energy
+
+
+@pytest.fixture(scope="module")
+def db():
+    return Deadbeat3D()
+
+
+def lateral(db, dy=0.02, dvy=0.05):
+    x = db.x_star.copy()
+    x[2] += dy
+    x[3] += dvy
+    return x
+
+
+def test_rank_argument_of_appendix_b(db):
+    r = rank_analysis(db)
+    assert r["rank_dr1_du"] == 4 and not r["one_step_trajectory_possible"]  # 5 targets, rank 4
+    assert not r["one_step_path_possible"]  # even without x: rank 3 < 4
+    assert r["block_sagittal_rows_mediolateral_cols_max"] < 1e-9  # block diagonal by symmetry
+    assert r["block_mediolateral_rows_sagittal_cols_max"] < 1e-9
+    assert r["rank_J_mm_one_step"] == 1 and r["rank_J_mm_two_step"] == 2
+    assert r["rank_dr2_du"] == 5 and r["two_step_trajectory_possible"]
+
+
+@pytest.mark.parametrize("synergy", ["E1", "E2", "G"])
+def test_two_step_correction_to_1e6(db, synergy):
+    s = db.solve(lateral(db), synergy)
+    assert s.ok, s.reason
+    assert s.apex_error[1] <= 1e-6
+    assert s.solve_time < 0.5  # the full Newton-continuation solve (bench: ~5 ms)
+
+
+@pytest.mark.parametrize("synergy", ["E1", "G"])
+def test_iterated_first_step_policy_is_two_step_deadbeat(db, synergy):
+    xs = apply_first_step_policy(db, lateral(db), 3, synergy)
+    assert xs is not None
+    assert np.linalg.norm(xs[2] - db.reference(2)) <= 1e-6
+    assert np.linalg.norm(xs[3] - db.reference(3)) <= 1e-6
+
+
+def test_g_corrects_sagittal_perturbations_in_one_step(db):
+    for k, d in ((1, 0.2), (4, 0.01), (0, 0.1)):
+        x = db.x_star.copy()
+        x[k] += d
+        s = db.solve(x, "G")
+        assert s.ok and s.apex_error[0] <= 1e-6
+        np.testing.assert_allclose(s.controls[1], db.u_star, rtol=1e-9, atol=1e-9)  # second step = reference
+
+
+def test_e2_never_corrects_energy_when_iterated(db):
+    x = db.x_star.copy()
+    x[4] += 0.01
+    e0 = energy(db.x_star, db.params)
+    xs = apply_first_step_policy(db, x, 4, "E2")
+    de = [energy(s, db.params) - e0 for s in xs]
+    assert all(abs(d - de[0]) < 1e-6 * e0 for d in de) and de[0] > 1.0
+    e1 = apply_first_step_policy(db, x, 1, "E1")
+    assert abs(energy(e1[1], db.params) - e0) < 1e-6 * e0  # E1 corrects it in one step
+
+
+def test_compass_correction_needs_one_step(db):
+    s = db.solve(lateral(db), "E1", "compass")
+    assert s.ok and len(s.controls) == 1
+    np.testing.assert_allclose(s.apexes[0][[1, 3, 4]], db.x_star[[1, 3, 4]], atol=1e-9)
+
+
+def test_outside_the_domain_is_a_clear_failure(db):
+    x = db.x_star.copy()
+    x[3] += 3.0  # a huge lateral push
+    s = db.solve(x, "E1")
+    assert not s.ok and s.reason
+
+
+def test_cli_deadbeat_json():
+    r = subprocess.run([sys.executable, "-m", "slip_core", "deadbeat", "--model", "3d", "--synergy", "E1",
+                        "--criteria", "trajectory", "--perturb", "vy=0.05", "--perturb", "y=0.02", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert d["ok"] and len(d["steps"]) == 2 and d["apex_error"][1] <= 1e-6
+    assert {"touchdown_angle", "azimuth", "stiffness_compression", "stiffness_decompression"} <= set(d["steps"][0])
+
+
+def test_cli_deadbeat_bad_perturbation_is_one_line():
+    r = subprocess.run([sys.executable, "-m", "slip_core", "deadbeat", "--perturb", "w=1"], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
