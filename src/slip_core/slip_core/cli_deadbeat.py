@@ -84,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the deadbeat verbs."""
     p = sub.add_parser("deadbeat", help="solve a 3D two-step deadbeat schedule (Carver et al.)")
     p.add_argument("--model", choices=("2d", "3d"), default="3d")
-    p.add_argument("--synergy", choices=("E1", "E2", "G"), default="E1")
+    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1")
     p.add_argument("--criteria", choices=("trajectory", "path", "compass"), default="trajectory")
     p.add_argument("--perturb", action="append", metavar="NAME=VALUE", help="apex perturbation, e.g. vy=0.05")
     p.add_argument("--lane-y", type=float, default=0.0, help="reference lane y* (a lane change), m")
@@ -93,7 +93,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(fn=cmd_deadbeat)
 
     p = sub.add_parser("deadbeat-domain", help="domain map of a 3D deadbeat law over an (x, y) slice (Fig. 7/9)")
-    p.add_argument("--synergy", choices=("E1", "E2", "G"), default="E1")
+    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1")
     p.add_argument("--criteria", choices=("trajectory", "path"), default="trajectory")
     p.add_argument("--x-range", type=float, nargs=2, default=(-1.0, 1.0), metavar=("LO", "HI"))
     p.add_argument("--y-range", type=float, nargs=2, default=(-0.6, 0.6), metavar=("LO", "HI"))

@@ -56,7 +56,7 @@ def cmd_train(args: argparse.Namespace) -> None:
                              f"z {r['z_ours']:5.1f} % (paper {r['z_paper']:.0f} %)")
         if d.get("deadbeat"):
             db = d["deadbeat"]
-            lines.append(f"  deadbeat law {db['name']}: {db['n_solved']}/{db['n_points']} grid points solved, "
+            lines.append(f"  deadbeat law {db['name']}: {db['n_solved']}/{db['n_points']} points solved, "
                          f"file {db['file']}")
         return "\n".join(lines)
 

@@ -281,7 +281,7 @@ CONTROLLER_NAMES = ("dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "dead
 
 
 def make_controller(name: str, models_dir: str, params: SlipParams, stall: float = 0.0,
-                    enforce_touchdown: bool = True):
+                    enforce_touchdown: bool = True, model: str = "2d"):
     """Return the named controller, loading (and verifying) its model from models_dir.
 
     ``stall`` (s) is a test hook: the controller sleeps that long in every solve.
@@ -292,7 +292,13 @@ def make_controller(name: str, models_dir: str, params: SlipParams, stall: float
     def reg_for(params, names=("touchdown_angle",)):
         return paper_regulator(params, names, enforce_touchdown=enforce_touchdown)
 
-    if name == "dlqr":
+    if model == "3d":
+        if name != "deadbeat":
+            raise ValueError(f"the 3D model runs the deadbeat controller only, not {name!r}")
+        from .deadbeat3d import DeadbeatController3D
+
+        ctl = DeadbeatController3D.from_dir(models_dir)
+    elif name == "dlqr":
         ctl = DLQR(reg_for(params))
     elif name == "nlqr-exact":
         reg = reg_for(params)

@@ -244,6 +244,8 @@ def train_deadbeat_law(models_dir: str, model: str = "2d", progress: bool = True
         from .deadbeat3d import train_deadbeat_law_3d
 
         return train_deadbeat_law_3d(models_dir, progress=progress)
+    if model != "2d":
+        raise ValueError(f"model must be 2d or 3d, got {model!r}")
     params = PAPER_2D
     db = Deadbeat2D(params)
     t0 = time.perf_counter()

@@ -13,7 +13,8 @@ so the free controls form a square Newton system, solved with the paper's contin
 the segment from the reference (``slip_core.deadbeat.newton_continuation``: halve the
 increment after a failure, grow it 30 % after a fast convergence).  Path correction has one
 target fewer, so one more synergy: theta_2 = theta* for E1/E2 and k_c,1 = k* for G (our choice;
-the paper does not list them).  Compass correction is one step with the synergy k_c = k*.
+the paper does not list them; with these choices E1 and G coincide under path criteria).  Compass
+correction is one step with the synergy k_c = k*.
 """
 
 from __future__ import annotations
@@ -38,11 +39,16 @@ SYNERGIES = {
     ("E1", "path"): (2, (2, 6, 7, 4)),
     ("E2", "path"): (2, (2, 3, 6, 4)),
     ("G", "path"): (2, (4, 6, 7, 2)),
+    # E1s (ours): E1 with k_c,1 + k_d,1 = 2 k* instead of k_c,1 = k* (index 2 follows index 3)
+    ("E1s", "trajectory"): (2, (2, 6, 7)),
+    ("E1s", "path"): (2, (2, 6, 7, 4)),
     ("E1", "compass"): (1, (2,)),
     ("E2", "compass"): (1, (2,)),
     ("G", "compass"): (1, (2,)),
 }
 FD_STEP = 1e-6
+#: Coupled synergies: (dependent, free) control pairs with u_dep + u_free = 2 u*_dep.
+COUPLED = {"E1s": ((2, 3),)}
 
 
 @dataclass
@@ -51,7 +57,7 @@ class Schedule:
 
     controls: np.ndarray | None  # (N, 4): theta, phi, k_c, k_d
     apexes: np.ndarray | None  # (N, 5) apex after each step
-    apex_error: list[float]  # 2-norm to the reference apex after each step
+    apex_error: list[float]  # 2-norm to the reference apex after each step, over the criteria's components
     iterations: int
     continuation_steps: int
     residual: float
@@ -109,8 +115,12 @@ class Deadbeat3D:
         return out, ok
 
     def solve(self, x0, synergy: str = "E1", criteria: str = "trajectory", step_index: int = 0,
-              budget: float = math.inf) -> Schedule:
-        """Return the schedule correcting apex x0 (at reference step step_index) onto the reference."""
+              budget: float = math.inf, guess: np.ndarray | None = None, max_polish: int = 4) -> Schedule:
+        """Return the schedule correcting apex x0 (at reference step step_index) onto the reference.
+
+        With ``guess`` (first-step controls, e.g. from the tabulated law) Newton starts there at x0
+        and runs at most max_polish iterations instead of the continuation from the reference.
+        """
         t0 = time.perf_counter()
         key = (synergy, criteria)
         if key not in SYNERGIES:
@@ -127,9 +137,13 @@ class Deadbeat3D:
         ref_x = self.reference(step_index)
         target = self.reference(step_index + n)[rows]
 
+        couples = COUPLED.get(synergy, ())
+
         def to_schedule(v: np.ndarray) -> np.ndarray:
             u = base.copy()
             u[free] = v * scale[free]
+            for dep, ind in couples:
+                u[dep] = 2.0 * base[dep] - u[ind]
             return u.reshape(n, 4)
 
         def residual_jac(x, v):
@@ -149,16 +163,40 @@ class Deadbeat3D:
             return y[0] - target, jac
 
         v0 = base[free] / scale[free]
-        # continuation from the reference apex of the same step to the perturbed one
-        v, it, st, res, why = newton_continuation(residual_jac, ref_x, v0, x0, tol=1e-10, max_iter=8,
-                                                  budget=budget)
+        if guess is not None:  # warm start (e.g. the tabulated law): Newton at x0 directly, no continuation
+            g = base.copy()
+            g[: guess.size] = guess
+            for dep, ind in couples:
+                g[dep] = 2.0 * base[dep] - g[ind]
+            v = g[free] / scale[free]
+            it, res, why = 0, math.nan, "warm-started Newton did not converge"
+            for _ in range(max_polish):
+                r, jac = residual_jac(x0, v)
+                it += 1
+                if r is None:
+                    v = None
+                    break
+                res = float(np.linalg.norm(r))
+                if res < 1e-10:
+                    break
+                v = v + np.linalg.lstsq(jac, -r, rcond=None)[0]
+            else:
+                v = None
+            st = 0
+            if v is not None and res >= 1e-10:
+                v = None
+        else:
+            # continuation from the reference apex of the same step to the perturbed one
+            v, it, st, res, why = newton_continuation(residual_jac, ref_x, v0, x0, tol=1e-10, max_iter=8,
+                                                      budget=budget)
         dt = time.perf_counter() - t0
         if v is None:
             return Schedule(None, None, [], it, st, res, dt, why or "no correcting control")
         sch = to_schedule(v)
         apex, _ = self.rollout(x0, sch[None])
         apex = apex[0]
-        err = [float(np.linalg.norm(apex[k] - self.reference(step_index + k + 1))) for k in range(n)]
+        # the 2-norm over the components the criteria correct (all five for trajectory correction)
+        err = [float(np.linalg.norm((apex[k] - self.reference(step_index + k + 1))[rows])) for k in range(n)]
         return Schedule(sch, apex, err, it, st, res, time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ analysis
@@ -275,3 +313,221 @@ def plot_domain(res: dict, path: str) -> str:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# ------------------------------------------------------------------------------ offline law (run time)
+LAW_NAME_3D = "deadbeat-3d"
+LAW_FORMAT_3D = "slip-deadbeat-poly/1"
+#: Inputs of the run-time law: deviation from the reference apex, in-line position dropped (path criteria).
+LAW_INPUTS = ("vx", "y", "vy", "z")
+#: The box where the E1s path law exists (probed along each axis: |y| > ~0.05 m and lower apexes have
+#: no two-step correction at the sprinter gait, whose apex is only 2.4 cm above touchdown height).
+LAW_BOX = np.array([[-0.3, 0.3], [-0.04, 0.04], [-0.3, 0.3], [-0.003, 0.02]])  # m/s, m, m/s, m
+LAW_DEGREE = 3
+
+
+def _solve_samples(args):
+    synergy, deltas = args
+    db = Deadbeat3D()
+    out = np.full((len(deltas), 8), np.nan)
+    for i, d in enumerate(deltas):
+        x0 = db.x_star.copy()
+        x0[[1, 2, 3, 4]] += d
+        s = db.solve(x0, synergy, "path")
+        if s.ok and s.apex_error[-1] < 1e-6:
+            out[i] = s.controls.ravel()  # both steps: step 2 warm-starts the run-time Newton polish
+    return out
+
+
+def train_deadbeat_law_3d(models_dir: str, synergy: str = "E1s", n_log2: int = 10, seed: int = 0,
+                          progress: bool = True) -> dict:
+    """Sample the first-step policy over LAW_BOX, fit a cubic per control, write it; return its manifest entry."""
+    import json
+    import os
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+
+    from sklearn.linear_model import LinearRegression
+    from sklearn.preprocessing import PolynomialFeatures
+    from tqdm import tqdm
+
+    from .datasets import sobol_design
+    from .surrogates import file_sha256
+    from .training import update_manifest
+
+    t0 = time.perf_counter()
+    deltas = sobol_design(LAW_BOX, 2**n_log2, seed)
+    chunks = np.array_split(deltas, 32)
+    rows = []
+    with ProcessPoolExecutor(min(2, os.cpu_count() or 1)) as ex:
+        for r in tqdm(ex.map(_solve_samples, [(synergy, c) for c in chunks]), total=len(chunks),
+                      desc=f"deadbeat 3d law ({synergy}, path)", unit="chunk", disable=not progress):
+            rows.append(r)
+    u = np.vstack(rows)
+    ok = np.all(np.isfinite(u), axis=1)
+    if ok.sum() < 100:
+        raise ValueError(f"only {int(ok.sum())} of {len(u)} samples admit a deadbeat law; box too large")
+    db = Deadbeat3D()
+    scale = np.tile(db.scale, 2)
+    u_ref = np.tile(db.u_star, 2)
+    z = deltas[ok] / (LAW_BOX[:, 1] - LAW_BOX[:, 0])
+    y = (u[ok] - u_ref) / scale
+    feats = PolynomialFeatures(LAW_DEGREE, include_bias=True)
+    phi = feats.fit_transform(z)
+    lr = LinearRegression(fit_intercept=False).fit(phi, y)
+    pred = lr.predict(phi) * scale + u_ref
+    fit_err = np.max(np.abs(pred - u[ok]), axis=0)[:4]
+    header = {"format": LAW_FORMAT_3D, "kind": "deadbeat-poly", "model": "3d", "synergy": synergy,
+              "criteria": "path", "inputs": list(LAW_INPUTS), "box": LAW_BOX.tolist(), "degree": LAW_DEGREE,
+              "params": db.params.to_dict(), "x_star": db.x_star.tolist(), "u_star": db.u_star.tolist()}
+    fname = f"{LAW_NAME_3D}.npz"
+    path = os.path.join(models_dir, fname)
+    os.makedirs(models_dir, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=models_dir, suffix=".partial")
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, header=np.array(json.dumps(header, sort_keys=True)), powers=feats.powers_.astype(float),
+                     coef=np.ascontiguousarray(lr.coef_.T), scale=scale, u_star=u_ref,
+                     span=LAW_BOX[:, 1] - LAW_BOX[:, 0])
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    entry = {"file": fname, "sha256": file_sha256(path), "kind": "deadbeat-poly", "model": "3d",
+             "params": db.params.to_dict(), "synergy": synergy, "criteria": "path",
+             "inputs": list(LAW_INPUTS), "domain": LAW_BOX.tolist(), "n_samples": int(len(u)),
+             "n_solved": int(ok.sum()), "degree": LAW_DEGREE,
+             "fit_max_abs_error": dict(zip(("touchdown_angle", "azimuth", "stiffness_compression",
+                                            "stiffness_decompression"), fit_err.tolist())),
+             "fit_seconds": round(time.perf_counter() - t0, 2), "bytes": os.path.getsize(path)}
+    update_manifest(models_dir, {LAW_NAME_3D: entry}, {}, seed=seed)
+    return {"name": LAW_NAME_3D, "n_points": int(len(u)), **entry}
+
+
+@dataclass
+class DeadbeatLaw3D:
+    """The fitted first-step policy u = g(x - x*) of the 3D path law (cubic polynomial)."""
+
+    powers: np.ndarray
+    coef: np.ndarray
+    scale: np.ndarray
+    u_star: np.ndarray
+    span: np.ndarray
+    box: np.ndarray
+    x_star: np.ndarray
+
+    def schedule(self, state: np.ndarray, lane_y: float = 0.0) -> np.ndarray | None:
+        """Return the fitted two-step schedule (2, 4) for the apex (x, vx, y, vy, z), None outside the box."""
+        s = np.asarray(state, dtype=float).ravel()
+        if s.size != 5 or not np.all(np.isfinite(s)):
+            return None
+        d = np.array([s[1] - self.x_star[1], s[2] - lane_y, s[3], s[4] - self.x_star[4]])
+        if np.any(d < self.box[:, 0]) or np.any(d > self.box[:, 1]):
+            return None
+        z = d / self.span
+        phi = np.prod(z[None, :] ** self.powers, axis=1)
+        return (self.u_star + (phi @ self.coef) * self.scale).reshape(2, 4)
+
+    def __call__(self, state: np.ndarray, lane_y: float = 0.0) -> np.ndarray | None:
+        """Return the first-step policy (theta, phi, k_c, k_d) for the apex, or None outside the box."""
+        sch = self.schedule(state, lane_y)
+        return None if sch is None else sch[0]
+
+
+def load_law_3d(models_dir: str, name: str = LAW_NAME_3D) -> DeadbeatLaw3D:
+    """Return the 3D law from models_dir, verified against the manifest (no pickle)."""
+    import json
+    import os
+
+    from .surrogates import ModelFileError, file_sha256
+    from .training import read_manifest
+
+    e = read_manifest(models_dir)["models"].get(name)
+    if e is None or e.get("kind") != "deadbeat-poly":
+        raise ModelFileError(f"no 3D deadbeat law {name!r} in {models_dir} (run `slip train --deadbeat --model 3d`)")
+    path = os.path.join(models_dir, e["file"])
+    if not os.path.isfile(path):
+        raise ModelFileError(f"model file {path} is missing")
+    if file_sha256(path) != e["sha256"]:
+        raise ModelFileError(f"model file {e['file']}: sha256 does not match the manifest (file altered or replaced)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            h = json.loads(str(z["header"]))
+            a = {k: np.array(z[k], dtype=float) for k in ("powers", "coef", "scale", "u_star", "span")}
+    except Exception as err:  # noqa: BLE001
+        raise ModelFileError(f"model file {e['file']}: not a 3D deadbeat law ({err})") from None
+    if h.get("format") != LAW_FORMAT_3D:
+        raise ModelFileError(f"model file {e['file']}: format {h.get('format')!r}, expected {LAW_FORMAT_3D!r}")
+    return DeadbeatLaw3D(a["powers"], a["coef"], a["scale"], a["u_star"], a["span"], np.asarray(h["box"]),
+                         np.asarray(h["x_star"]))
+
+
+class DeadbeatController3D:
+    """3D stack controller: the fitted law; outside its box the online Newton solve; then the reference."""
+
+    name = "deadbeat"
+
+    def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s") -> None:
+        self.law, self.db, self.synergy = law, db, synergy
+        self.lane_y = 0.0
+        self.polish = True  # refine the law's answer by Newton (exact deadbeat) when the budget allows
+        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # (predicted next apex, its step-2 controls)
+        self.polish_min_budget = 0.010  # s
+
+    @classmethod
+    def from_dir(cls, models_dir: str) -> DeadbeatController3D:
+        """Return the controller with its law loaded from models_dir."""
+        return cls(load_law_3d(models_dir), Deadbeat3D())
+
+    def reset(self) -> None:
+        """Forget the previous schedule (the warm start)."""
+        self._prev = None
+
+    def set_lane(self, y: float) -> None:
+        """Change the reference lane y* (m); the law is invariant to a lateral shift."""
+        self.lane_y = float(y)
+        self.db = Deadbeat3D(self.db.gait, lane_y=self.lane_y)
+
+    def solve(self, state, budget: float = math.inf):
+        """Return the Command for the apex (x, vx, y, vy, z)."""
+        from .controllers import Command
+
+        t0 = time.perf_counter()
+        s = np.asarray(state, dtype=float).ravel().copy()
+        table = self.law.schedule(s, self.lane_y)
+        u = None if table is None else table[0]
+        fallback, reason = False, ""
+        guesses = []
+        if self._prev is not None and s.size == 5 and np.all(np.isfinite(s)):
+            predicted, tail = self._prev
+            if np.linalg.norm((s - predicted)[1:]) < 1e-3:  # the apex the last schedule predicted
+                guesses.append(np.concatenate([tail, self.db.u_star]))  # finish it: one more step
+        if table is not None:
+            guesses.append(table.ravel())
+        self._prev = None
+        if guesses and self.polish and budget > self.polish_min_budget:
+            s[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
+            for g in guesses:
+                sch = self.db.solve(s, self.synergy, "path", guess=g, budget=0.5 * budget)
+                if sch.ok:
+                    u = sch.controls[0]
+                    self._prev = (sch.apexes[0], sch.controls[1])  # x is not compared (path criteria)
+                    break
+        if u is None:
+            fallback, reason = True, "state outside the law's box: online Newton solve"
+            s = np.asarray(state, dtype=float).ravel()
+            sch = None
+            if s.size == 5 and np.all(np.isfinite(s)):
+                x0 = s.copy()
+                x0[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
+                sch = self.db.solve(x0, self.synergy, "path", budget=0.5 * budget)
+            if sch is not None and sch.ok:
+                u = sch.controls[0]
+            else:
+                u = self.db.u_star.copy()
+                reason = "no deadbeat law for this apex: reference control"
+        dt = time.perf_counter() - t0
+        return Command(float(u[0]), float(u[1]), float(u[2]), float(u[3]), self.name, self.db.x_star.copy(), 0.0,
+                       dt, dt <= budget, fallback, reason)

@@ -223,6 +223,10 @@ def verify_models(models_dir: str) -> list[dict]:
             path = os.path.join(models_dir, e["file"])
             if e.get("kind") in KINDS:
                 load_model(name, models_dir, SlipParams.from_dict(e["params"]))
+            elif e.get("kind") == "deadbeat-poly":
+                from .deadbeat3d import load_law_3d
+
+                load_law_3d(models_dir, name)
             else:
                 from .deadbeat import load_law  # deadbeat tables
 
