@@ -96,3 +96,56 @@ def test_cli_deadbeat_bad_perturbation_is_one_line():
     r = subprocess.run([sys.executable, "-m", "slip_core", "deadbeat", "--perturb", "w=1"], capture_output=True,
                        text=True)
     assert r.returncode == 2 and r.stderr.count("\n") == 1
+
+
+def test_runtime_law_is_exact_after_polish_and_fast(models_dir):
+    from slip_core.deadbeat3d import LAW_BOX, DeadbeatController3D
+    from slip_core.maps import step
+
+    ctl = DeadbeatController3D.from_dir(models_dir)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        x = ctl.db.x_star.copy()
+        x[[1, 2, 3, 4]] += rng.uniform(LAW_BOX[:, 0] * 0.6, LAW_BOX[:, 1] * 0.6)
+        ctl.reset()
+        for _ in range(2):
+            c = ctl.solve(x, 0.03)
+            assert not c.fallback and c.solve_time < 0.03
+            x = step(x, c.control(), ctl.db.params).apex
+        assert np.linalg.norm((x - ctl.db.x_star)[1:]) <= 1e-6
+    law_only = ctl.law(ctl.db.x_star)
+    assert law_only is not None and abs(law_only[0] - ctl.db.u_star[0]) < 1e-2  # the cubic alone: ~5 mrad
+
+
+def test_3d_law_file_is_verified(models_dir, tmp_path):
+    import shutil
+
+    from slip_core.deadbeat3d import load_law_3d
+    from slip_core.surrogates import ModelFileError
+
+    d = tmp_path / "m"
+    shutil.copytree(models_dir, d)
+    raw = bytearray((d / "deadbeat-3d.npz").read_bytes())
+    raw[-50] ^= 1
+    (d / "deadbeat-3d.npz").write_bytes(bytes(raw))
+    with pytest.raises(ModelFileError, match="sha256"):
+        load_law_3d(str(d))
+
+
+@pytest.mark.ros
+def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
+    from ros_tools import demo
+
+    from slip_core.bags import read_bag
+
+    s = demo(tmp_path, steps=16, controller="deadbeat", model="3d", initial_vx=-1.0, initial_z=-1.0,
+             lockstep=True, record=True, sim_params={"perturb_schedule": "4:0:0:0:0.1:0"},
+             controller_params={"lane_change": "9:0.03"})
+    assert s["steps"] == 16 and s["falls"] == 0 and s["deadline_misses"] == 0
+    apex = {a.step: a for a in read_bag(s["bag"]).messages["/slip/apex_state"]}
+    ref = Deadbeat3D().x_star
+    assert abs(apex[4].vy - 0.1) < 1e-9  # the push
+    for k in (6, 7, 8):  # back on the lane two steps later
+        assert abs(apex[k].y) < 1e-6 and abs(apex[k].vy) < 1e-6 and abs(apex[k].vx - ref[1]) < 1e-6
+    for k in (11, 15):  # on the new lane two steps after the request
+        assert abs(apex[k].y - 0.03) < 1e-6 and abs(apex[k].vy) < 1e-6

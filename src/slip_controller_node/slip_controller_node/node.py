@@ -23,6 +23,7 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import Float64
 
 from slip_core.controllers import CONTROLLER_NAMES, DLQR, make_controller, paper_regulator
 from slip_core.monitoring import DeadlineMonitor, Thresholds
@@ -30,6 +31,21 @@ from slip_core.params import PAPER_2D, SPRINTER_3D
 from slip_msgs.msg import ApexState, TouchdownCommand
 
 QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+class ReferenceControl:
+    """The 3D watchdog fallback: the reference gait's control (instant, always defined)."""
+
+    def __init__(self, ctl) -> None:
+        self.db = getattr(ctl, "inner", ctl).db
+
+    def solve(self, state, budget: float = math.inf):
+        """Return the reference command."""
+        from slip_core.controllers import Command
+
+        u = self.db.u_star
+        return Command(float(u[0]), float(u[1]), float(u[2]), float(u[3]), "reference", self.db.x_star, math.nan,
+                       0.0, True, True, "reference control")
 
 
 def _desc(text: str, lo: float | None = None, hi: float | None = None) -> ParameterDescriptor:
@@ -53,6 +69,7 @@ PARAMETERS = [
     ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
     ("summary_path", "", _desc("write a JSON summary here at exit")),
     ("slow_answer_log", 0.005, _desc("log answers slower than this, with where the time went, s", 0.0, 10.0)),
+    ("lane_change", "", _desc("3D: scheduled reference-lane changes 'step:y[,step:y]' (also topic /slip/lane_change)")),
     ("test_stall", 0.0, _desc("TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0)),
     ("test_solve_delay", 0.0, _desc("TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0)),
 ]
@@ -68,25 +85,28 @@ class SlipController(Node):
         self.model = g("model")
         params = SPRINTER_3D if self.model == "3d" else PAPER_2D
         name = g("controller")
-        self.ctl = make_controller(name, g("models_dir"), params, stall=g("test_solve_delay"))
-        self.fallback = DLQR(paper_regulator(params))
+        self.ctl = make_controller(name, g("models_dir"), params, stall=g("test_solve_delay"), model=self.model)
+        self.fallback = ReferenceControl(self.ctl) if self.model == "3d" else DLQR(paper_regulator(params))
         self.name = name
         self.margin = float(g("transport_margin"))
         self.stall = float(g("test_stall"))
         self.summary_path = g("summary_path")
         self.executor_kind = g("executor")
         self.slow_answer = float(g("slow_answer_log"))
+        self.lane_schedule = {int(a): float(b) for a, b in (it.split(":") for it in g("lane_change").split(",") if it)}
         self.monitor = DeadlineMonitor(Thresholds(g("warn_miss_ratio"), g("error_miss_ratio"), g("warn_solve_p99"),
                                                   g("error_solve_p99")))
         self.pub_cmd = self.create_publisher(TouchdownCommand, "/slip/touchdown_command", QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", QOS)
         self.create_subscription(ApexState, "/slip/apex_state", self.on_apex, QOS)
+        self.create_subscription(Float64, "/slip/lane_change", self.on_lane_change, QOS)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solve")
         self.lock = threading.Lock()
         self.pending: dict | None = None  # the apex being answered
         self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
-        self.ctl.solve([2.04, 1.038], math.inf)  # warm up (JIT, caches) before the first real apex
+        warm = [0.0, 8.2215, 0.0, 0.0, 0.886] if self.model == "3d" else [2.04, 1.038]
+        self.ctl.solve(warm, math.inf)  # warm up (JIT, caches) before the first real apex
         self.ctl.reset()
         self.get_logger().info(f"slip_controller ready: {name} ({self.model}), models {g('models_dir')}")
 
@@ -99,7 +119,10 @@ class SlipController(Node):
             t_now = self.get_clock().now().nanoseconds * 1e-9
             deadline = msg.deadline.sec + msg.deadline.nanosec * 1e-9
             stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-            state = [float(msg.vx), float(msg.z)]
+            if self.model == "3d":
+                state = [float(msg.x), float(msg.vx), float(msg.y), float(msg.vy), float(msg.z)]
+            else:
+                state = [float(msg.vx), float(msg.z)]
             budget = deadline - t_now - self.margin
             job = {"step": int(msg.step), "stamp": stamp, "state": state, "budget": budget, "answered": False,
                    "t0": time.perf_counter()}
@@ -108,6 +131,8 @@ class SlipController(Node):
             self.monitor.counts["bad_inputs"] += 1
             return
         self.monitor.counts["apexes"] += 1
+        if job["step"] in self.lane_schedule:
+            self.on_lane_change(Float64(data=self.lane_schedule.pop(job["step"])))
         if not all(math.isfinite(v) for v in state):
             self.monitor.counts["bad_inputs"] += 1
         with self.lock:
@@ -126,6 +151,15 @@ class SlipController(Node):
     def _solve(self, job: dict):
         job["t_started"] = time.perf_counter()
         return self.ctl.solve(job["state"], job["budget"] - (job["t_started"] - job["t0"]))
+
+    def on_lane_change(self, msg: Float64) -> None:
+        """Move the reference lane to y* = msg.data (m); 3D deadbeat only."""
+        target = getattr(self.ctl, "inner", self.ctl)
+        if not hasattr(target, "set_lane") or not math.isfinite(msg.data):
+            self.get_logger().warn(f"lane change to {msg.data} ignored (needs the 3D deadbeat controller)")
+            return
+        target.set_lane(msg.data)
+        self.get_logger().info(f"reference lane is now y* = {msg.data:.3f} m")
 
     def _on_solved(self, job: dict, fut) -> None:
         try:

@@ -314,6 +314,7 @@ def analyze(contents: BagContents, x_star: np.ndarray | None = None) -> dict:
     for a in apexes:
         dist.append(float(np.hypot((a.vx - x_star[0]) / x_star[0], (a.z - x_star[1]) / x_star[1])))
     run_ids = sorted({o.run_id for o in outs} | {a.run_id for a in apexes})
+    feet = _foot_placements(contents, apexes, outs)
     controllers = sorted({c.controller for c in cmds})
     return {
         "bag": contents.path, "run_ids": run_ids, "controllers": controllers,
@@ -335,9 +336,38 @@ def analyze(contents: BagContents, x_star: np.ndarray | None = None) -> dict:
             "touchdown_angle": [o.touchdown_angle for o in outs],
             "stiffness_decompression": [o.stiffness_decompression for o in outs],
             "solve_ms": solve.tolist(), "latency_ms": lat.tolist(),
+            "foot_x": [f[0] for f in feet], "foot_y": [f[1] for f in feet],
+            "vy": [a.vy for a in apexes],
         },
         "counts": {t: contents.count(t) for t in TOPICS},
     }
+
+
+def _foot_placements(contents: BagContents, apexes: list, outs: list) -> list[tuple[float, float]]:
+    """Return the foot placement of each step, recomputed from its apex and the applied command."""
+    import json
+
+    from .maps import step
+    from .params import PAPER_2D, SPRINTER_3D
+
+    try:
+        model = json.loads(contents.metadata.get("slip_run", {}).get("parameters", "{}")).get("model", "2d")
+    except json.JSONDecodeError:
+        model = "2d"
+    params = SPRINTER_3D if model == "3d" else PAPER_2D
+    by_step = {a.step: a for a in apexes}
+    feet = []
+    for o in outs:
+        a = by_step.get(o.step)
+        if a is None:
+            continue
+        try:
+            r = step((a.x, a.vx, a.y, a.vy, a.z), (o.touchdown_angle, o.azimuth, o.stiffness_compression,
+                                                    o.stiffness_decompression), params)
+            feet.append(r.foot)
+        except ValueError:
+            feet.append((math.nan, math.nan))
+    return feet
 
 
 def plot_report(report: dict, out_dir: str) -> list[str]:
@@ -378,6 +408,7 @@ def plot_report(report: dict, out_dir: str) -> list[str]:
     if any(abs(v) > 0 for v in s["y"]):
         fig, a = plt.subplots(figsize=(10, 3.5))
         a.plot(s["x"], s["y"], "o-", label="apex")
+        a.plot(s["foot_x"], s["foot_y"], "r*", ms=9, label="foot placement")
         a.set_xlabel("x (m)")
         a.set_ylabel("y (m)")
         a.set_title("ground track")

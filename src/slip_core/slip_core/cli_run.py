@@ -26,6 +26,11 @@ def cmd_demo(args: argparse.Namespace) -> None:
             "run_dir": os.path.join(args.logs_dir or os.path.join(root, "out", "runs"), run_id),
             "real_time_factor": args.real_time_factor, "lockstep": args.lockstep, "executor": args.executor,
             "sim_params": _kv(args.sim_param), "controller_params": _kv(args.controller_param)}
+    if args.push:
+        opts["sim_params"]["perturb_schedule"] = ",".join(
+            f"{p.split(':')[0]}:0:0:0:{p.split(':')[1]}:0" if args.model == "3d" else p for p in args.push)
+    if args.lane_change:
+        opts["controller_params"]["lane_change"] = ",".join(args.lane_change)
     try:
         s = run_demo(opts, progress=not args.json)
     except (RuntimeError, FileNotFoundError) as e:
@@ -71,6 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--models-dir")
     p.add_argument("--bags-dir")
     p.add_argument("--logs-dir")
+    p.add_argument("--push", action="append", metavar="STEP:DVY", help="3D: lateral push (m/s) at an apex")
+    p.add_argument("--lane-change", action="append", metavar="STEP:Y", help="3D: move the reference lane to Y (m)")
     p.add_argument("--sim-param", action="append", metavar="NAME=VALUE", help="extra simulator parameter")
     p.add_argument("--controller-param", action="append", metavar="NAME=VALUE", help="extra controller parameter")
     p.add_argument("--json", action="store_true")

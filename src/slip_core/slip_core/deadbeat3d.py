@@ -115,7 +115,7 @@ class Deadbeat3D:
         return out, ok
 
     def solve(self, x0, synergy: str = "E1", criteria: str = "trajectory", step_index: int = 0,
-              budget: float = math.inf, guess: np.ndarray | None = None, max_polish: int = 4) -> Schedule:
+              budget: float = math.inf, guess: np.ndarray | None = None, max_polish: int = 8) -> Schedule:
         """Return the schedule correcting apex x0 (at reference step step_index) onto the reference.
 
         With ``guess`` (first-step controls, e.g. from the tabulated law) Newton starts there at x0
@@ -171,6 +171,10 @@ class Deadbeat3D:
             v = g[free] / scale[free]
             it, res, why = 0, math.nan, "warm-started Newton did not converge"
             for _ in range(max_polish):
+                if time.perf_counter() - t0 > budget:
+                    v = None
+                    why = "budget exhausted while polishing"
+                    break
                 r, jac = residual_jac(x0, v)
                 it += 1
                 if r is None:

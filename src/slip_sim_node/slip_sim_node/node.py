@@ -12,6 +12,7 @@ import json
 import math
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import rclpy
@@ -46,10 +47,14 @@ PARAMETERS = [
     ("real_time_factor", 1.0, _desc("sim seconds per wall second (1.0 = real time)", 0.01, 100.0)),
     ("lockstep", False, _desc("run as fast as the controller answers (the deadline still applies)")),
     ("steps", 0, _desc("stop after this many steps (0 = run until shut down)", 0, 10_000_000, True)),
-    ("initial_vx", 2.5, _desc("initial apex forward speed, m/s", 0.0, 20.0)),
-    ("initial_z", 1.075, _desc("initial apex height, m", 0.1, 5.0)),
+    ("initial_vx", -1.0, _desc("initial apex forward speed, m/s (<0: 2.5 in 2D, the reference gait in 3D)",
+                               -1.0, 20.0)),
+    ("initial_z", -1.0, _desc("initial apex height, m (<0: 1.075 in 2D, the reference gait in 3D)", -1.0, 5.0)),
     ("initial_y", 0.0, _desc("initial lateral position, m (3D)", -10.0, 10.0)),
     ("initial_vy", 0.0, _desc("initial lateral speed, m/s (3D)", -5.0, 5.0)),
+    ("min_touchdown_angle", -1.0, _desc("smallest admissible touchdown angle, rad: sets the deadline (earliest "
+                                        "touchdown) and rejects smaller commands; <0: 5 deg (2D), 25 deg (3D)",
+                                        -1.0, 1.5)),
     ("actuation_margin", 0.010, _desc("leg placement time subtracted from the fall time, s", 0.0, 0.5)),
     ("min_budget", 0.020, _desc("the controller always gets at least this long, s", 0.0, 1.0)),
     ("fallback", "hold_last", _desc("command applied on a miss: 'hold_last' or 'nominal'")),
@@ -83,15 +88,23 @@ class SlipSim(Node):
 
             gait = fit_sprinter_gait()
             nominal = gait.control()
-            theta_min = math.radians(5.0)
+            theta_min = math.radians(25.0)  # the sprinter's apex is below l cos(5 deg): 25 deg leaves ~38 ms
         else:
             nominal = (PAPER_THETA0, 0.0, params.stiffness, params.stiffness)
             theta_min = math.radians(5.0)
+        ref_vx, ref_z = (gait.apex_speed, gait.apex_height) if model == "3d" else (2.5, 1.075)
+        vx0 = g("initial_vx") if g("initial_vx") >= 0 else ref_vx
+        z0 = g("initial_z") if g("initial_z") > 0 else ref_z
+        if g("min_touchdown_angle") >= 0:
+            theta_min = float(g("min_touchdown_angle"))
+        bounds = SimConfig().bounds
+        bounds = replace(bounds, touchdown_angle=(theta_min, bounds.touchdown_angle[1]))
         self.cfg = SimConfig(
             params=params, model=model,
-            initial_state=(0.0, g("initial_vx"), g("initial_y"), g("initial_vy"), g("initial_z")),
+            initial_state=(0.0, vx0, g("initial_y"), g("initial_vy"), z0),
             nominal_control=nominal, fallback=g("fallback"), on_fall=g("on_fall"),
             actuation_margin=g("actuation_margin"), min_budget=g("min_budget"), earliest_angle=theta_min,
+            bounds=bounds,
             perturb_every=g("perturb_every"),
             perturb_std=(0.0, g("perturb_std_vx"), 0.0, g("perturb_std_vy"), g("perturb_std_z")),
             perturb_seed=g("perturb_seed"))
