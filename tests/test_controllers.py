@@ -114,3 +114,19 @@ def test_model_of_other_parameters_is_refused(models_dir):
 
     with pytest.raises(ModelFileError):
         make_controller("nlqr-p2", models_dir, PAPER_2D.with_(mass=90.0))
+
+
+def test_law_interpolation_equals_scipy(models_dir):
+    from scipy.interpolate import RegularGridInterpolator
+
+    from slip_core.deadbeat import LAW_NAME_2D, load_law
+
+    law = load_law(LAW_NAME_2D, models_dir, PAPER_2D)
+    ref = RegularGridInterpolator((law.grid_vx, law.grid_z), law.controls, bounds_error=False, fill_value=np.nan)
+    rng = np.random.default_rng(0)
+    for s in np.column_stack([rng.uniform(0.2, 5.6, 300), rng.uniform(0.88, 1.22, 300)]):
+        a, b = law(s), ref(s[None, :])[0]
+        if a is None:
+            assert not np.all(np.isfinite(b))
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-12)

@@ -27,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .maps import step_batch
 from .params import PAPER_2D, PAPER_THETA0, SlipParams
@@ -280,6 +281,22 @@ def train_deadbeat_law(models_dir: str, model: str = "2d", progress: bool = True
     return {"name": LAW_NAME_2D, **entry}
 
 
+@njit(cache=True)
+def _bilinear(gx, gz, table, x, z):
+    out = np.full(table.shape[2], np.nan)
+    nx, nz = gx.shape[0], gz.shape[0]
+    if not (gx[0] <= x <= gx[nx - 1] and gz[0] <= z <= gz[nz - 1]):
+        return out
+    i = min(max(np.searchsorted(gx, x) - 1, 0), nx - 2)
+    j = min(max(np.searchsorted(gz, z) - 1, 0), nz - 2)
+    tx = (x - gx[i]) / (gx[i + 1] - gx[i])
+    tz = (z - gz[j]) / (gz[j + 1] - gz[j])
+    for k in range(table.shape[2]):
+        out[k] = ((1 - tx) * (1 - tz) * table[i, j, k] + tx * (1 - tz) * table[i + 1, j, k]
+                  + (1 - tx) * tz * table[i, j + 1, k] + tx * tz * table[i + 1, j + 1, k])
+    return out
+
+
 @dataclass
 class DeadbeatLaw:
     """A tabulated deadbeat law g(x) read by interpolation."""
@@ -290,17 +307,18 @@ class DeadbeatLaw:
     header: dict
 
     def __post_init__(self) -> None:
-        from scipy.interpolate import RegularGridInterpolator
-
-        self._interp = RegularGridInterpolator((self.grid_vx, self.grid_z), self.controls, method="linear",
-                                               bounds_error=False, fill_value=np.nan)
+        self.controls = np.ascontiguousarray(self.controls, dtype=float)
 
     def __call__(self, state: np.ndarray) -> np.ndarray | None:
-        """Return (theta, phi, k_c, k_d) for the apex state (vx, z), or None outside the domain."""
+        """Return (theta, phi, k_c, k_d) for the apex state (vx, z), or None outside the domain.
+
+        Bilinear interpolation on the regular grid (the same numbers as scipy's
+        RegularGridInterpolator(method='linear'), checked in the tests) without its per-call overhead.
+        """
         s = np.asarray(state, dtype=float).ravel()
         if s.size != 2 or not np.all(np.isfinite(s)):
             return None
-        u = self._interp(s[None, :])[0]
+        u = _bilinear(self.grid_vx, self.grid_z, self.controls, float(s[0]), float(s[1]))
         return None if not np.all(np.isfinite(u)) else u
 
 

@@ -26,8 +26,9 @@ from numba import njit, prange
 
 #: RK4 step as a fraction of the fastest time scale (see module docstring).
 STEP_FRACTION = 0.006
-#: Stance longer than this many natural periods is a failure (STANCE_TIMEOUT).
-MAX_STANCE_PERIODS = 20.0
+#: Stance longer than this many spring periods is a failure (STANCE_TIMEOUT); a running stance lasts
+#: about half a period, and a stuck candidate must not cost a controller thousands of RK4 steps.
+MAX_STANCE_PERIODS = 2.0
 
 # Indices into the output row of step_kernel.
 OUT_X, OUT_VX, OUT_Y, OUT_VY, OUT_Z = 0, 1, 2, 3, 4

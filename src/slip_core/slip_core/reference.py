@@ -68,7 +68,7 @@ def reference_step(
     bottom.terminal, bottom.direction = True, 1
     liftoff.terminal, liftoff.direction = True, 1
     ground.terminal, ground.direction = True, -1
-    t_max = 20 * 2 * math.pi / math.sqrt(min(kc, kd) / m)
+    t_max = 2.0 * 2 * math.pi / math.sqrt(min(kc, kd) / m)  # as dynamics.MAX_STANCE_PERIODS
     sol = solve_ivp(stance(kc), (0.0, t_max), s_td, events=[bottom, ground], **opts)
     if sol.t_events[1].size:
         return Failure.BODY_BELOW_GROUND, nan
