@@ -10,14 +10,13 @@ import hashlib
 import itertools
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import qmc
 from tqdm import tqdm
 
+from .files import atomic_write
 from .maps import CONTROL_NAMES, expand_controls, step_batch
 from .params import SlipParams
 
@@ -57,18 +56,9 @@ class Dataset:
         """Write the dataset atomically to an .npz file."""
         meta = json.dumps({"state_names": self.state_names, "control_names": self.control_names,
                            "params": self.params.to_dict(), "design": self.design, "sha256": self.sha256()})
-        d = os.path.dirname(os.path.abspath(path))
-        os.makedirs(d, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".npz.partial")
-        os.close(fd)
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, states=self.states, controls=self.controls, next_states=self.next_states,
-                         codes=self.codes, meta=np.array(meta))
-            os.replace(tmp, path)
-        except BaseException:
-            os.unlink(tmp)
-            raise
+        with atomic_write(path) as fh:
+            np.savez(fh, states=self.states, controls=self.controls, next_states=self.next_states,
+                     codes=self.codes, meta=np.array(meta))
 
     @classmethod
     def load(cls, path: str) -> Dataset:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -238,7 +237,7 @@ def tabulate_law_2d(params: SlipParams = PAPER_2D, parameterisation: str = "syne
 
 def train_deadbeat_law(models_dir: str, model: str = "2d", progress: bool = True) -> dict:
     """Tabulate the deadbeat law, write it to models_dir and the manifest; return its entry."""
-    from .surrogates import file_sha256
+    from .files import atomic_write, file_sha256
     from .training import update_manifest
 
     if model == "3d":
@@ -257,18 +256,8 @@ def train_deadbeat_law(models_dir: str, model: str = "2d", progress: bool = True
               "theta_bounds": list(THETA_BOUNDS), "newton_tol": NEWTON_TOL}
     fname = f"{LAW_NAME_2D}.npz"
     path = os.path.join(models_dir, fname)
-    os.makedirs(models_dir, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=models_dir, suffix=".partial")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, header=np.array(json.dumps(header, sort_keys=True)), grid_vx=gvx, grid_z=gz,
-                     controls=table)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path) as fh:
+        np.savez(fh, header=np.array(json.dumps(header, sort_keys=True)), grid_vx=gvx, grid_z=gz, controls=table)
     solved = int(np.isfinite(table[..., 0]).sum())
     entry = {"file": fname, "sha256": file_sha256(path), "kind": "deadbeat-table", "model": "2d",
              "params": params.to_dict(), "state_names": ["vx", "z"],
@@ -324,7 +313,8 @@ class DeadbeatLaw:
 
 def load_law(name: str, models_dir: str, params: SlipParams | None = None) -> DeadbeatLaw:
     """Return the tabulated law from models_dir, verified against the manifest (no pickle)."""
-    from .surrogates import ModelFileError, file_sha256
+    from .files import file_sha256
+    from .surrogates import ModelFileError
     from .training import read_manifest
 
     m = read_manifest(models_dir)

@@ -348,7 +348,6 @@ def train_deadbeat_law_3d(models_dir: str, synergy: str = "E1s", n_log2: int = 1
     """Sample the first-step policy over LAW_BOX, fit a cubic per control, write it; return its manifest entry."""
     import json
     import os
-    import tempfile
     from concurrent.futures import ProcessPoolExecutor
 
     from sklearn.linear_model import LinearRegression
@@ -356,7 +355,7 @@ def train_deadbeat_law_3d(models_dir: str, synergy: str = "E1s", n_log2: int = 1
     from tqdm import tqdm
 
     from .datasets import sobol_design
-    from .surrogates import file_sha256
+    from .files import atomic_write, file_sha256
     from .training import update_manifest
 
     t0 = time.perf_counter()
@@ -386,19 +385,9 @@ def train_deadbeat_law_3d(models_dir: str, synergy: str = "E1s", n_log2: int = 1
               "params": db.params.to_dict(), "x_star": db.x_star.tolist(), "u_star": db.u_star.tolist()}
     fname = f"{LAW_NAME_3D}.npz"
     path = os.path.join(models_dir, fname)
-    os.makedirs(models_dir, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=models_dir, suffix=".partial")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, header=np.array(json.dumps(header, sort_keys=True)), powers=feats.powers_.astype(float),
-                     coef=np.ascontiguousarray(lr.coef_.T), scale=scale, u_star=u_ref,
-                     span=LAW_BOX[:, 1] - LAW_BOX[:, 0])
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path) as fh:
+        np.savez(fh, header=np.array(json.dumps(header, sort_keys=True)), powers=feats.powers_.astype(float),
+                 coef=np.ascontiguousarray(lr.coef_.T), scale=scale, u_star=u_ref, span=LAW_BOX[:, 1] - LAW_BOX[:, 0])
     entry = {"file": fname, "sha256": file_sha256(path), "kind": "deadbeat-poly", "model": "3d",
              "params": db.params.to_dict(), "synergy": synergy, "criteria": "path",
              "inputs": list(LAW_INPUTS), "domain": LAW_BOX.tolist(), "n_samples": int(len(u)),
@@ -445,7 +434,8 @@ def load_law_3d(models_dir: str, name: str = LAW_NAME_3D) -> DeadbeatLaw3D:
     import json
     import os
 
-    from .surrogates import ModelFileError, file_sha256
+    from .files import file_sha256
+    from .surrogates import ModelFileError
     from .training import read_manifest
 
     e = read_manifest(models_dir)["models"].get(name)

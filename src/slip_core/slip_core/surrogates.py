@@ -12,17 +12,16 @@ with the training mean and scale; each output is its own model, as in the paper.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
 
+from .files import atomic_write, file_sha256
 from .params import SlipParams
 
 FORMAT = "slip-surrogate/1"
@@ -194,30 +193,10 @@ class Surrogate:
 
     def save(self, path: str) -> str:
         """Write the model atomically (temporary file, then rename); return the file's sha256."""
-        d = os.path.dirname(os.path.abspath(path))
-        os.makedirs(d, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".partial")
-        os.close(fd)
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, header=np.array(json.dumps(self.header(), sort_keys=True)),
-                         **{f"a_{k}": v for k, v in sorted(self.arrays.items())})
-            sha = file_sha256(tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return sha
-
-
-def file_sha256(path: str) -> str:
-    """Return the hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+        with atomic_write(path) as fh:
+            np.savez(fh, header=np.array(json.dumps(self.header(), sort_keys=True)),
+                     **{f"a_{k}": v for k, v in sorted(self.arrays.items())})
+        return file_sha256(path)
 
 
 _REQUIRED = {

@@ -11,15 +11,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from .datasets import Dataset, paper_dataset, simulate, sobol_design
+from .files import atomic_write, file_sha256
 from .params import PAPER_2D, ControlBounds, SlipParams
-from .surrogates import KINDS, ModelFileError, Surrogate, file_sha256, fit_surrogate, load_surrogate
+from .surrogates import KINDS, ModelFileError, Surrogate, fit_surrogate, load_surrogate
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "slip-models/1"
@@ -95,18 +95,9 @@ def library_versions() -> dict:
 
 
 def _write_json_atomic(path: str, data: dict) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".partial")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True, allow_nan=False)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_write(path, "w") as fh:
+        json.dump(data, fh, indent=2, sort_keys=True, allow_nan=False)
+        fh.write("\n")
 
 
 def read_manifest(models_dir: str) -> dict:
