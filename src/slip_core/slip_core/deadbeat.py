@@ -90,6 +90,22 @@ def _in_bounds(full: np.ndarray) -> np.ndarray:
             & (kc <= STIFFNESS_BOUNDS[1]) & (kd >= STIFFNESS_BOUNDS[0]) & (kd <= STIFFNESS_BOUNDS[1]))
 
 
+def fd_points(v: np.ndarray, h: float) -> np.ndarray:
+    """Return (2n + 1, n) evaluation points for central differences: v, then v +- h e_j for each j."""
+    pts = np.tile(v, (2 * v.size + 1, 1))
+    for j in range(v.size):
+        pts[1 + 2 * j, j] += h
+        pts[2 + 2 * j, j] -= h
+    return pts
+
+
+def fd_residual_jac(y: np.ndarray, target: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return (y0 - target, Jacobian) from outputs y (2n + 1, m) at the fd_points."""
+    n = (y.shape[0] - 1) // 2
+    jac = np.column_stack([(y[1 + 2 * j] - y[2 + 2 * j]) / (2 * h) for j in range(n)])
+    return y[0] - target, jac
+
+
 def newton_continuation(
     residual_jac: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray | None, np.ndarray | None]],
     x_ref: np.ndarray,
@@ -158,20 +174,14 @@ class Deadbeat2D:
 
     def residual_jac(self, x: np.ndarray, u: np.ndarray):
         """Return F(x, u) - x* and its Jacobian w.r.t. u (central differences), or (None, None)."""
-        n = u.size
-        us = np.tile(u, (2 * n + 1, 1))
-        for j in range(n):
-            us[1 + 2 * j, j] += FD_STEP
-            us[2 + 2 * j, j] -= FD_STEP
+        us = fd_points(u, FD_STEP)
         full = self.par.to_full(us, self.params.stiffness)
         if not np.all(_in_bounds(full)):
             return None, None
         res = step_batch(np.broadcast_to(x, (len(us), 2)), full, self.params, parallel=False)
         if np.any(res.codes != 0):
             return None, None
-        y = res.apex_2d
-        jac = np.column_stack([(y[1 + 2 * j] - y[2 + 2 * j]) / (2 * FD_STEP) for j in range(n)])
-        return y[0] - self.x_star, jac
+        return fd_residual_jac(res.apex_2d, self.x_star, FD_STEP)
 
     def solve(self, x: np.ndarray, budget: float = math.inf) -> NewtonResult:
         """Return the deadbeat control correcting apex x (vx, z) to x* in one step."""

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .analysis import ReferenceGait3D, fit_sprinter_gait
-from .deadbeat import newton_continuation
+from .deadbeat import fd_points, fd_residual_jac, newton_continuation
 from .maps import step_batch
 
 CRITERIA = {"trajectory": (0, 1, 2, 3, 4), "path": (1, 2, 3, 4), "compass": (1, 3, 4)}
@@ -147,20 +147,13 @@ class Deadbeat3D:
             return u.reshape(n, 4)
 
         def residual_jac(x, v):
-            nv = v.size
-            vs = np.tile(v, (2 * nv + 1, 1))
-            for j in range(nv):
-                vs[1 + 2 * j, j] += FD_STEP
-                vs[2 + 2 * j, j] -= FD_STEP
-            sch = np.stack([to_schedule(row) for row in vs])
+            sch = np.stack([to_schedule(row) for row in fd_points(v, FD_STEP)])
             if np.any(np.abs(sch[:, :, 0]) >= math.pi / 2 - 1e-3) or np.any(sch[:, :, 2:] <= 0):
                 return None, None
             apex, ok = self.rollout(x, sch)
             if not np.all(ok):
                 return None, None
-            y = apex[:, -1, rows]
-            jac = np.column_stack([(y[1 + 2 * j] - y[2 + 2 * j]) / (2 * FD_STEP) for j in range(nv)])
-            return y[0] - target, jac
+            return fd_residual_jac(apex[:, -1, rows], target, FD_STEP)
 
         v0 = base[free] / scale[free]
         if guess is not None:  # warm start (e.g. the tabulated law): Newton at x0 directly, no continuation
