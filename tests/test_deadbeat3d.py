@@ -149,3 +149,42 @@ def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
         assert abs(apex[k].y) < 1e-6 and abs(apex[k].vy) < 1e-6 and abs(apex[k].vx - ref[1]) < 1e-6
     for k in (11, 15):  # on the new lane two steps after the request
         assert abs(apex[k].y - 0.03) < 1e-6 and abs(apex[k].vy) < 1e-6
+
+
+def test_3d_surrogates_are_accurate(models_dir):
+    from slip_core.training import read_manifest
+
+    m = read_manifest(models_dir)["models"]
+    for name in ("p2-3d", "nn-3d"):
+        assert m[name]["control_names"] == ["touchdown_angle", "azimuth", "stiffness_compression",
+                                            "stiffness_decompression"]
+        assert m[name]["output_names"] == ["dx", "vx", "dy", "vy", "z"]
+    assert m["nn-3d"]["metrics_test"]["dy"]["rmse"] < 0.002 and m["nn-3d"]["metrics_test"]["vy"]["rmse"] < 0.005
+
+
+@pytest.mark.parametrize("name", ["nlqr-nn-3d", "nlqr-p2-3d"])
+def test_3d_nlqr_on_a_surrogate_stabilises_a_lateral_push(models_dir, name):
+    from slip_core.controllers import make_controller
+    from slip_core.maps import step
+    from slip_core.params import SPRINTER_3D
+
+    ctl = make_controller(name, models_dir, SPRINTER_3D, model="3d")
+    x = np.array([0.0, 8.2215, 0.0, 0.2, 0.886])
+    for _ in range(6):
+        c = ctl.solve(x, 0.03)
+        assert not c.fallback and c.met_budget
+        r = step(x, c.control(), SPRINTER_3D)
+        assert r.success
+        x = r.apex
+    assert abs(x[2]) < 0.01 and abs(x[3]) < 0.02 and abs(x[1] - 8.2215) < 0.02
+
+
+def test_3d_deadbeat_outside_its_domain_falls_back_to_the_surrogate_nlqr(models_dir):
+    from slip_core.deadbeat3d import DeadbeatController3D
+
+    ctl = DeadbeatController3D.from_dir(models_dir)
+    x = ctl.db.x_star.copy()
+    x[2] += 0.3  # 30 cm off the lane: no two-step law exists
+    c = ctl.solve(x, 0.05)
+    assert c.fallback and "NLQR on the 3D surrogate" in c.reason
+    assert all(np.isfinite(c.control()))

@@ -25,27 +25,19 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from slip_core.controllers import CONTROLLER_NAMES, DLQR, make_controller, paper_regulator
+from slip_core.controllers import (
+    CONTROLLER_NAMES,
+    CONTROLLER_NAMES_3D,
+    DLQR,
+    ConstantControl,
+    make_controller,
+    paper_regulator,
+)
 from slip_core.monitoring import DeadlineMonitor, Thresholds
 from slip_core.params import PAPER_2D, SPRINTER_3D
 from slip_msgs.msg import ApexState, TouchdownCommand
 
 QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-
-
-class ReferenceControl:
-    """The 3D watchdog fallback: the reference gait's control (instant, always defined)."""
-
-    def __init__(self, ctl) -> None:
-        self.db = getattr(ctl, "inner", ctl).db
-
-    def solve(self, state, budget: float = math.inf):
-        """Return the reference command."""
-        from slip_core.controllers import Command
-
-        u = self.db.u_star
-        return Command(float(u[0]), float(u[1]), float(u[2]), float(u[3]), "reference", self.db.x_star, math.nan,
-                       0.0, True, True, "reference control")
 
 
 def _desc(text: str, lo: float | None = None, hi: float | None = None) -> ParameterDescriptor:
@@ -56,7 +48,7 @@ def _desc(text: str, lo: float | None = None, hi: float | None = None) -> Parame
 
 
 PARAMETERS = [
-    ("controller", "nlqr-p2", _desc(f"one of: {', '.join(CONTROLLER_NAMES)}")),
+    ("controller", "nlqr-p2", _desc(f"2D: {', '.join(CONTROLLER_NAMES)}; 3D: {', '.join(CONTROLLER_NAMES_3D)}")),
     ("model", "2d", _desc("'2d' or '3d'")),
     ("models_dir", os.environ.get("SLIP_MODELS", "models"), _desc("directory with manifest.json and the models")),
     ("transport_margin", 0.005, _desc("time reserved for the fallback to be sent and reach the simulator, s",
@@ -86,7 +78,13 @@ class SlipController(Node):
         params = SPRINTER_3D if self.model == "3d" else PAPER_2D
         name = g("controller")
         self.ctl = make_controller(name, g("models_dir"), params, stall=g("test_solve_delay"), model=self.model)
-        self.fallback = ReferenceControl(self.ctl) if self.model == "3d" else DLQR(paper_regulator(params))
+        if self.model == "3d":
+            from slip_core.analysis import fit_sprinter_gait
+
+            gait = fit_sprinter_gait()
+            self.fallback = ConstantControl(gait.control(), gait.state())
+        else:
+            self.fallback = DLQR(paper_regulator(params))
         self.name = name
         self.margin = float(g("transport_margin"))
         self.stall = float(g("test_stall"))
@@ -224,7 +222,7 @@ class SlipController(Node):
         return d
 
     def publish_diagnostics(self) -> None:
-        """Publish the deadline monitor on /diagnostics."""
+        """Publish the deadline monitor on /diagnostics (the 3D fallback is the reference gait's control)."""
         level, message = self.monitor.level()
         st = DiagnosticStatus(name=f"slip_controller: {self.name}", hardware_id=self.name, level=bytes([level]),
                               message=message)

@@ -83,12 +83,12 @@ class Regulator:
         du = u - self.u0
         return (dx * dx) @ self._q + (du * du) @ self._r
 
-    def bounds_for(self, state: np.ndarray) -> np.ndarray | None:
-        """Return the control box for this apex state (touchdown limit applied), None if empty."""
+    def bounds_for(self, z: float) -> np.ndarray | None:
+        """Return the control box for an apex at height z (m), touchdown limit applied; None if empty."""
         b = self.bounds.copy()
         if self.enforce_touchdown and "touchdown_angle" in self.control_names:
             i = self.control_names.index("touchdown_angle")
-            ratio = min(1.0, float(state[1]) / self.params.leg_length)
+            ratio = min(1.0, float(z) / self.params.leg_length)
             b[i, 0] = max(b[i, 0], math.acos(ratio) + 1e-9)
             if b[i, 0] > b[i, 1]:
                 return None
@@ -120,9 +120,9 @@ def paper_regulator(params: SlipParams, control_names: tuple[str, ...] = ("touch
 
 
 
-def _valid_state(state) -> np.ndarray | None:
+def _valid_state(state, size: int = 2) -> np.ndarray | None:
     s = np.asarray(state, dtype=float).ravel()
-    if s.size != 2 or not np.all(np.isfinite(s)) or s[1] <= 0:
+    if s.size != size or not np.all(np.isfinite(s)) or s[-1] <= 0:
         return None
     return s
 
@@ -210,8 +210,9 @@ class NLQR:
     """One-step NLQR on a model of the step map (a surrogate or the exact map)."""
 
     def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch,
-                 fallback: DLQR | None = None, feasibility: bool = False) -> None:
+                 fallback=None, feasibility: bool = False, state_size: int = 2) -> None:
         self.reg, self.name, self.search = reg, name, search
+        self.state_size = state_size
         self._predict = predict  # (state (2,), controls (N, n_u)) -> (x_next (N, 2), feasible (N,))
         self._in_domain = domain_check
         self.fallback = fallback or DLQR(reg)
@@ -230,12 +231,12 @@ class NLQR:
     def solve(self, state, budget: float = math.inf) -> Command:
         """Return the NLQR command for the apex state (vx, z), or the declared fallback (DLQR)."""
         t0 = time.perf_counter()
-        s = _valid_state(state)
+        s = _valid_state(state, self.state_size)
         if s is None:
             return self._fallback(state, t0, budget, "non-finite or invalid state")
         if not self._in_domain(s):
             return self._fallback(s, t0, budget, "state outside the model's training domain")
-        box = self.reg.bounds_for(s)
+        box = self.reg.bounds_for(s[-1])
         if box is None:
             return self._fallback(s, t0, budget, "no touchdown angle reaches the ground from this apex")
         u, x_pred, j, _ = self.search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, self._warm, box)
@@ -243,6 +244,62 @@ class NLQR:
             return self._fallback(s, t0, budget, "no feasible control found")
         self._warm = u
         return self.reg.command(self.name, u, x_pred, j, t0, budget)
+
+
+class ConstantControl:
+    """A declared fallback that always answers the same control (e.g. the reference gait's)."""
+
+    def __init__(self, control, x_pred, name: str = "reference") -> None:
+        self.u = tuple(float(v) for v in control)
+        self.x_pred = np.asarray(x_pred, dtype=float)
+        self.name = name
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def solve(self, state, budget: float = math.inf) -> Command:
+        """Return the constant control."""
+        return Command(*self.u, self.name, self.x_pred, math.nan, 0.0, True, True, "reference control")
+
+
+def surrogate_predictor_3d(model, lane: list[float]):
+    """Return predict(apex (x, vx, y, vy, z), controls) -> ((vx, y - lane, vy, z) next, feasible) for a 3D surrogate."""
+
+    def predict(state, controls):
+        out = model.predict_controls(state[[1, 3, 4]], controls)  # (dx, vx, dy, vy, z)
+        nxt = np.column_stack([out[:, 1], state[2] + out[:, 2] - lane[0], out[:, 3], out[:, 4]])
+        return nxt, np.all(np.isfinite(nxt), axis=1)
+
+    return predict
+
+
+#: 3D NLQR weights on (vx, y, vy, z): the paper's 1 and 100 per unit of speed and of length.
+Q_3D = (1.0, 100.0, 1.0, 100.0)
+#: Four controls: 8^4 candidates, then 3 x 5^4.
+SURROGATE_SEARCH_4U = ZoomSearch(points=(8, 5, 5, 5))
+
+
+def sprinter_nlqr(model, name: str) -> NLQR:
+    """Return the one-step NLQR of the 3D model on a 3D surrogate (controls theta, phi, k_c, k_d)."""
+    from .analysis import fit_sprinter_gait
+
+    g = fit_sprinter_gait()
+    names = ("touchdown_angle", "azimuth", "stiffness_compression", "stiffness_decompression")
+    dom = model.domain
+    bounds = np.array([dom[3], dom[4], dom[5], dom[6]])  # the controls' training box
+    reg = Regulator(g.params, np.array([g.apex_speed, 0.0, 0.0, g.apex_height]), names, np.array(g.control()),
+                    bounds, RegulatorWeights(state=Q_3D, control=(0.1,)))
+    lane = [0.0]
+    ctl = NLQR(reg, name, surrogate_predictor_3d(model, lane),
+               lambda s: model.in_domain(s[[1, 3, 4]], margin=0.05), SURROGATE_SEARCH_4U,
+               fallback=ConstantControl(g.control(), reg.x0), state_size=5)
+    ctl.model, ctl.lane = model, lane
+
+    def set_lane(y: float) -> None:
+        lane[0] = float(y)
+
+    ctl.set_lane = set_lane
+    return ctl
 
 
 def surrogate_predictor(model):
@@ -278,6 +335,7 @@ EXACT_SEARCH = ZoomSearch(points=(160, 16, 16, 16))
 
 CONTROLLER_NAMES = ("dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat",
                     "nlqr-p2-kd", "nlqr-gp-kd", "nlqr-nn-kd")
+CONTROLLER_NAMES_3D = ("deadbeat", "nlqr-p2-3d", "nlqr-nn-3d")
 
 
 def make_controller(name: str, models_dir: str, params: SlipParams, stall: float = 0.0,
@@ -293,11 +351,16 @@ def make_controller(name: str, models_dir: str, params: SlipParams, stall: float
         return paper_regulator(params, names, enforce_touchdown=enforce_touchdown)
 
     if model == "3d":
-        if name != "deadbeat":
-            raise ValueError(f"the 3D model runs the deadbeat controller only, not {name!r}")
-        from .deadbeat3d import DeadbeatController3D
+        from .params import SPRINTER_3D
 
-        ctl = DeadbeatController3D.from_dir(models_dir)
+        if name == "deadbeat":
+            from .deadbeat3d import DeadbeatController3D
+
+            ctl = DeadbeatController3D.from_dir(models_dir)
+        elif name in ("nlqr-p2-3d", "nlqr-nn-3d"):
+            ctl = sprinter_nlqr(load_model(name[len("nlqr-"):], models_dir, SPRINTER_3D), name)
+        else:
+            raise ValueError(f"the 3D model runs deadbeat, nlqr-p2-3d or nlqr-nn-3d, not {name!r}")
     elif name == "dlqr":
         ctl = DLQR(reg_for(params))
     elif name == "nlqr-exact":

@@ -38,6 +38,11 @@ class Dataset:
     control_names: tuple[str, ...]
     params: SlipParams
     design: str
+    output_names: tuple[str, ...] = ()  # default: the state names
+
+    def __post_init__(self) -> None:
+        if not self.output_names:
+            self.output_names = tuple(self.state_names)
 
     @property
     def success(self) -> np.ndarray:
@@ -49,12 +54,14 @@ class Dataset:
         h = hashlib.sha256()
         for a in (self.states, self.controls, self.next_states, self.codes):
             h.update(np.ascontiguousarray(a).tobytes())
-        h.update(json.dumps([self.state_names, self.control_names, self.params.to_dict()]).encode())
+        h.update(json.dumps([self.state_names, self.control_names, self.params.to_dict(),
+                             list(self.output_names)]).encode())
         return h.hexdigest()
 
     def save(self, path: str) -> None:
         """Write the dataset atomically to an .npz file."""
         meta = json.dumps({"state_names": self.state_names, "control_names": self.control_names,
+                           "output_names": self.output_names,
                            "params": self.params.to_dict(), "design": self.design, "sha256": self.sha256()})
         with atomic_write(path) as fh:
             np.savez(fh, states=self.states, controls=self.controls, next_states=self.next_states,
@@ -68,7 +75,8 @@ class Dataset:
                 meta = json.loads(str(z["meta"]))
                 ds = cls(z["states"], z["controls"], z["next_states"], z["codes"],
                          tuple(meta["state_names"]), tuple(meta["control_names"]),
-                         SlipParams.from_dict(meta["params"]), meta["design"])
+                         SlipParams.from_dict(meta["params"]), meta["design"],
+                         tuple(meta.get("output_names", ())))
         except (OSError, KeyError, ValueError) as e:
             raise ValueError(f"{path}: not a slip dataset ({e})") from None
         if ds.sha256() != meta["sha256"]:
@@ -117,6 +125,27 @@ def simulate(
             bar.update(b - a)
     names = ("vx", "z") if d == 2 else ("x", "vx", "y", "vy", "z")
     return Dataset(states, controls, nxt, codes, names, tuple(control_names), params, design)
+
+
+def sprinter_dataset(params: SlipParams, n_log2: int, seed: int, progress: bool = True) -> Dataset:
+    """Return a Sobol dataset of the 3D map around the sprinter gait, translation-invariant form.
+
+    Inputs: apex (vx, vy, z) at x = y = 0 and controls (theta, phi, k_c, k_d); outputs: the next
+    apex as (dx, vx, dy, vy, z) (in-line and lateral displacement, then the state).
+    """
+    from .analysis import fit_sprinter_gait
+
+    g = fit_sprinter_gait()
+    th, k = g.touchdown_angle, g.stiffness
+    bounds = np.array([[g.apex_speed - 0.6, g.apex_speed + 0.6], [-0.4, 0.4],
+                       [g.apex_height - 0.01, g.apex_height + 0.04],
+                       [th - np.radians(3), th + np.radians(4)], [-np.radians(12), np.radians(12)],
+                       [0.75 * k, 1.3 * k], [0.75 * k, 1.3 * k]])
+    pts = sobol_design(bounds, 2**n_log2, seed)
+    states = np.column_stack([np.zeros(len(pts)), pts[:, 0], np.zeros(len(pts)), pts[:, 1], pts[:, 2]])
+    full = simulate(states, pts[:, 3:], CONTROL_NAMES, params, "sobol-3d", progress=progress)
+    return Dataset(pts[:, :3], pts[:, 3:], full.next_states, full.codes, ("vx", "vy", "z"), CONTROL_NAMES, params,
+                   "sobol-3d", ("dx", "vx", "dy", "vy", "z"))
 
 
 def paper_dataset(params: SlipParams, progress: bool = True) -> Dataset:

@@ -456,8 +456,9 @@ class DeadbeatController3D:
 
     name = "deadbeat"
 
-    def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s") -> None:
+    def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s", nlqr=None) -> None:
         self.law, self.db, self.synergy = law, db, synergy
+        self.nlqr = nlqr  # outside the law: NLQR on a 3D surrogate
         self.lane_y = 0.0
         self.polish = True  # refine the law's answer by Newton (exact deadbeat) when the budget allows
         self._prev: tuple[np.ndarray, np.ndarray] | None = None  # (predicted next apex, its step-2 controls)
@@ -465,8 +466,13 @@ class DeadbeatController3D:
 
     @classmethod
     def from_dir(cls, models_dir: str) -> DeadbeatController3D:
-        """Return the controller with its law loaded from models_dir."""
-        return cls(load_law_3d(models_dir), Deadbeat3D())
+        """Return the controller with its law and its NLQR fallback (nn-3d surrogate) from models_dir."""
+        from .controllers import sprinter_nlqr
+        from .params import SPRINTER_3D
+        from .training import load_model
+
+        nlqr = sprinter_nlqr(load_model("nn-3d", models_dir, SPRINTER_3D), "nlqr-nn-3d")
+        return cls(load_law_3d(models_dir), Deadbeat3D(), nlqr=nlqr)
 
     def reset(self) -> None:
         """Forget the previous schedule (the warm start)."""
@@ -476,6 +482,8 @@ class DeadbeatController3D:
         """Change the reference lane y* (m); the law is invariant to a lateral shift."""
         self.lane_y = float(y)
         self.db = Deadbeat3D(self.db.gait, lane_y=self.lane_y)
+        if self.nlqr is not None:
+            self.nlqr.set_lane(self.lane_y)
 
     def solve(self, state, budget: float = math.inf):
         """Return the Command for the apex (x, vx, y, vy, z)."""
@@ -512,6 +520,11 @@ class DeadbeatController3D:
                 sch = self.db.solve(x0, self.synergy, "path", budget=0.5 * budget)
             if sch is not None and sch.ok:
                 u = sch.controls[0]
+            elif self.nlqr is not None:
+                c = self.nlqr.solve(state, max(0.0, budget - (time.perf_counter() - t0)))
+                u = np.array(c.control())
+                reason = "no deadbeat law for this apex: NLQR on the 3D surrogate" + (
+                    f" ({c.reason})" if c.reason else "")
             else:
                 u = self.db.u_star.copy()
                 reason = "no deadbeat law for this apex: reference control"

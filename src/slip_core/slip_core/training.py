@@ -44,7 +44,11 @@ DEFAULT_SPECS = (
     ModelSpec("p2-kd", "p2", "sobol-kd"),
     ModelSpec("gp-kd", "gp", "sobol-kd"),
     ModelSpec("nn-kd", "nn", "sobol-kd"),
+    ModelSpec("p2-3d", "p2", "sobol-3d"),
+    ModelSpec("nn-3d", "nn", "sobol-3d"),
 )
+#: The 3D design: 2^12 Sobol points around the sprinter gait (GP is left out: O(n^3) on ~3000 points).
+SOBOL_3D_LOG2 = 12
 
 #: Sobol design of the stiffness-controlled 2D map: apex box of the paper, theta 5..60 deg, k_d.
 SOBOL_KD_LOG2 = 12
@@ -61,7 +65,12 @@ def make_dataset(design: str, params: SlipParams, seed: int, progress: bool = Tr
         pts = sobol_design(bounds, 2**SOBOL_KD_LOG2, seed)
         return simulate(pts[:, :2], pts[:, 2:], ("touchdown_angle", "stiffness_decompression"), params,
                         "sobol-kd", progress=progress)
-    raise ValueError(f"unknown design {design!r}; known: paper-grid, sobol-kd")
+    if design == "sobol-3d":
+        from .datasets import sprinter_dataset
+        from .params import SPRINTER_3D
+
+        return sprinter_dataset(SPRINTER_3D, SOBOL_3D_LOG2, seed, progress=progress)
+    raise ValueError(f"unknown design {design!r}; known: paper-grid, sobol-kd, sobol-3d")
 
 
 def split(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -179,19 +188,19 @@ def train(
             tr, te = split(ok.size, seed)
             bar.set_postfix_str(f"{spec.name} on {tr.size} steps")
             t0 = time.perf_counter()
-            model = fit_surrogate(spec.kind, x[tr], y[tr], ds.state_names, ds.control_names, ds.state_names,
-                                  params, seed=seed)
+            model = fit_surrogate(spec.kind, x[tr], y[tr], ds.state_names, ds.control_names, ds.output_names,
+                                  ds.params, seed=seed)
             fit_s = time.perf_counter() - t0
-            met = metrics(y[te], model.predict(x[te]), ds.state_names)
-            met_train = metrics(y[tr], model.predict(x[tr]), ds.state_names)
+            met = metrics(y[te], model.predict(x[te]), ds.output_names)
+            met_train = metrics(y[tr], model.predict(x[tr]), ds.output_names)
             model.info.update(name=spec.name, design=spec.design, dataset_sha256=ds.sha256())
             fname = f"{spec.name}.npz"
             sha = model.save(os.path.join(models_dir, fname))
             entries[spec.name] = {
                 "file": fname, "sha256": sha, "kind": spec.kind, "design": spec.design,
                 "state_names": list(ds.state_names), "control_names": list(ds.control_names),
-                "output_names": list(ds.state_names), "domain": model.domain.tolist(),
-                "params": params.to_dict(), "dataset_sha256": ds.sha256(), "seed": seed,
+                "output_names": list(ds.output_names), "domain": model.domain.tolist(),
+                "params": ds.params.to_dict(), "dataset_sha256": ds.sha256(), "seed": seed,
                 "n_train": int(tr.size), "n_test": int(te.size), "constants_per_output": model.n_constants(),
                 "estimator": model.info["estimator"], "fit_seconds": round(fit_s, 3),
                 "metrics_test": met, "metrics_train": met_train,
