@@ -9,7 +9,7 @@ import numpy as np
 from scipy.optimize import brentq, least_squares
 
 from .failures import Failure
-from .maps import step
+from .maps import _as_control, expand_controls, step
 from .params import PAPER_THETA0, SPRINTER_3D, SlipParams
 
 #: Central-difference step for linearisation (Bhounsule et al., sec. 5).
@@ -113,8 +113,6 @@ class Linearization:
 
 def map_2d(x: np.ndarray, u: np.ndarray, names: tuple[str, ...], params: SlipParams) -> np.ndarray:
     """Return F(x, u) for the 2D state (vx, z) and the named controls; raises if the step fails."""
-    from .maps import _as_control, expand_controls  # local: keeps the public surface small
-
     full = expand_controls(np.asarray(u, dtype=float)[None, :], names, params)[0]
     r = step(np.asarray(x, dtype=float), _as_control(tuple(full), params), params)
     if not r.success:
@@ -189,8 +187,6 @@ def gait_measures(state, control, params: SlipParams) -> tuple[float, float, flo
     drop = r.apex[4] - params.leg_length * math.cos(theta)
     flight = (r.t_apex - r.t_liftoff) + math.sqrt(max(drop, 0.0) * 2.0 / params.gravity)
     td_x = state[0] + state[1] * r.t_touchdown
-    from .maps import step_unchecked  # noqa: F401  (kept local, avoids a cycle at import)
-
     lo_x = r.apex[0] - r.apex[1] * (r.t_apex - r.t_liftoff)
     speed = (lo_x - td_x) / contact
     return contact, flight, speed, float(r.apex[1] - state[1])

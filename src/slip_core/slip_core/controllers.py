@@ -210,14 +210,13 @@ class NLQR:
     """One-step NLQR on a model of the step map (a surrogate or the exact map)."""
 
     def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch,
-                 fallback=None, feasibility: bool = False, state_size: int = 2) -> None:
+                 fallback=None, state_size: int = 2) -> None:
         self.reg, self.name, self.search = reg, name, search
         self.state_size = state_size
         self._predict = predict  # (state (2,), controls (N, n_u)) -> (x_next (N, 2), feasible (N,))
         self._in_domain = domain_check
         self.fallback = fallback or DLQR(reg)
         self._warm: np.ndarray | None = None
-        self.feasibility = feasibility
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -365,7 +364,7 @@ def make_controller(name: str, models_dir: str, params: SlipParams, stall: float
         ctl = DLQR(reg_for(params))
     elif name == "nlqr-exact":
         reg = reg_for(params)
-        ctl = NLQR(reg, name, exact_predictor(reg), lambda s: True, EXACT_SEARCH, feasibility=True)
+        ctl = NLQR(reg, name, exact_predictor(reg), lambda s: True, EXACT_SEARCH)
     elif name == "deadbeat":
         from .deadbeat import DeadbeatController
 

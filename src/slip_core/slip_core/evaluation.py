@@ -181,8 +181,6 @@ def plot_results(results: dict[str, list[Rollout]], x_star: np.ndarray, out_dir:
     plt.close(fig)
     paths.append(p)
 
-    from .controllers import make_controller  # noqa: F401  (rollouts below reuse the stored results)
-
     fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
     for name in names:
         r = next((r for r in results[name] if np.allclose(r.initial, (2.5, 1.075))), None)

@@ -11,7 +11,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -175,7 +174,3 @@ def _read_progress(path: str) -> int:
     except (OSError, ValueError):
         return 0
 
-
-def main_exit(code: int) -> None:
-    """Exit with code (used by the CLI)."""
-    sys.exit(code)

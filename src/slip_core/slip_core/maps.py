@@ -141,20 +141,6 @@ def step(state, control, params: SlipParams) -> StepResult:
     return _result(code, out)
 
 
-def step_unchecked(
-    state5: np.ndarray, control4: tuple[float, float, float, float], params: SlipParams
-) -> tuple[int, np.ndarray]:
-    """Return (failure code, output row) without validation; NaN input gives NON_FINITE."""
-    out = np.empty(dyn.N_OUT)
-    s, c = state5, control4
-    code = dyn.step_kernel(
-        s[0], s[1], s[2], s[3], s[4], c[0], c[1], c[2], c[3],
-        params.mass, params.leg_length, params.gravity,
-        params.min_apex_height_ratio * params.leg_length, params.collapse_ratio, out, _NO_REC,
-    )
-    return int(code), out
-
-
 @dataclass(frozen=True)
 class BatchResult:
     """Outcomes of many steps: failure codes (N,), next apexes (N, 5) and event times (N, 4)."""

@@ -9,7 +9,6 @@ run leaves no partial model behind.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -257,4 +256,4 @@ def paper_accuracy_table(entries: dict) -> list[dict]:
 
 
 __all__ = ["ModelSpec", "DEFAULT_SPECS", "train", "load_model", "read_manifest", "verify_models", "metrics",
-           "split", "make_dataset", "paper_accuracy_table", "math"]
+           "split", "make_dataset", "paper_accuracy_table"]
