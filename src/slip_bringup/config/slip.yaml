@@ -22,7 +22,7 @@ slip_controller:
     model: 2d
     models_dir: models          # directory with manifest.json
     transport_margin: 0.005     # s reserved for the fallback to reach the simulator
-    executor: single            # single | events (rclpy.experimental.EventsExecutor)
+    executor: single            # SingleThreadedExecutor (EventsExecutor delivered no apex in our tests)
     warn_miss_ratio: 0.001
     error_miss_ratio: 0.05
     warn_solve_p99: 0.050       # s

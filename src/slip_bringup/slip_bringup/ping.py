@@ -25,7 +25,8 @@ def main(args: list[str] | None = None) -> int:
     node = rclpy.create_node("slip_ping")
     node.declare_parameters("", [("mode", "ping", ParameterDescriptor(description="ping or pong")),
                                  ("count", 1000, ParameterDescriptor(description="round trips to time")),
-                                 ("out", "", ParameterDescriptor(description="JSON output file"))])
+                                 ("out", "", ParameterDescriptor(description="JSON output file")),
+                                 ("period", 0.0, ParameterDescriptor(description="idle time between pings, s"))])
     mode = node.get_parameter("mode").value
     try:
         if mode == "pong":
@@ -42,7 +43,10 @@ def main(args: list[str] | None = None) -> int:
             rclpy.spin_once(node, timeout_sec=0.05)
         time.sleep(0.5)
         rtts = []
+        period = float(node.get_parameter("period").value)
         for k in range(int(node.get_parameter("count").value) + 20):
+            if period > 0:
+                time.sleep(period)
             t0 = time.perf_counter()
             pub.publish(ApexState(step=k))
             deadline = t0 + 1.0

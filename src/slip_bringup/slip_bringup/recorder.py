@@ -19,6 +19,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from slip_core.bags import TOPICS, BagWriter, qos_profiles
+from slip_core.monitoring import freeze_heap
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -73,6 +74,7 @@ def main(args: list[str] | None = None) -> int:
         return 2
     ex = SingleThreadedExecutor()
     ex.add_node(node)
+    freeze_heap()
     try:
         ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -33,7 +33,7 @@ from slip_core.controllers import (
     make_controller,
     paper_regulator,
 )
-from slip_core.monitoring import DeadlineMonitor, Thresholds
+from slip_core.monitoring import DeadlineMonitor, Thresholds, freeze_heap
 from slip_core.params import PAPER_2D, SPRINTER_3D
 from slip_msgs.msg import ApexState, TouchdownCommand
 
@@ -53,7 +53,8 @@ PARAMETERS = [
     ("models_dir", os.environ.get("SLIP_MODELS", "models"), _desc("directory with manifest.json and the models")),
     ("transport_margin", 0.005, _desc("time reserved for the fallback to be sent and reach the simulator, s",
                                       0.0, 0.5)),
-    ("executor", "single", _desc("'single' (SingleThreadedExecutor) or 'events' (rclpy.experimental)")),
+    ("executor", "single", _desc("'single' (SingleThreadedExecutor); rclpy.experimental.EventsExecutor was "
+                                 "tried and delivered no apex to this node, so it is not offered")),
     ("warn_miss_ratio", 0.001, _desc("WARN when the share of missed budgets reaches this", 0.0, 1.0)),
     ("error_miss_ratio", 0.05, _desc("ERROR when the share of missed budgets reaches this", 0.0, 1.0)),
     ("warn_solve_p99", 0.050, _desc("WARN when the solve time p99 reaches this, s", 0.0, 10.0)),
@@ -248,13 +249,11 @@ def main(args: list[str] | None = None) -> int:
         print(f"slip_controller: refusing to start: {e}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1
-    if node.executor_kind == "events":
-        from rclpy.experimental import EventsExecutor
-
-        ex = EventsExecutor()
-    else:
-        ex = SingleThreadedExecutor()
+    if node.executor_kind != "single":
+        node.get_logger().warn(f"executor {node.executor_kind!r} is not supported; using SingleThreadedExecutor")
+    ex = SingleThreadedExecutor()
     ex.add_node(node)
+    freeze_heap()  # no 30 ms full-GC pauses at run time
     try:
         ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -219,21 +219,22 @@ def bench_ros(args=None) -> dict:
     models = os.environ.get("SLIP_MODELS", os.path.join(root, "models"))
     tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
     out: dict = {"steps_per_run": steps, "real_time_factor": rtf}
-    # transport floor: ping-pong between two processes
+    # transport floor: ping-pong between two processes, back to back and with the idle gaps of a gait
     pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"), *ros_args({"mode": "pong"})],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        rtt_file = os.path.join(tmp, "rtt.json")
-        subprocess.run([find_executable("slip_bringup", "slip_ping"),
-                        *ros_args({"mode": "ping", "count": 1000, "out": rtt_file})], check=True, timeout=120,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        with open(rtt_file) as fh:
-            out["transport_round_trip"] = summary(np.array(json.load(fh)), 1e3, "ms")
+        for key, count, period in (("transport_round_trip", 1000, 0.0), ("transport_round_trip_after_idle_0.3s", 100,
+                                                                         0.3)):
+            rtt_file = os.path.join(tmp, f"rtt_{count}.json")
+            subprocess.run([find_executable("slip_bringup", "slip_ping"),
+                            *ros_args({"mode": "ping", "count": count, "out": rtt_file, "period": period})],
+                           check=True, timeout=300, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            with open(rtt_file) as fh:
+                out[key] = summary(np.array(json.load(fh)), 1e3, "ms")
     finally:
         pong.terminate()
         pong.wait()
-    runs = [("nlqr-p2", "single", True), ("nlqr-p2", "single", False), ("nlqr-p2", "events", True),
-            ("nlqr-exact", "single", True)]
+    runs = [("nlqr-p2", "single", True), ("nlqr-p2", "single", False), ("nlqr-exact", "single", True)]
     for ctl, ex, rec in runs:
         key = f"{ctl}/{ex}/{'record' if rec else 'no-record'}"
         opts = {"run_id": f"bench-{ctl}-{ex}-{int(rec)}", "controller": ctl, "model": "2d", "steps": steps,

@@ -71,7 +71,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-record", action="store_true", help="do not record a bag")
     p.add_argument("--real-time-factor", type=float, default=1.0)
     p.add_argument("--lockstep", action="store_true", help="step as fast as the controller answers")
-    p.add_argument("--executor", choices=("single", "events"), default="single", help="controller's executor")
+    p.add_argument("--executor", choices=("single",), default="single",
+                   help="controller's executor (EventsExecutor delivered no messages in our tests)")
     p.add_argument("--run-id")
     p.add_argument("--models-dir")
     p.add_argument("--bags-dir")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -9,6 +10,18 @@ from dataclasses import dataclass
 import numpy as np
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
+
+
+def freeze_heap() -> int:
+    """Move every object alive now out of the garbage collector's reach; return how many there were.
+
+    With numpy, scipy, numba, scikit-learn and rclpy loaded a full collection scans ~10^5 objects
+    and pauses the process ~30 ms, about once per hundred steps: the p99 latency of a real-time
+    node.  Called once after start-up, later collections only scan what the node allocates since.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 class Rolling:

@@ -23,7 +23,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from slip_core.monitoring import Rolling
+from slip_core.monitoring import Rolling, freeze_heap
 from slip_core.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.simulation import SimConfig, Simulator
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
@@ -333,6 +333,7 @@ def main(args: list[str] | None = None) -> int:
         print(f"slip_sim: error: {e}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    freeze_heap()  # no 30 ms full-GC pauses at run time
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     try:
