@@ -43,7 +43,7 @@ def start_stack(tmp_path, steps, sim_params=None, ctl_params=None, record=True):
                  {"controller": "nlqr-p2", "models_dir": MODELS, **(ctl_params or {})})
     launch.start("sim", "slip_sim_node", "slip_sim",
                  {"steps": steps, "run_id": "t", "summary_path": paths["sim"], "progress_path": paths["progress"],
-                  "wait_for_controller": 60.0, **(sim_params or {})})
+                  "wait_for_controller": 60.0, "expected_subscribers": 2 if record else 1, **(sim_params or {})})
     return launch, paths
 
 

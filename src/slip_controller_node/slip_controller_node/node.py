@@ -95,6 +95,12 @@ class SlipController(Node):
         self.lane_schedule = {int(a): float(b) for a, b in (it.split(":") for it in g("lane_change").split(",") if it)}
         self.monitor = DeadlineMonitor(Thresholds(g("warn_miss_ratio"), g("error_miss_ratio"), g("warn_solve_p99"),
                                                   g("error_solve_p99")))
+        # warm up (numba compiles on a fresh checkout) before any endpoint exists: a matched
+        # subscription must mean a controller that can answer at once
+        warm = [0.0, 8.2215, 0.0, 0.0, 0.886] if self.model == "3d" else [2.04, 1.038]
+        self.ctl.solve(warm, math.inf)
+        self.ctl.reset()
+        self.fallback.solve(warm, math.inf)
         self.pub_cmd = self.create_publisher(TouchdownCommand, "/slip/touchdown_command", QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", QOS)
         self.create_subscription(ApexState, "/slip/apex_state", self.on_apex, QOS)
@@ -104,9 +110,6 @@ class SlipController(Node):
         self.lock = threading.Lock()
         self.pending: dict | None = None  # the apex being answered
         self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
-        warm = [0.0, 8.2215, 0.0, 0.0, 0.886] if self.model == "3d" else [2.04, 1.038]
-        self.ctl.solve(warm, math.inf)  # warm up (JIT, caches) before the first real apex
-        self.ctl.reset()
         self.get_logger().info(f"slip_controller ready: {name} ({self.model}), models {g('models_dir')}")
 
     # ------------------------------------------------------------------ per apex

@@ -123,7 +123,7 @@ def run_demo(opts: dict, progress: bool = True) -> dict:
                             "initial_vx": opts["initial_vx"], "initial_z": opts["initial_z"],
                             "real_time_factor": opts.get("real_time_factor", 1.0),
                             "lockstep": opts.get("lockstep", False), "summary_path": sim_summary,
-                            "progress_path": progress,
+                            "progress_path": progress, "expected_subscribers": 2 if bag else 1,
                             "wait_for_controller": opts.get("wait_for_controller", 30.0),
                             **opts.get("sim_params", {})})
         # the controller must come up (or refuse) before the simulator gives up waiting for it

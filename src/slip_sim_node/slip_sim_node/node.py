@@ -23,6 +23,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
+from slip_core.maps import step
 from slip_core.monitoring import Rolling, freeze_heap
 from slip_core.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.simulation import SimConfig, Simulator
@@ -67,6 +68,8 @@ PARAMETERS = [
     ("perturb_schedule", "", _desc("scheduled perturbations 'step:dvx:dz[,step:dvx:dz]' (2D) or "
                                    "'step:dx:dvx:dy:dvy:dz' (3D)")),
     ("wait_for_controller", 10.0, _desc("wait this long for a controller before the first apex, s", 0.0, 600.0)),
+    ("expected_subscribers", 1, _desc("wait until this many apex subscribers are matched (2 with a recorder)",
+                                      1, 100, True)),
     ("startup_settle", 0.5, _desc("wait this long after the controller is discovered, s", 0.0, 60.0)),
     ("summary_path", "", _desc("write a JSON summary here at exit")),
     ("progress_path", "", _desc("keep the number of completed steps in this file")),
@@ -117,6 +120,7 @@ class SlipSim(Node):
         self.summary_path = g("summary_path")
         self.progress_path = g("progress_path")
         self.wait_for_controller = float(g("wait_for_controller"))
+        step(self.sim.state, self.sim.fallback_control(), self.cfg.params)  # compile before any endpoint exists
         self.pub_apex = self.create_publisher(ApexState, "/slip/apex_state", QOS)
         self.pub_outcome = self.create_publisher(StepOutcome, "/slip/step_outcome", QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", QOS)
@@ -135,6 +139,7 @@ class SlipSim(Node):
         self._t_start = time.monotonic()
         self._matched_at: float | None = None
         self.settle = float(g("startup_settle"))
+        self.expected_subscribers = int(g("expected_subscribers"))
         self._start_timer = self.create_timer(0.05, self._wait_then_start)
         self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor {self.rtf}, "
                                f"lockstep {self.lockstep}, steps {self.max_steps or 'unlimited'}")
@@ -168,7 +173,8 @@ class SlipSim(Node):
     # ------------------------------------------------------------------ apex / deadline
     def _wait_then_start(self) -> None:
         # matched endpoints (DDS level), not just graph discovery: the first apex must not wait for a match
-        ready = self.pub_apex.get_subscription_count() > 0 and self.sub_cmd.get_publisher_count() > 0
+        ready = (self.pub_apex.get_subscription_count() >= self.expected_subscribers
+                 and self.sub_cmd.get_publisher_count() > 0)
         now = time.monotonic()
         if ready and self._matched_at is None:
             self._matched_at = now  # discovery done; let the connections settle before the first apex
