@@ -5,7 +5,7 @@ import os
 import time
 
 from conftest import MODELS, ROOT
-from slip_core.launcher import Launch, read_json, run_demo
+from slip_core.launcher import Launch, read_json, run_demo, wait_for_file
 
 
 def demo(tmp_path, steps=10, controller="nlqr-p2", record=False, **kw):
@@ -37,10 +37,14 @@ def start_stack(tmp_path, steps, sim_params=None, ctl_params=None, record=True):
     run = tmp_path / "run"
     launch = Launch(str(run))
     paths = {"bag": str(tmp_path / "bag"), "progress": str(run / "progress"), "sim": str(run / "sim.json")}
+    ready = str(run / "recorder_ready")
     if record:
-        launch.start("recorder", "slip_bringup", "slip_recorder", {"bag_dir": paths["bag"], "run_id": "t"})
+        launch.start("recorder", "slip_bringup", "slip_recorder", {"bag_dir": paths["bag"], "run_id": "t",
+                                                                   "ready_path": ready})
     launch.start("controller", "slip_controller_node", "slip_controller",
                  {"controller": "nlqr-p2", "models_dir": MODELS, **(ctl_params or {})})
+    if record:
+        wait_for_file(ready, launch, 120.0)
     launch.start("sim", "slip_sim_node", "slip_sim",
                  {"steps": steps, "run_id": "t", "summary_path": paths["sim"], "progress_path": paths["progress"],
                   "wait_for_controller": 60.0, "expected_subscribers": 2 if record else 1, **(sim_params or {})})

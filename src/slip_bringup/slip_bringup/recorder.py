@@ -38,6 +38,8 @@ class Recorder(Node):
             ("run_parameters", "{}", ParameterDescriptor(description="JSON of the run's parameters, stored")),
             ("models_dir", os.environ.get("SLIP_MODELS", "models"),
              ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
+            ("ready_path", "", ParameterDescriptor(
+                description="write this file once every slip topic has a matched publisher (launch ordering)")),
             ("flush_period", 0.5, ParameterDescriptor(
                 description="flush the open chunk this often, s (bounds what a crash loses)",
                 floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
@@ -50,12 +52,23 @@ class Recorder(Node):
             with open(manifest, encoding="utf-8") as fh:
                 meta["slip_models"] = {"manifest": fh.read()}
         self.bag = BagWriter(bag_dir, meta)
+        self.subs = {}
         for topic, type_name in TOPICS.items():
             depth = 1000 if topic == "/rosout" else 10
             self.bag.add_topic(topic, type_name, qos_profiles(depth))
-            self.create_subscription(TYPES[topic], topic, self._cb(topic), QOS, raw=True)
+            self.subs[topic] = self.create_subscription(TYPES[topic], topic, self._cb(topic), QOS, raw=True)
         self.create_timer(g("flush_period"), self.bag.flush)
+        self.ready_path = g("ready_path")
+        if self.ready_path:
+            self._ready_timer = self.create_timer(0.05, self._check_ready)
         self.get_logger().info(f"recording {len(TOPICS)} topics to {bag_dir}")
+
+    def _check_ready(self) -> None:
+        # the controller's commands are what a too-early start would lose: wait for its publisher
+        if self.subs["/slip/touchdown_command"].get_publisher_count() > 0:
+            with open(self.ready_path, "w", encoding="ascii") as fh:
+                fh.write("ready\n")
+            self._ready_timer.cancel()
 
     def _cb(self, topic: str):
         def cb(data: bytes, info) -> None:

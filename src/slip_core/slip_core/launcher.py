@@ -87,6 +87,19 @@ class Launch:
             return "".join(fh.readlines()[-lines:])
 
 
+def wait_for_file(path: str, launch: Launch, timeout: float) -> None:
+    """Wait until path exists (a node's readiness marker); raise if a process died or time ran out."""
+    end = time.monotonic() + timeout
+    while not os.path.exists(path):
+        for p in launch.procs:
+            if p.popen.poll() is not None:
+                last = (launch.tail(p.name).strip().splitlines() or ["(no output)"])[-1]
+                raise RuntimeError(f"{p.name} exited with status {p.popen.returncode}: {last}")
+        if time.monotonic() > end:
+            raise RuntimeError(f"timed out waiting for {os.path.basename(path)}")
+        time.sleep(0.05)
+
+
 def read_json(path: str) -> dict:
     """Return the JSON document at path, or {} if it is missing or unreadable."""
     try:
@@ -113,11 +126,13 @@ def run_demo(opts: dict, progress: bool = True) -> dict:
             bag = unique_bag_dir(opts["bags_dir"], run_id)
             launch.start("recorder", "slip_bringup", "slip_recorder",
                          {"bag_dir": bag, "run_id": run_id, "run_parameters": json.dumps(opts, sort_keys=True),
-                          "models_dir": opts["models_dir"]})
+                          "models_dir": opts["models_dir"], "ready_path": os.path.join(run_dir, "recorder_ready")})
         launch.start("controller", "slip_controller_node", "slip_controller",
                      {"controller": opts["controller"], "model": opts["model"], "models_dir": opts["models_dir"],
                       "summary_path": ctl_summary, "executor": opts.get("executor", "single"),
                       **opts.get("controller_params", {})})
+        if bag:
+            wait_for_file(os.path.join(run_dir, "recorder_ready"), launch, opts.get("wait_for_controller", 30.0))
         sim = launch.start("sim", "slip_sim_node", "slip_sim",
                            {"model": opts["model"], "run_id": run_id, "steps": opts["steps"],
                             "initial_vx": opts["initial_vx"], "initial_z": opts["initial_z"],
