@@ -20,7 +20,8 @@ pytestmark = pytest.mark.ros
 
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
-    s = demo(tmp_path_factory.mktemp("rec"), steps=12, lockstep=True, record=True)
+    # lockstep with 4x the deadline (real_time_factor 0.25): a fixture for the bag tools, not a timing test
+    s = demo(tmp_path_factory.mktemp("rec"), steps=12, lockstep=True, record=True, real_time_factor=0.25)
     assert s["steps"] == 12
     return s["bag"]
 

@@ -42,12 +42,11 @@ def test_nlqr_stabilises_paper_rollout(ctls, name):
     ctl = ctls[name]
     ctl.reset()
     for _ in range(5):
-        cmd = ctl.solve(x, 0.14)
-        assert 5.0 <= math.degrees(cmd.touchdown_angle) <= 60.0
+        cmd = ctl.solve(x, 1.0)  # budgets in real time: slip bench; this test is about the answers
+        assert 5.0 <= math.degrees(cmd.touchdown_angle) <= 60.0 and not cmd.fallback and cmd.reason == ""
         r = step(x, cmd.control(), PAPER_2D)
         assert r.success, r.failure
         x = r.apex_2d
-    assert cmd.met_budget
 
 
 def test_exact_nlqr_finds_the_narrow_window(ctls):
@@ -72,9 +71,12 @@ def test_two_paper_conditions_admit_no_step_at_all():
 
 
 def test_budget_is_respected_with_best_answer_so_far(ctls):
+    full = ctls["nlqr-exact"].solve([2.5, 1.075], budget=math.inf)
+    ctls["nlqr-exact"].reset()
     cmd = ctls["nlqr-exact"].solve([2.5, 1.075], budget=0.002)
-    assert math.isfinite(cmd.touchdown_angle)
-    assert cmd.solve_time < 0.05  # stops after the stage that used up the budget
+    assert math.isfinite(cmd.touchdown_angle) and not cmd.fallback
+    assert full.reason == "" and cmd.reason.startswith("budget: best of 1 of ")  # stopped after the first stage
+    assert cmd.predicted_cost >= full.predicted_cost
 
 
 def test_deadbeat_newton_corrects_in_one_step():

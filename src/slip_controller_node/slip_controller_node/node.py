@@ -33,7 +33,7 @@ from slip_core.controllers import (
     make_controller,
     paper_regulator,
 )
-from slip_core.monitoring import DeadlineMonitor, Thresholds, freeze_heap
+from slip_core.monitoring import DeadlineMonitor, Rolling, Thresholds, freeze_heap
 from slip_core.params import PAPER_2D, SPRINTER_3D
 from slip_msgs.msg import ApexState, TouchdownCommand
 
@@ -51,7 +51,8 @@ PARAMETERS = [
     ("controller", "nlqr-p2", _desc(f"2D: {', '.join(CONTROLLER_NAMES)}; 3D: {', '.join(CONTROLLER_NAMES_3D)}")),
     ("model", "2d", _desc("'2d' or '3d'")),
     ("models_dir", os.environ.get("SLIP_MODELS", "models"), _desc("directory with manifest.json and the models")),
-    ("transport_margin", 0.005, _desc("time reserved for the fallback to be sent and reach the simulator, s",
+    ("transport_margin", 0.005, _desc("least time reserved for the answer to reach the simulator, s; the node "
+                                      "reserves the p99 of the measured apex delivery delay when that is larger",
                                       0.0, 0.5)),
     ("executor", "single", _desc("'single' (SingleThreadedExecutor); rclpy.experimental.EventsExecutor was "
                                  "tried and delivered no apex to this node, so it is not offered")),
@@ -87,7 +88,9 @@ class SlipController(Node):
         else:
             self.fallback = DLQR(paper_regulator(params))
         self.name = name
-        self.margin = float(g("transport_margin"))
+        self.margin_floor = float(g("transport_margin"))
+        self.margin = self.margin_floor
+        self.delivery = Rolling(200)  # apex stamp -> this callback, s: the measured transport delay
         self.stall = float(g("test_stall"))
         self.summary_path = g("summary_path")
         self.executor_kind = g("executor")
@@ -125,6 +128,7 @@ class SlipController(Node):
                 state = [float(msg.x), float(msg.vx), float(msg.y), float(msg.vy), float(msg.z)]
             else:
                 state = [float(msg.vx), float(msg.z)]
+            self._measure_transport(t_now - stamp, deadline - t_now)
             budget = deadline - t_now - self.margin
             job = {"step": int(msg.step), "stamp": stamp, "state": state, "budget": budget, "answered": False,
                    "t0": time.perf_counter()}
@@ -149,6 +153,13 @@ class SlipController(Node):
         self._watchdog.reset()
         fut = self.pool.submit(self._solve, job)
         fut.add_done_callback(lambda f, job=job: self._on_solved(job, f))
+
+    def _measure_transport(self, delay: float, time_left: float) -> None:
+        """Update the reserved transport margin (s) from this apex's delivery delay."""
+        if 0.0 <= delay < 1.0:  # a clock across machines may be off: ignore what cannot be a delivery delay
+            self.delivery.add(delay)
+        p99 = self.delivery.percentile(99) if self.delivery.count >= 20 else 0.0
+        self.margin = max(self.margin_floor, min(p99, 0.5 * max(time_left, 0.0)))
 
     def _solve(self, job: dict):
         job["t_started"] = time.perf_counter()
@@ -223,6 +234,8 @@ class SlipController(Node):
         """Return the controller's counts and percentiles."""
         d = {"controller": self.name, "executor": self.executor_kind}
         d.update(self.monitor.values())
+        d["transport_margin_ms"] = f"{self.margin * 1e3:.3f}"
+        d["apex_delivery_p99_ms"] = f"{self.delivery.percentile(99) * 1e3:.3f}"
         return d
 
     def publish_diagnostics(self) -> None:
@@ -230,7 +243,7 @@ class SlipController(Node):
         level, message = self.monitor.level()
         st = DiagnosticStatus(name=f"slip_controller: {self.name}", hardware_id=self.name, level=bytes([level]),
                               message=message)
-        st.values = [KeyValue(key=k, value=v) for k, v in self.monitor.values().items()]
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.summary().items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]

@@ -47,6 +47,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
         f"  solve time p50 {f(s['solve_p50_ms'])}  p99 {f(s['solve_p99_ms'])}\n"
         f"  end-to-end latency (apex published -> command received) p50 {f(s['latency_p50_ms'])}  "
         f"p99 {f(s['latency_p99_ms'])}  max {f(s['latency_max_ms'])}\n"
+        f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
+        f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))
 
 

@@ -238,11 +238,14 @@ class NLQR:
         box = self.reg.bounds_for(s[-1])
         if box is None:
             return self._fallback(s, t0, budget, "no touchdown angle reaches the ground from this apex")
-        u, x_pred, j, _ = self.search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, self._warm, box)
+        u, x_pred, j, done = self.search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, self._warm,
+                                             box)
         if u is None or not math.isfinite(j):
             return self._fallback(s, t0, budget, "no feasible control found")
         self._warm = u
-        return self.reg.command(self.name, u, x_pred, j, t0, budget)
+        n = len(self.search.points)
+        reason = f"budget: best of {done} of {n} search stages" if done < n else ""
+        return self.reg.command(self.name, u, x_pred, j, t0, budget, reason=reason)
 
 
 class ConstantControl:

@@ -178,6 +178,10 @@ def run_demo(opts: dict, progress: bool = True) -> dict:
         "latency_p50_ms": s.get("latency_p50_ms"), "latency_p99_ms": s.get("latency_p99_ms"),
         "latency_max_ms": s.get("latency_max_ms"),
         "controller_latency_p99_ms": fl(c.get("latency_p99_ms")),
+        "machine_stall_misses": s.get("machine_stall_misses", 0),
+        "timer_lateness_p99_ms": s.get("timer_lateness_p99_ms"),
+        "timer_lateness_max_ms": s.get("timer_lateness_max_ms"),
+        "transport_margin_ms": fl(c.get("transport_margin_ms")),
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }
 

@@ -71,6 +71,8 @@ PARAMETERS = [
     ("expected_subscribers", 1, _desc("wait until this many apex subscribers are matched (2 with a recorder)",
                                       1, 100, True)),
     ("startup_settle", 0.5, _desc("wait this long after the controller is discovered, s", 0.0, 60.0)),
+    ("stall_threshold", 0.020, _desc("a miss whose deadline timer itself fired this late is counted as a machine "
+                                     "stall (the simulator was not scheduled either), s", 0.001, 10.0)),
     ("summary_path", "", _desc("write a JSON summary here at exit")),
     ("progress_path", "", _desc("keep the number of completed steps in this file")),
     ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
@@ -128,6 +130,10 @@ class SlipSim(Node):
         self.create_subscription(Float64MultiArray, "/slip/perturb", self.on_perturb, QOS)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
         self.latency = Rolling(100_000)
+        self.timer_lateness = Rolling(100_000)  # how late our own timers fire: the machine's scheduling floor
+        self.stall_threshold = float(g("stall_threshold"))
+        self.machine_stall_misses = 0
+        self._event_due = 0.0
         self.late_commands = 0
         self.done = False
         self._awaiting: tuple[int, float] | None = None  # (step, deadline wall time)
@@ -157,12 +163,14 @@ class SlipSim(Node):
     def _one_shot(self, delay: float, cb) -> None:
         """Arm the single event timer to call cb once after delay (s); re-arming replaces it."""
         self._event_cb = cb
+        self._event_due = self._wall() + max(delay, 0.0)
         self._event.cancel()
         self._event.timer_period_ns = max(int(delay * 1e9), 50_000)
         self._event.reset()
 
     def _on_event(self) -> None:
         self._event.cancel()
+        self.timer_lateness.add(max(0.0, self._wall() - self._event_due))
         cb, self._event_cb = self._event_cb, None
         if cb is not None:
             cb()
@@ -243,13 +251,19 @@ class SlipSim(Node):
         """Apply the received command (or the fallback), publish the outcome, schedule the next apex."""
         if self._awaiting is None:
             return
+        deadline = self._awaiting[1]
         self._awaiting = None
         if self._received is not None:
             control, controller, latency = self._received
             out = self.sim.advance(control, controller, self._rejected, latency)
         else:
             out = self.sim.advance(None, "", self._rejected)
-            self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}")
+            late = self._wall() - deadline
+            stall = ""
+            if late >= self.stall_threshold:
+                self.machine_stall_misses += 1
+                stall = f" (machine stall: this deadline timer itself fired {late * 1e3:.0f} ms late)"
+            self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}{stall}")
         self.publish_outcome(out)
         if self.progress_path:
             with open(self.progress_path, "w", encoding="ascii") as fh:
@@ -301,7 +315,11 @@ class SlipSim(Node):
         c.update(run_id=self.run_id, late_commands=self.late_commands,
                  latency_p50_ms=ms(self.latency.percentile(50)), latency_p99_ms=ms(self.latency.percentile(99)),
                  latency_max_ms=ms(self.latency.max) if self.latency.count else None,
-                 latency_n=self.latency.count, final_state=[float(v) for v in self.sim.state],
+                 latency_n=self.latency.count, machine_stall_misses=self.machine_stall_misses,
+                 timer_lateness_p50_ms=ms(self.timer_lateness.percentile(50)),
+                 timer_lateness_p99_ms=ms(self.timer_lateness.percentile(99)),
+                 timer_lateness_max_ms=ms(self.timer_lateness.max) if self.timer_lateness.count else None,
+                 final_state=[float(v) for v in self.sim.state],
                  latency_ms_last=[round(v * 1e3, 4) for v in list(self.latency.values)[-1000:]])
         return c
 
