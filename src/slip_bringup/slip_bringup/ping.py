@@ -1,7 +1,9 @@
 """slip_ping: measures the rclpy transport round trip (the floor under the controller's latency).
 
-mode:=pong echoes every ApexState on /slip_ping/ping back on /slip_ping/pong; mode:=ping sends
-``count`` messages, one at a time, and writes the round-trip times (s) as JSON to ``out``.
+mode:=pong echoes every ApexState on /slip_ping/ping back on /slip_ping/pong, spun by
+executor:=single (SingleThreadedExecutor) or executor:=events (rclpy.experimental.EventsExecutor);
+mode:=ping sends ``count`` messages, one at a time, and writes the round-trip times (s; null for
+a ping not answered within 1 s; it stops after 3 of those in a row) as JSON to ``out``.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import time
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from slip_msgs.msg import ApexState
@@ -26,13 +29,21 @@ def main(args: list[str] | None = None) -> int:
     node.declare_parameters("", [("mode", "ping", ParameterDescriptor(description="ping or pong")),
                                  ("count", 1000, ParameterDescriptor(description="round trips to time")),
                                  ("out", "", ParameterDescriptor(description="JSON output file")),
-                                 ("period", 0.0, ParameterDescriptor(description="idle time between pings, s"))])
+                                 ("period", 0.0, ParameterDescriptor(description="idle time between pings, s")),
+                                 ("executor", "single", ParameterDescriptor(description="pong: 'single' or 'events'"))])
     mode = node.get_parameter("mode").value
     try:
         if mode == "pong":
             pub = node.create_publisher(ApexState, "/slip_ping/pong", QOS)
             node.create_subscription(ApexState, "/slip_ping/ping", pub.publish, QOS)
-            rclpy.spin(node)
+            if node.get_parameter("executor").value == "events":
+                from rclpy.experimental import EventsExecutor
+
+                ex = EventsExecutor()
+            else:
+                ex = SingleThreadedExecutor()
+            ex.add_node(node)  # after the entities exist
+            ex.spin()
             return 0
         pub = node.create_publisher(ApexState, "/slip_ping/ping", QOS)
         got: list[int] = []
@@ -42,7 +53,8 @@ def main(args: list[str] | None = None) -> int:
                 and time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.05)
         time.sleep(0.5)
-        rtts = []
+        rtts: list[float | None] = []
+        unanswered = 0
         period = float(node.get_parameter("period").value)
         for k in range(int(node.get_parameter("count").value) + 20):
             if period > 0:
@@ -52,8 +64,12 @@ def main(args: list[str] | None = None) -> int:
             deadline = t0 + 1.0
             while (not got or got[-1] != k) and time.perf_counter() < deadline:
                 rclpy.spin_once(node, timeout_sec=0.01)
-            if k >= 20:  # the first ones warm the connection
-                rtts.append(time.perf_counter() - t0)
+            answered = bool(got) and got[-1] == k
+            unanswered = 0 if answered else unanswered + 1
+            if k >= 20 or not answered:  # the first ones warm the connection
+                rtts.append(time.perf_counter() - t0 if answered else None)
+            if unanswered >= 3:
+                break
         with open(node.get_parameter("out").value, "w", encoding="utf-8") as fh:
             json.dump(rtts, fh)
     except KeyboardInterrupt:

@@ -84,6 +84,8 @@ def format_section(name: str, res: dict) -> str:
             u = v["unit"]
             lines.append(f"  {k:44s} p50 {v['p50']:10.3f} {u}  p90 {v['p90']:10.3f}  p99 {v['p99']:10.3f}  "
                          f"max {v['max']:10.3f}  (n={v['n']})")
+        elif isinstance(v, dict) and any(isinstance(x, dict) for x in v.values()):
+            lines.extend("  " + ln for ln in format_section(k, v).splitlines())
         elif isinstance(v, float):
             lines.append(f"  {k:44s} {v:.4g}" if math.isfinite(v) else f"  {k:44s} {v}")
         else:
@@ -203,6 +205,86 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
     return out
 
 
+def _busy(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def _udp_echo(sock) -> None:
+    while True:
+        data, addr = sock.recvfrom(64)
+        sock.sendto(data, addr)
+        if data == b"q":
+            return
+
+
+def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> dict:
+    """Return this machine's real-time floor without ROS: scheduler freezes seen by a busy loop
+    (count per minute above 5/20/50/100 ms), the wall time of a 1 ms CPU task started after a
+    gait-like idle gap, and a raw UDP loopback round trip after the same gap (all ms)."""
+    import multiprocessing
+    import socket
+
+    from tqdm import tqdm
+
+    gaps = []
+    t0 = last = time.perf_counter()
+    while last - t0 < seconds:
+        t = time.perf_counter()
+        if t - last > 0.002:
+            gaps.append(t - last)
+        last = t
+    g = np.array(gaps) * 1e3
+    per_min = 60.0 / seconds
+    out: dict = {"busy_loop_seconds": seconds,
+                 "freezes_per_minute": {f">{b}ms": float((g > b).sum() * per_min) for b in (5, 20, 50, 100)},
+                 "freeze_max_ms": float(g.max()) if g.size else 0.0,
+                 "frozen_share": float(g.sum() / (seconds * 1e3))}
+    task = np.empty(tasks)
+    for i in tqdm(range(tasks), desc="1 ms task after idle", unit="task"):
+        time.sleep(gap)
+        t = time.perf_counter()
+        _busy(0.001)
+        task[i] = time.perf_counter() - t
+    out[f"cpu_task_1ms_after_idle_{gap}s"] = summary(task, 1e3, "ms")
+    srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    srv.bind(("127.0.0.1", 0))
+    echo = multiprocessing.get_context("fork").Process(target=_udp_echo, args=(srv,), daemon=True)
+    echo.start()
+    cli = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cli.settimeout(5.0)
+    rtt = np.empty(tasks)
+    try:
+        for i in tqdm(range(tasks), desc="UDP round trip after idle", unit="ping"):
+            time.sleep(gap)
+            t = time.perf_counter()
+            cli.sendto(b"x", srv.getsockname())
+            cli.recvfrom(64)
+            rtt[i] = time.perf_counter() - t
+        cli.sendto(b"q", srv.getsockname())
+    finally:
+        echo.join(2.0)
+        if echo.is_alive():
+            echo.terminate()
+        srv.close()
+        cli.close()
+    out[f"udp_round_trip_after_idle_{gap}s"] = summary(rtt, 1e3, "ms")
+    return out
+
+
+SECTIONS["machine"] = bench_machine
+
+
+def _cpu_seconds(pid: int) -> float:
+    """Return user + system CPU time (s) used so far by process pid (Linux /proc)."""
+    import os
+
+    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def bench_ros(args=None) -> dict:
     """Return real-time end-to-end latency over ROS 2 for nlqr-p2 and nlqr-exact, the transport floor,
     recording on vs off, and SingleThreaded vs Events executor (separate processes, real DDS)."""
@@ -219,21 +301,32 @@ def bench_ros(args=None) -> dict:
     models = os.environ.get("SLIP_MODELS", os.path.join(root, "models"))
     tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
     out: dict = {"steps_per_run": steps, "real_time_factor": rtf}
-    # transport floor: ping-pong between two processes, back to back and with the idle gaps of a gait
-    pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"), *ros_args({"mode": "pong"})],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        for key, count, period in (("transport_round_trip", 1000, 0.0), ("transport_round_trip_after_idle_0.3s", 100,
-                                                                         0.3)):
-            rtt_file = os.path.join(tmp, f"rtt_{count}.json")
-            subprocess.run([find_executable("slip_bringup", "slip_ping"),
-                            *ros_args({"mode": "ping", "count": count, "out": rtt_file, "period": period})],
-                           check=True, timeout=300, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            with open(rtt_file) as fh:
-                out[key] = summary(np.array(json.load(fh)), 1e3, "ms")
-    finally:
-        pong.terminate()
-        pong.wait()
+    out["machine_floor"] = bench_machine()  # the same floor without ROS, in the same run
+    # transport floor: ping-pong between two processes, back to back and with the idle gaps of a gait,
+    # with the pong spun by the SingleThreadedExecutor and by rclpy's EventsExecutor
+    for ex, configs in (("single", (("transport_round_trip", 1000, 0.0),
+                                    ("transport_round_trip_after_idle_0.3s", 100, 0.3))),
+                        ("events", (("transport_round_trip_events_executor", 200, 0.0),))):
+        pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"),
+                                 *ros_args({"mode": "pong", "executor": ex})],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            for key, count, period in configs:
+                rtt_file = os.path.join(tmp, f"rtt_{ex}_{count}.json")
+                cpu0, t0 = _cpu_seconds(pong.pid), time.monotonic()
+                subprocess.run([find_executable("slip_bringup", "slip_ping"),
+                                *ros_args({"mode": "ping", "count": count, "out": rtt_file, "period": period})],
+                               check=True, timeout=600, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                pong_cpu = (_cpu_seconds(pong.pid) - cpu0) / (time.monotonic() - t0)
+                with open(rtt_file) as fh:
+                    raw = json.load(fh)
+                answered = np.array([v for v in raw if v is not None])
+                out[key] = summary(answered, 1e3, "ms") if answered.size else {}
+                out[key + "_delivery"] = {"sent": len(raw), "answered": int(answered.size),
+                                          "pong_cpu_share": round(pong_cpu, 3)}
+        finally:
+            pong.kill()  # the EventsExecutor pong does not react to SIGTERM
+            pong.wait()
     runs = [("nlqr-p2", "single", True), ("nlqr-p2", "single", False), ("nlqr-exact", "single", True)]
     for ctl, ex, rec in runs:
         key = f"{ctl}/{ex}/{'record' if rec else 'no-record'}"
@@ -243,8 +336,10 @@ def bench_ros(args=None) -> dict:
                 "real_time_factor": rtf, "executor": ex, "timeout": 3600.0,
                 "sim_params": {"perturb_every": 5, "perturb_std_vx": 0.05, "perturb_std_z": 0.005}}
         s = run_demo(opts, progress=True)
-        out[key] = {k: s[k] for k in ("steps", "falls", "deadline_misses", "fallbacks", "solve_p50_ms",
-                                      "solve_p99_ms", "latency_p50_ms", "latency_p99_ms", "latency_max_ms")}
+        out[key] = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
+                                      "solve_p50_ms", "solve_p99_ms", "latency_p50_ms", "latency_p99_ms",
+                                      "latency_max_ms", "timer_lateness_p99_ms", "timer_lateness_max_ms",
+                                      "transport_margin_ms")}
     p2r, p2n = out["nlqr-p2/single/record"], out["nlqr-p2/single/no-record"]
     out["recording_latency_p99_delta_ms"] = p2r["latency_p99_ms"] - p2n["latency_p99_ms"]
     out["targets"] = {"nlqr-p2 latency_p99_ms": 5.0, "nlqr-exact latency_p99_ms": 25.0, "misses": 0,
