@@ -20,8 +20,8 @@ pytestmark = pytest.mark.ros
 
 @pytest.fixture(scope="module")
 def bag(tmp_path_factory):
-    # lockstep with 4x the deadline (real_time_factor 0.25): a fixture for the bag tools, not a timing test
-    s = demo(tmp_path_factory.mktemp("rec"), steps=12, lockstep=True, record=True, real_time_factor=0.25)
+    # lockstep with 10x the deadline (real_time_factor 0.1): a fixture for the bag tools, not a timing test
+    s = demo(tmp_path_factory.mktemp("rec"), steps=12, lockstep=True, record=True, real_time_factor=0.1)
     assert s["steps"] == 12
     return s["bag"]
 

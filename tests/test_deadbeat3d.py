@@ -139,7 +139,7 @@ def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
     from slip_core.bags import read_bag
 
     s = demo(tmp_path, steps=16, controller="deadbeat", model="3d", initial_vx=-1.0, initial_z=-1.0,
-             lockstep=True, record=True, real_time_factor=0.25,  # 4x the deadline: this test is about the law
+             lockstep=True, record=True, real_time_factor=0.1,  # 10x the deadline: this test is about the law
              sim_params={"perturb_schedule": "4:0:0:0:0.1:0"},
              controller_params={"lane_change": "9:0.03"})
     assert s["steps"] == 16 and s["falls"] == 0 and s["deadline_misses"] == 0

@@ -13,7 +13,7 @@ import sys
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import FloatingPointRange, Log, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, Log, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -40,6 +40,10 @@ class Recorder(Node):
              ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
             ("ready_path", "", ParameterDescriptor(
                 description="write this file once every slip topic has a matched publisher (launch ordering)")),
+            ("nice", 10, ParameterDescriptor(
+                description="lower this process's CPU priority by this much (os.nice): the control loop "
+                            "comes first when the cores are busy",
+                integer_range=[IntegerRange(from_value=0, to_value=19, step=1)])),
             ("flush_period", 0.5, ParameterDescriptor(
                 description="flush the open chunk this often, s (bounds what a crash loses)",
                 floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
@@ -87,6 +91,7 @@ def main(args: list[str] | None = None) -> int:
         return 2
     ex = SingleThreadedExecutor()
     ex.add_node(node)
+    os.nice(int(node.get_parameter("nice").value))
     freeze_heap()
     try:
         ex.spin()

@@ -54,8 +54,9 @@ PARAMETERS = [
     ("transport_margin", 0.005, _desc("least time reserved for the answer to reach the simulator, s; the node "
                                       "reserves the p99 of the measured apex delivery delay when that is larger",
                                       0.0, 0.5)),
-    ("executor", "single", _desc("'single' (SingleThreadedExecutor); rclpy.experimental.EventsExecutor was "
-                                 "tried and delivered no apex to this node, so it is not offered")),
+    ("executor", "single", _desc("'single' (SingleThreadedExecutor); rclpy.experimental.EventsExecutor "
+                                 "(rclpy 9.1.2) stops dispatching and spins a core once a peer matches, "
+                                 "so it is not offered (slip bench --only ros measures it)")),
     ("warn_miss_ratio", 0.001, _desc("WARN when the share of missed budgets reaches this", 0.0, 1.0)),
     ("error_miss_ratio", 0.05, _desc("ERROR when the share of missed budgets reaches this", 0.0, 1.0)),
     ("warn_solve_p99", 0.050, _desc("WARN when the solve time p99 reaches this, s", 0.0, 10.0)),

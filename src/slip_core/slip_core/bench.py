@@ -285,6 +285,34 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _recording_ab(models: str, tmp: str, steps: int = 500, pairs: int = 3) -> dict:
+    """Return latency percentiles (ms) with the recorder on and off, from alternating lockstep runs
+    (no idle gaps, so the comparison is not drowned by the machine's wake-up tail)."""
+    import json
+    import os
+
+    from .launcher import run_demo
+
+    lat: dict[bool, list[float]] = {True: [], False: []}
+    for i in range(pairs):
+        for rec in (True, False):
+            run_dir = os.path.join(tmp, f"ab_{i}_{int(rec)}")
+            run_demo({"run_id": f"bench-ab-{i}-{int(rec)}", "controller": "nlqr-p2", "model": "2d", "steps": steps,
+                      "initial_vx": 2.5, "initial_z": 1.075, "models_dir": models, "record": rec, "lockstep": True,
+                      "bags_dir": os.path.join(tmp, "bags"), "run_dir": run_dir, "timeout": 600.0,
+                      "sim_params": {"perturb_every": 5, "perturb_std_vx": 0.05, "perturb_std_z": 0.005}},
+                     progress=True)
+            with open(os.path.join(run_dir, "sim_summary.json"), encoding="utf-8") as fh:
+                lat[rec].extend(json.load(fh)["latency_ms_last"][-steps:])
+    out = {}
+    for rec in (True, False):
+        v = np.array(lat[rec])
+        out["record" if rec else "no-record"] = {f"p{q}": float(np.percentile(v, q)) for q in (50, 90, 99)} | {
+            "n": int(v.size)}
+    out["delta_ms"] = {q: out["record"][q] - out["no-record"][q] for q in ("p50", "p90", "p99")}
+    return out
+
+
 def bench_ros(args=None) -> dict:
     """Return real-time end-to-end latency over ROS 2 for nlqr-p2 and nlqr-exact, the transport floor,
     recording on vs off, and SingleThreaded vs Events executor (separate processes, real DDS)."""
@@ -342,12 +370,24 @@ def bench_ros(args=None) -> dict:
                                       "transport_margin_ms")}
     p2r, p2n = out["nlqr-p2/single/record"], out["nlqr-p2/single/no-record"]
     out["recording_latency_p99_delta_ms"] = p2r["latency_p99_ms"] - p2n["latency_p99_ms"]
+    out["recording_ab_lockstep"] = _recording_ab(models, tmp)
     out["targets"] = {"nlqr-p2 latency_p99_ms": 5.0, "nlqr-exact latency_p99_ms": 25.0, "misses": 0,
                       "recording_latency_p99_delta_ms": 0.5}
     return out
 
 
-SECTIONS.update({"surrogate": bench_surrogate, "controller": bench_controller, "ros": bench_ros})
+def bench_recording() -> dict:
+    """Return the recorder's effect on end-to-end latency (ms), from alternating lockstep runs."""
+    import os
+    import tempfile
+
+    root = os.environ.get("SLIP_ROOT", os.getcwd())
+    models = os.environ.get("SLIP_MODELS", os.path.join(root, "models"))
+    return _recording_ab(models, tempfile.mkdtemp(prefix="slip-bench-rec-"))
+
+
+SECTIONS.update({"surrogate": bench_surrogate, "controller": bench_controller, "ros": bench_ros,
+                 "recording": bench_recording})
 
 
 def bench_deadbeat3d(repeat: int = 300) -> dict:
