@@ -39,6 +39,25 @@ def test_stalled_controller_gives_misses_and_the_simulator_keeps_going(tmp_path)
     assert s["machine_stall_misses"] <= 1  # the controller's misses are not put down to the machine
 
 
+def test_a_frozen_simulator_names_its_misses_machine_stalls(tmp_path):
+    # every step misses (the controller sleeps 0.3 s per apex); freezing the simulator for 0.5 s makes
+    # a deadline timer fire >= 0.38 s late, which is what a VM freeze looks like from inside
+    launch, p = start_stack(tmp_path, steps=10, record=False, sim_params={"lockstep": True},
+                            ctl_params={"test_stall": 0.3})
+    try:
+        wait_progress(p["progress"], 3)
+        sim = next(x for x in launch.procs if x.name == "sim")
+        os.killpg(sim.popen.pid, signal.SIGSTOP)
+        time.sleep(0.5)
+        os.killpg(sim.popen.pid, signal.SIGCONT)
+        sim.popen.wait(120)
+    finally:
+        launch.stop()
+    s = read_json(p["sim"])
+    assert s["steps"] == 10 and s["deadline_misses"] == 10
+    assert 1 <= s["machine_stall_misses"] <= 3 and s["timer_lateness_max_ms"] >= 380
+
+
 def test_slow_solve_is_answered_by_the_controllers_fallback_in_time(tmp_path):
     # the watchdog answers at the deadline minus the transport margin: 80 ms covers this VM's usual freezes
     s = demo(tmp_path, steps=5, lockstep=True, controller_params={"test_solve_delay": 0.5, "transport_margin": 0.08})
