@@ -130,7 +130,7 @@ class SlipSim(Node):
         self.create_subscription(Float64MultiArray, "/slip/perturb", self.on_perturb, QOS)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
         self.latency = Rolling(100_000)
-        self.timer_lateness = Rolling(100_000)  # how late our own timers fire: the machine's scheduling floor
+        self.timer_lateness = Rolling(10_000)  # how late our own timers fire: the machine's scheduling floor
         self.stall_threshold = float(g("stall_threshold"))
         self.machine_stall_misses = 0
         self._event_due = 0.0
