@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .files import default_models_dir
 from .params import PAPER_2D, PAPER_THETA0
 
 
@@ -95,11 +96,10 @@ def format_section(name: str, res: dict) -> str:
 
 def bench_surrogate(repeat: int = 2000) -> dict:
     """Return per-point prediction time (us) in a batch of 64 and single-point call time per model."""
-    import os
 
     from .training import load_model
 
-    models = os.environ.get("SLIP_MODELS", "models")
+    models = default_models_dir()
     out: dict = {}
     rng = np.random.default_rng(0)
     u = rng.uniform(0.1, 1.0, (64, 1))
@@ -172,12 +172,11 @@ def _scipy_exact_baseline():
 
 def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat: int = 5) -> dict:
     """Return solve-time percentiles (ms) per controller, with same-run baselines and ratios."""
-    import os
 
     from .controllers import CONTROLLER_NAMES, make_controller
     from .evaluation import initial_conditions
 
-    models = os.environ.get("SLIP_MODELS", "models")
+    models = default_models_dir()
     ics = initial_conditions()
     rng = np.random.default_rng(0)
     out: dict = {}
@@ -325,8 +324,7 @@ def bench_ros(args=None) -> dict:
 
     steps = getattr(args, "ros_steps", None) or 1000
     rtf = getattr(args, "ros_real_time_factor", None) or 1.0
-    root = os.environ.get("SLIP_ROOT", os.getcwd())
-    models = os.environ.get("SLIP_MODELS", os.path.join(root, "models"))
+    models = default_models_dir()
     tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
     out: dict = {"steps_per_run": steps, "real_time_factor": rtf}
     out["machine_floor"] = bench_machine()  # the same floor without ROS, in the same run
@@ -378,11 +376,9 @@ def bench_ros(args=None) -> dict:
 
 def bench_recording() -> dict:
     """Return the recorder's effect on end-to-end latency (ms), from alternating lockstep runs."""
-    import os
     import tempfile
 
-    root = os.environ.get("SLIP_ROOT", os.getcwd())
-    models = os.environ.get("SLIP_MODELS", os.path.join(root, "models"))
+    models = default_models_dir()
     return _recording_ab(models, tempfile.mkdtemp(prefix="slip-bench-rec-"))
 
 
@@ -392,11 +388,10 @@ SECTIONS.update({"surrogate": bench_surrogate, "controller": bench_controller, "
 
 def bench_deadbeat3d(repeat: int = 300) -> dict:
     """Return timings (ms) of the 3D law read, the run-time controller and the full Newton solve."""
-    import os
 
     from .deadbeat3d import LAW_BOX, Deadbeat3D, DeadbeatController3D
 
-    models = os.environ.get("SLIP_MODELS", "models")
+    models = default_models_dir()
     ctl = DeadbeatController3D.from_dir(models)
     db = Deadbeat3D()
     rng = np.random.default_rng(0)

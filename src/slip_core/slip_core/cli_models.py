@@ -3,17 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import os
 
 from .cli import CliError, _emit
-
-
-def default_models_dir() -> str:
-    """Return $SLIP_MODELS, or models/ under the repository root when run from a checkout."""
-    env = os.environ.get("SLIP_MODELS")
-    if env:
-        return env
-    return "models"
+from .files import default_models_dir
 
 
 def cmd_train(args: argparse.Namespace) -> None:

@@ -36,3 +36,12 @@ def file_sha256(path: str) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def default_models_dir() -> str:
+    """Return the models directory: $SLIP_MODELS, else $SLIP_ROOT/models, else ./models."""
+    env = os.environ.get("SLIP_MODELS")
+    if env:
+        return env
+    root = os.environ.get("SLIP_ROOT")
+    return os.path.join(root, "models") if root else "models"

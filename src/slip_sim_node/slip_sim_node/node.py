@@ -338,13 +338,18 @@ class SlipSim(Node):
         arr.status = [st]
         self.pub_diag.publish(arr)
 
+    def write_summary(self) -> dict:
+        """Write the JSON summary if a path was given; return it."""
+        s = self.summary()
+        if self.summary_path:
+            with open(self.summary_path, "w", encoding="utf-8") as fh:
+                json.dump(s, fh, indent=2)
+        return s
+
     def finish(self) -> None:
         """Publish final diagnostics, write the summary, and stop spinning."""
         self.publish_diagnostics()
-        if self.summary_path:
-            with open(self.summary_path, "w", encoding="utf-8") as fh:
-                json.dump(self.summary(), fh, indent=2)
-        self.get_logger().info(f"done: {json.dumps(self.summary())}")
+        self.get_logger().info(f"done: {json.dumps(self.write_summary())}")
         self.done = True
 
 
@@ -368,9 +373,7 @@ def main(args: list[str] | None = None) -> int:
             while time.monotonic() < end:
                 ex.spin_once(timeout_sec=0.05)
     except (KeyboardInterrupt, ExternalShutdownException):
-        if node.summary_path:
-            with open(node.summary_path, "w", encoding="utf-8") as fh:
-                json.dump(node.summary(), fh, indent=2)
+        node.write_summary()
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
