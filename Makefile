@@ -10,10 +10,10 @@ demo: bootstrap
 	@source ros2_ws/env.sh && slip demo $(ARGS)
 
 test: bootstrap
-	@source ros2_ws/env.sh && ruff check . && python -m pytest $(ARGS)
+	@source ros2_ws/env.sh && ruff check . && lint-imports && python -m pytest $(ARGS)
 
 lint: bootstrap
-	@source ros2_ws/env.sh && ruff check .
+	@source ros2_ws/env.sh && ruff check . && lint-imports
 
 bench: bootstrap
 	@source ros2_ws/env.sh && slip bench $(ARGS)

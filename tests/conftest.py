@@ -29,7 +29,7 @@ def models_dir() -> str:
 
 @pytest.fixture(scope="session")
 def paper():
-    from slip_core.params import PAPER_2D
+    from slip_core.physics.params import PAPER_2D
 
     return PAPER_2D
 

@@ -5,7 +5,7 @@ import os
 import time
 
 from conftest import MODELS, ROOT
-from slip_core.launcher import Launch, read_json, run_demo, wait_for_file
+from slip_core.io.launcher import Launch, read_json, run_demo, wait_for_file
 
 
 def demo(tmp_path, steps=10, controller="nlqr-p2", record=False, **kw):

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from slip_core.analysis import fit_sprinter_gait, fixed_point_2d, linearize_2d
-from slip_core.maps import step
+from slip_core.physics.gaits import fit_sprinter_gait, fixed_point_2d, linearize_2d
+from slip_core.physics.maps import step
 
 
 def test_fixed_point_at_20_degrees(paper):

@@ -13,7 +13,8 @@ import yaml
 from ros_tools import demo, start_stack, wait_progress
 
 from conftest import HELPERS
-from slip_core.bags import BagError, BagWriter, analyze, read_bag, unique_bag_dir
+from slip_core.io.bags import BagError, BagWriter, read_bag, unique_bag_dir
+from slip_core.reports.run_report import analyze
 
 pytestmark = pytest.mark.ros
 

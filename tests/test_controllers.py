@@ -5,10 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from slip_core.controllers import DLQR, make_controller, paper_regulator
-from slip_core.deadbeat import Deadbeat2D
-from slip_core.maps import step, step_batch
-from slip_core.params import PAPER_2D
+from slip_core.control.deadbeat2d import Deadbeat2D
+from slip_core.control.factory import make_controller
+from slip_core.control.lqr import InfiniteHorizonLQR, OneStepLQR
+from slip_core.control.regulator import paper_regulator
+from slip_core.physics.maps import step, step_batch
+from slip_core.physics.params import PAPER_2D
 
 
 @pytest.fixture(scope="module")
@@ -17,14 +19,40 @@ def ctls(models_dir):
     return {n: make_controller(n, models_dir, PAPER_2D) for n in names}
 
 
-def test_dlqr_gain_is_the_one_step_lqr():
+def _linear_cost(c, dx, du):
+    """One-step cost of du at dx on the controller's own linearisation (Bhounsule et al., eq. 5)."""
+    reg = c.reg
+    x_next = reg.x0 + c.A @ dx + c.B @ du
+    return float(reg.cost(x_next[None, :], (reg.u0 + du)[None, :])[0])
+
+
+def test_dlqr_answer_minimises_the_one_step_cost_on_the_linearised_map():
     reg = paper_regulator(PAPER_2D)
-    c = DLQR(reg)
-    q, r = np.diag([1.0, 100.0]), np.array([[0.1]])
-    k = np.linalg.inv(c.B.T @ q @ c.B + r) @ c.B.T @ q @ c.A
-    np.testing.assert_allclose(c.K, k)
-    cmd = c.solve(reg.x0)
-    assert cmd.touchdown_angle == pytest.approx(math.radians(20))
+    c = OneStepLQR(reg)
+    assert c.solve(reg.x0).touchdown_angle == pytest.approx(math.radians(20))
+    for dx in ([0.1, -0.01], [-0.3, 0.02], [0.05, 0.005]):
+        dx = np.asarray(dx)
+        du = c.solve(reg.x0 + dx).touchdown_angle - reg.u0
+        best = _linear_cost(c, dx, du)
+        for h in (1e-3, -1e-3, 1e-2, -1e-2):  # any other angle costs more
+            assert _linear_cost(c, dx, du + h) > best
+
+
+def test_dare_lqr_solves_the_riccati_equation():
+    """P is the cost-to-go: x'Px = x'Qx + u'Ru + x+'Px+ with u = -Kx (the energy mode, eigenvalue 1, is
+    uncontrollable with theta alone, so neither gain drives x to x*: see docs/reproduction.md)."""
+    reg = paper_regulator(PAPER_2D)
+    one, dare = OneStepLQR(reg), InfiniteHorizonLQR(reg)
+    a, b, q, r, p = dare.A, dare.B, dare.Q, dare.R, dare.P
+    riccati = a.T @ p @ a - p - a.T @ p @ b @ np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a) + q
+    assert np.max(np.abs(riccati)) <= 1e-8 * np.max(np.abs(p))
+    assert np.max(np.abs(np.linalg.eigvals(a - b @ dare.K))) <= 1.0 + 1e-9
+    for x in (np.array([0.1, -0.01]), np.array([-0.2, 0.0])):
+        u = -dare.K @ x
+        xn = a @ x + b @ u
+        assert x @ p @ x == pytest.approx(x @ q @ x + u @ r @ u + xn @ p @ xn, rel=1e-9)
+    assert not np.allclose(one.K, dare.K, rtol=1e-3)  # two different laws
+    assert dare.solve(reg.x0).touchdown_angle == pytest.approx(math.radians(20))
 
 
 @pytest.mark.parametrize("name", ["dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat", "nlqr-nn-kd"])
@@ -112,7 +140,7 @@ def test_stiffness_nlqr_uses_stiffness(ctls):
 
 
 def test_model_of_other_parameters_is_refused(models_dir):
-    from slip_core.surrogates import ModelFileError
+    from slip_core.artifacts.manifest import ModelFileError
 
     with pytest.raises(ModelFileError):
         make_controller("nlqr-p2", models_dir, PAPER_2D.with_(mass=90.0))
@@ -121,7 +149,7 @@ def test_model_of_other_parameters_is_refused(models_dir):
 def test_law_interpolation_equals_scipy(models_dir):
     from scipy.interpolate import RegularGridInterpolator
 
-    from slip_core.deadbeat import LAW_NAME_2D, load_law
+    from slip_core.artifacts.laws import LAW_NAME_2D, load_law
 
     law = load_law(LAW_NAME_2D, models_dir, PAPER_2D)
     ref = RegularGridInterpolator((law.grid_vx, law.grid_z), law.controls, bounds_error=False, fill_value=np.nan)

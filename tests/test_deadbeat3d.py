@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from slip_core.deadbeat3d import Deadbeat3D, apply_first_step_policy, rank_analysis
-from slip_core.maps import energy
+from slip_core.control.deadbeat3d import Deadbeat3D, apply_first_step_policy, rank_analysis
+from slip_core.physics.maps import energy
 
 
 @pytest.fixture(scope="module")
@@ -99,8 +99,9 @@ def test_cli_deadbeat_bad_perturbation_is_one_line():
 
 
 def test_runtime_law_is_exact_after_polish(models_dir):
-    from slip_core.deadbeat3d import LAW_BOX, DeadbeatController3D
-    from slip_core.maps import step
+    from slip_core.artifacts.laws import LAW_BOX
+    from slip_core.control.deadbeat3d import DeadbeatController3D
+    from slip_core.physics.maps import step
 
     ctl = DeadbeatController3D.from_dir(models_dir)
     rng = np.random.default_rng(3)
@@ -120,8 +121,8 @@ def test_runtime_law_is_exact_after_polish(models_dir):
 def test_3d_law_file_is_verified(models_dir, tmp_path):
     import shutil
 
-    from slip_core.deadbeat3d import load_law_3d
-    from slip_core.surrogates import ModelFileError
+    from slip_core.artifacts.laws import load_law_3d
+    from slip_core.artifacts.manifest import ModelFileError
 
     d = tmp_path / "m"
     shutil.copytree(models_dir, d)
@@ -136,7 +137,7 @@ def test_3d_law_file_is_verified(models_dir, tmp_path):
 def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
     from ros_tools import demo
 
-    from slip_core.bags import read_bag
+    from slip_core.io.bags import read_bag
 
     s = demo(tmp_path, steps=16, controller="deadbeat", model="3d", initial_vx=-1.0, initial_z=-1.0,
              lockstep=True, record=True, real_time_factor=0.1,  # 10x the deadline: this test is about the law
@@ -153,7 +154,7 @@ def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
 
 
 def test_3d_surrogates_are_accurate(models_dir):
-    from slip_core.training import read_manifest
+    from slip_core.artifacts.manifest import read_manifest
 
     m = read_manifest(models_dir)["models"]
     for name in ("p2-3d", "nn-3d"):
@@ -165,9 +166,9 @@ def test_3d_surrogates_are_accurate(models_dir):
 
 @pytest.mark.parametrize("name", ["nlqr-nn-3d", "nlqr-p2-3d"])
 def test_3d_nlqr_on_a_surrogate_stabilises_a_lateral_push(models_dir, name):
-    from slip_core.controllers import make_controller
-    from slip_core.maps import step
-    from slip_core.params import SPRINTER_3D
+    from slip_core.control.factory import make_controller
+    from slip_core.physics.maps import step
+    from slip_core.physics.params import SPRINTER_3D
 
     ctl = make_controller(name, models_dir, SPRINTER_3D, model="3d")
     x = np.array([0.0, 8.2215, 0.0, 0.2, 0.886])
@@ -181,9 +182,10 @@ def test_3d_nlqr_on_a_surrogate_stabilises_a_lateral_push(models_dir, name):
 
 
 def test_3d_deadbeat_outside_its_domain_falls_back_to_the_surrogate_nlqr(models_dir):
-    from slip_core.deadbeat3d import DeadbeatController3D
+    from slip_core.control.factory import make_controller
+    from slip_core.physics.params import SPRINTER_3D
 
-    ctl = DeadbeatController3D.from_dir(models_dir)
+    ctl = make_controller("deadbeat", models_dir, SPRINTER_3D, model="3d")
     x = ctl.db.x_star.copy()
     x[2] += 0.3  # 30 cm off the lane: no two-step law exists
     c = ctl.solve(x, 0.05)

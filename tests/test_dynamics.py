@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from slip_core.datasets import paper_grid
-from slip_core.failures import Failure
-from slip_core.maps import energy, step, step_batch, trajectory
-from slip_core.params import SPRINTER_3D
-from slip_core.reference import reference_step
+from slip_core.learning.datasets import paper_grid
+from slip_core.physics.failures import Failure
+from slip_core.physics.maps import energy, step, step_batch, trajectory
+from slip_core.physics.params import SPRINTER_3D
+from slip_core.physics.reference import reference_step
 
 
 def test_whole_paper_grid_matches_reference(paper):

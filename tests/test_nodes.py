@@ -11,8 +11,8 @@ import pytest
 from ros_tools import demo, read_json, start_stack, wait_progress
 
 from conftest import HELPERS, MODELS, WS
-from slip_core.bags import read_bag
-from slip_core.launcher import Launch
+from slip_core.io.bags import read_bag
+from slip_core.io.launcher import Launch
 
 pytestmark = pytest.mark.ros
 

@@ -9,9 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from slip_core.datasets import Dataset, paper_dataset
-from slip_core.surrogates import ModelFileError, fit_surrogate, load_surrogate
-from slip_core.training import DEFAULT_SPECS, ModelSpec, load_model, read_manifest, split, train, verify_models
+from slip_core.artifacts.manifest import ModelFileError, read_manifest
+from slip_core.artifacts.registry import verify_models
+from slip_core.artifacts.surrogate import load_model, load_surrogate
+from slip_core.learning.datasets import Dataset, paper_dataset
+from slip_core.learning.estimators import fit_surrogate
+from slip_core.learning.training import DEFAULT_SPECS, ModelSpec, split, train
 
 
 @pytest.fixture(scope="module")

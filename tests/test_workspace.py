@@ -81,11 +81,34 @@ def test_every_message_type_round_trips_between_processes():
 
 
 def test_slip_core_never_imports_rclpy():
-    code = ("import sys, slip_core.cli, slip_core.controllers, slip_core.bags, slip_core.simulation, "
-            "slip_core.training, slip_core.evaluation, slip_core.launcher, slip_core.deadbeat; "
+    code = ("import importlib, pkgutil, sys, slip_core\n"
+            "mods = [m.name for m in pkgutil.walk_packages(slip_core.__path__, 'slip_core.')]\n"
+            "assert len(mods) > 40, mods\n"
+            "[importlib.import_module(m) for m in mods if not m.endswith('__main__')]\n"
             "assert 'rclpy' not in sys.modules, 'rclpy imported'")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+#: What the controller node must not load for a closed-form or surrogate controller: the trainer,
+#: scikit-learn, plotting, progress bars, scipy.stats (Sobol designs).
+OFFLINE_MODULES = ("sklearn", "tqdm", "matplotlib", "scipy.stats", "slip_core.learning", "slip_core.reports")
+
+
+@pytest.mark.parametrize("controller", ["dlqr", "nlqr-p2", "deadbeat"])
+def test_controller_node_import_closure_holds_no_offline_module(controller, models_dir):
+    code = ("import sys\n"
+            "from slip_controller_node import node\n"
+            "from slip_core.control.factory import make_controller\n"
+            "from slip_core.physics.params import PAPER_2D\n"
+            f"ctl = make_controller({controller!r}, {models_dir!r}, PAPER_2D)\n"
+            "ctl.solve([2.5, 1.075])\n"
+            f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {OFFLINE_MODULES!r} "
+            f"or any(m == o or m.startswith(o + '.') for o in {OFFLINE_MODULES!r}))\n"
+            "assert 'rclpy' in sys.modules\n"
+            "print(len(sys.modules)); assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
 
 
 def _mini_workspace(tmp_path):

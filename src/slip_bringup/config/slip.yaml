@@ -21,11 +21,8 @@ slip_controller:
   ros__parameters:
     controller: nlqr-p2         # dlqr | nlqr-p2 | nlqr-gp | nlqr-nn | nlqr-exact | deadbeat | nlqr-*-kd
     model: 2d
-    models_dir: models          # directory with manifest.json
     transport_margin: 0.005     # s, least time reserved for the answer to reach the simulator (the node
                                 # reserves the measured p99 apex delivery delay when that is larger)
-    executor: single            # SingleThreadedExecutor; rclpy 9.1.2's EventsExecutor stops dispatching
-                                # once a peer matches (slip bench --only ros measures it)
     warn_miss_ratio: 0.001
     error_miss_ratio: 0.05
     warn_solve_p99: 0.050       # s

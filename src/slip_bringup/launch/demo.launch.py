@@ -13,6 +13,8 @@ from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from slip_core.artifacts.files import default_models_dir
+
 
 def generate_launch_description() -> LaunchDescription:
     """Return the demo launch description."""
@@ -20,7 +22,7 @@ def generate_launch_description() -> LaunchDescription:
     arg = LaunchConfiguration
     return LaunchDescription([
         DeclareLaunchArgument("controller", default_value="nlqr-p2"),
-        DeclareLaunchArgument("models_dir", default_value=os.environ.get("SLIP_MODELS", "models")),
+        DeclareLaunchArgument("models_dir", default_value=default_models_dir()),
         DeclareLaunchArgument("bag_dir", default_value="bags/launch-run"),
         DeclareLaunchArgument("record", default_value="true"),
         DeclareLaunchArgument("steps", default_value="0"),

@@ -18,8 +18,10 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from slip_core.bags import TOPICS, BagWriter, qos_profiles
-from slip_core.monitoring import freeze_heap
+from slip_core.artifacts.files import default_models_dir
+from slip_core.io.bags import BagWriter, qos_profiles
+from slip_core.runtime.monitoring import freeze_heap
+from slip_core.runtime.topics import TOPICS
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
@@ -36,7 +38,7 @@ class Recorder(Node):
             ("bag_dir", "", ParameterDescriptor(description="bag directory to create (must not exist)")),
             ("run_id", "", ParameterDescriptor(description="run identifier, stored as metadata")),
             ("run_parameters", "{}", ParameterDescriptor(description="JSON of the run's parameters, stored")),
-            ("models_dir", os.environ.get("SLIP_MODELS", "models"),
+            ("models_dir", default_models_dir(),
              ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
             ("ready_path", "", ParameterDescriptor(
                 description="write this file once every slip topic has a matched publisher (launch ordering)")),

@@ -16,7 +16,7 @@ from rcl_interfaces.msg import Log, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from slip_core.bags import BagError, read_raw
+from slip_core.io.bags import BagError, read_raw
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)

@@ -1,7 +1,16 @@
 """slip_core: the pure-Python heart of slip-stack (never imports rclpy).
 
-Modules, one per concept: params, failures, dynamics, maps, analysis, reference,
-surrogates, training, controllers, deadbeat, evaluation, bags, cli.
+Layers, each importing only from those below it (checked by import-linter, see pyproject.toml):
+
+    cli        the ``slip`` command line
+    reports    evaluation, benchmarks, run reports, plots (matplotlib)
+    learning   datasets, estimators, the trainer, law tabulation (scikit-learn, tqdm, scipy.stats)
+    io         MCAP bags, process launching
+    runtime    simulator loop, solve runner, monitoring, topics (logic with a clock, no ROS)
+    control    Command and Controller, one algorithm per module, the factory
+    artifacts  model files, the manifest and its checked load
+    physics    parameters, failure codes, the step map, gaits
+    numerics   finite differences, Newton with continuation, the parallel map
 """
 
 __version__ = "0.1.0"

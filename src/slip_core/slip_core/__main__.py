@@ -2,6 +2,6 @@
 
 import sys
 
-from slip_core.cli import main
+from slip_core.cli.main import main
 
 sys.exit(main())

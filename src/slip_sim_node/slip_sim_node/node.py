@@ -2,8 +2,9 @@
 
 Topics: publishes /slip/apex_state, /slip/step_outcome, /diagnostics; subscribes
 /slip/touchdown_command and /slip/perturb (std_msgs/Float64MultiArray: (dvx, dz) or
-(dx, dvx, dy, dvy, dz), applied at the next apex).  All physics and rules live in
-slip_core.simulation; this node owns the clock and the messages.
+(dx, dvx, dy, dvy, dz), applied at the next apex).  The physics and the rules live in
+slip_core.runtime (Simulator, SimLoop: deadlines, which command counts, machine stalls); this
+node declares parameters, owns the timers and translates messages.
 """
 
 from __future__ import annotations
@@ -23,13 +24,17 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 
-from slip_core.maps import step
-from slip_core.monitoring import Rolling, freeze_heap
-from slip_core.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
-from slip_core.simulation import SimConfig, Simulator
+from slip_core.physics.maps import step
+from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
+from slip_core.runtime import topics
+from slip_core.runtime.monitoring import freeze_heap
+from slip_core.runtime.schedules import parse_perturb_schedule
+from slip_core.runtime.sim_loop import LoopConfig, SimLoop
+from slip_core.runtime.simulation import SimConfig, Simulator
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
-QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.RELIABLE,
+                 history=HistoryPolicy.KEEP_LAST)
 
 
 def _desc(text: str, lo: float | None = None, hi: float | None = None, integer: bool = False) -> ParameterDescriptor:
@@ -89,7 +94,7 @@ class SlipSim(Node):
         model = g("model")
         params = SPRINTER_3D if model == "3d" else PAPER_2D
         if model == "3d":
-            from slip_core.analysis import fit_sprinter_gait
+            from slip_core.physics.gaits import fit_sprinter_gait
 
             gait = fit_sprinter_gait()
             nominal = gait.control()
@@ -114,32 +119,22 @@ class SlipSim(Node):
             perturb_std=(0.0, g("perturb_std_vx"), 0.0, g("perturb_std_vy"), g("perturb_std_z")),
             perturb_seed=g("perturb_seed"))
         self.sim = Simulator(self.cfg)
-        self.schedule = self._parse_schedule(g("perturb_schedule"))
-        self.rtf = float(g("real_time_factor"))
-        self.lockstep = bool(g("lockstep"))
-        self.max_steps = int(g("steps"))
+        loop_cfg = LoopConfig(real_time_factor=float(g("real_time_factor")), lockstep=bool(g("lockstep")),
+                              stall_threshold=float(g("stall_threshold")), max_steps=int(g("steps")))
+        self.loop = SimLoop(self.sim, loop_cfg, parse_perturb_schedule(g("perturb_schedule")))
         self.run_id = g("run_id") or time.strftime("run-%Y%m%d-%H%M%S")
         self.summary_path = g("summary_path")
         self.progress_path = g("progress_path")
         self.wait_for_controller = float(g("wait_for_controller"))
         step(self.sim.state, self.sim.fallback_control(), self.cfg.params)  # compile before any endpoint exists
-        self.pub_apex = self.create_publisher(ApexState, "/slip/apex_state", QOS)
-        self.pub_outcome = self.create_publisher(StepOutcome, "/slip/step_outcome", QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", QOS)
-        self.sub_cmd = self.create_subscription(TouchdownCommand, "/slip/touchdown_command", self.on_command, QOS)
-        self.create_subscription(Float64MultiArray, "/slip/perturb", self.on_perturb, QOS)
+        self.pub_apex = self.create_publisher(ApexState, topics.APEX_STATE, QOS)
+        self.pub_outcome = self.create_publisher(StepOutcome, topics.STEP_OUTCOME, QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
+        self.sub_cmd = self.create_subscription(TouchdownCommand, topics.TOUCHDOWN_COMMAND, self.on_command, QOS)
+        self.create_subscription(Float64MultiArray, topics.PERTURB, self.on_perturb, QOS)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
-        self.latency = Rolling(100_000)
-        self.timer_lateness = Rolling(10_000)  # how late our own timers fire: the machine's scheduling floor
-        self.stall_threshold = float(g("stall_threshold"))
-        self.machine_stall_misses = 0
-        self._event_due = 0.0
-        self.late_commands = 0
         self.done = False
-        self._awaiting: tuple[int, float] | None = None  # (step, deadline wall time)
-        self._received = None
-        self._rejected = False
-        self._apex_wall = 0.0
+        self._event_due = 0.0
         self._event_cb = None
         self._event = self.create_timer(1.0, self._on_event, autostart=False)
         self._t_start = time.monotonic()
@@ -147,19 +142,11 @@ class SlipSim(Node):
         self.settle = float(g("startup_settle"))
         self.expected_subscribers = int(g("expected_subscribers"))
         self._start_timer = self.create_timer(0.05, self._wait_then_start)
-        self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor {self.rtf}, "
-                               f"lockstep {self.lockstep}, steps {self.max_steps or 'unlimited'}")
+        c = self.loop.cfg
+        self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor "
+                               f"{c.real_time_factor}, lockstep {c.lockstep}, steps {c.max_steps or 'unlimited'}")
 
     # ------------------------------------------------------------------ helpers
-    def _parse_schedule(self, text: str) -> dict[int, np.ndarray]:
-        out: dict[int, np.ndarray] = {}
-        for item in filter(None, (s.strip() for s in text.split(","))):
-            parts = [float(v) for v in item.split(":")]
-            if len(parts) not in (3, 6):
-                raise ValueError(f"perturb_schedule item {item!r}: expected step:dvx:dz or step:dx:dvx:dy:dvy:dz")
-            out[int(parts[0])] = np.array(parts[1:])
-        return out
-
     def _one_shot(self, delay: float, cb) -> None:
         """Arm the single event timer to call cb once after delay (s); re-arming replaces it."""
         self._event_cb = cb
@@ -170,7 +157,7 @@ class SlipSim(Node):
 
     def _on_event(self) -> None:
         self._event.cancel()
-        self.timer_lateness.add(max(0.0, self._wall() - self._event_due))
+        self.loop.timer_fired(self._wall(), self._event_due)
         cb, self._event_cb = self._event_cb, None
         if cb is not None:
             cb()
@@ -194,75 +181,49 @@ class SlipSim(Node):
             self.publish_apex()
 
     def publish_apex(self) -> None:
-        """Publish the current apex and arm the deadline."""
-        k = self.sim.step_index
-        if k in self.schedule:
-            self.sim.inject(self.schedule.pop(k))
-            self.sim._maybe_perturb()
-        a = self.sim.apex()
-        now = self.get_clock().now()
-        self._apex_wall = now.nanoseconds * 1e-9
-        wall_budget = a.budget / self.rtf
-        deadline_ns = now.nanoseconds + int(wall_budget * 1e9)
+        """Publish the current apex and arm its deadline."""
+        now_ns = self.get_clock().now().nanoseconds
+        p = self.loop.publish_apex(now_ns * 1e-9)
+        a = p.apex
+        deadline_ns = now_ns + int(p.delay * 1e9)
         msg = ApexState()
-        msg.header.stamp = now.to_msg()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(now_ns, 1_000_000_000)
         msg.header.frame_id = "world"
         msg.step = a.step
         msg.run_id = self.run_id
         msg.x, msg.vx, msg.y, msg.vy, msg.z = (float(v) for v in a.state)
         msg.deadline.sec, msg.deadline.nanosec = divmod(deadline_ns, 1_000_000_000)
         msg.time_to_touchdown = a.time_to_touchdown
-        self._awaiting = (a.step, deadline_ns * 1e-9)
-        self._received, self._rejected = None, False
         self.pub_apex.publish(msg)
-        self._one_shot(wall_budget, self.on_deadline)
+        self._one_shot(p.delay, self.on_deadline)
 
     def on_command(self, msg: TouchdownCommand) -> None:
-        """Accept the step's first valid command received before its deadline."""
+        """Hand a command to the loop; log why it is not taken."""
         now = self._wall()
         try:
             control = (float(msg.touchdown_angle), float(msg.azimuth), float(msg.stiffness_compression),
                        float(msg.stiffness_decompression))
-            step = int(msg.step)
+            step_k = int(msg.step)
         except (TypeError, ValueError):
-            self._rejected = True
+            self.loop.on_malformed_command()
             return
-        if self._awaiting is None or step < self._awaiting[0]:
-            self.late_commands += 1
-            self.get_logger().warn(f"late command for step {step} (current {self.sim.step_index}) ignored")
-            return
-        if self._received is not None:
-            return  # already have this step's command
-        reason = self.sim.check(step, control)
-        if reason:
-            self._rejected = True
-            self.get_logger().warn(f"step {self.sim.step_index}: command rejected: {reason}")
-            return
-        if now > self._awaiting[1]:
-            self.late_commands += 1
-            return
-        latency = now - self._apex_wall
-        self._received = (control, msg.controller, latency)
-        self.latency.add(latency)
-        if self.lockstep:
+        v = self.loop.on_command(now, step_k, control, msg.controller)
+        if v.reason and v.late:
+            self.get_logger().warn(f"{v.reason}: ignored")
+        elif v.reason:
+            self.get_logger().warn(f"step {self.sim.step_index}: command rejected: {v.reason}")
+        if v.step_now:
             self._one_shot(0.0, self.on_deadline)
 
     def on_deadline(self) -> None:
-        """Apply the received command (or the fallback), publish the outcome, schedule the next apex."""
-        if self._awaiting is None:
+        """Step with what the loop took, publish the outcome, schedule the next apex."""
+        r = self.loop.on_deadline(self._wall())
+        if r is None:
             return
-        deadline = self._awaiting[1]
-        self._awaiting = None
-        if self._received is not None:
-            control, controller, latency = self._received
-            out = self.sim.advance(control, controller, self._rejected, latency)
-        else:
-            out = self.sim.advance(None, "", self._rejected)
-            late = self._wall() - deadline
-            stall = ""
-            if late >= self.stall_threshold:
-                self.machine_stall_misses += 1
-                stall = f" (machine stall: this deadline timer itself fired {late * 1e3:.0f} ms late)"
+        out = r.outcome
+        if out.deadline_missed:
+            stall = (f" (machine stall: this deadline timer itself fired {r.timer_late * 1e3:.0f} ms late)"
+                     if r.machine_stall else "")
             self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}{stall}")
         self.publish_outcome(out)
         if self.progress_path:
@@ -271,14 +232,10 @@ class SlipSim(Node):
         if out.failure:
             self.get_logger().warn(f"step {out.step}: fell ({out.failure.name})"
                                    + ("; reset to the initial state" if out.reset else ""))
-        if self.sim.stopped or (self.max_steps and self.sim.step_index >= self.max_steps):
+        if r.next_delay is None:
             self.finish()
             return
-        if self.lockstep:
-            delay = 0.0
-        else:
-            delay = self._apex_wall + out.duration / self.rtf - self._wall()
-        self._one_shot(delay, self.publish_apex)
+        self._one_shot(r.next_delay, self.publish_apex)
 
     def publish_outcome(self, out) -> None:
         """Publish a StepOutcome for one step."""
@@ -309,29 +266,14 @@ class SlipSim(Node):
 
     # ------------------------------------------------------------------ health / exit
     def summary(self) -> dict:
-        """Return the run's counts and command-latency percentiles (ms)."""
-        c = dict(self.sim.counts)
-        ms = lambda v: None if not math.isfinite(v) else v * 1e3  # noqa: E731
-        c.update(run_id=self.run_id, late_commands=self.late_commands,
-                 latency_p50_ms=ms(self.latency.percentile(50)), latency_p99_ms=ms(self.latency.percentile(99)),
-                 latency_max_ms=ms(self.latency.max) if self.latency.count else None,
-                 latency_n=self.latency.count, machine_stall_misses=self.machine_stall_misses,
-                 timer_lateness_p50_ms=ms(self.timer_lateness.percentile(50)),
-                 timer_lateness_p99_ms=ms(self.timer_lateness.percentile(99)),
-                 timer_lateness_max_ms=ms(self.timer_lateness.max) if self.timer_lateness.count else None,
-                 final_state=[float(v) for v in self.sim.state],
-                 latency_ms_last=[round(v * 1e3, 4) for v in list(self.latency.values)[-1000:]])
-        return c
+        """Return the run's counts and command-latency / timer-lateness percentiles (ms)."""
+        return {"run_id": self.run_id, **self.loop.summary()}
 
     def publish_diagnostics(self) -> None:
         """Publish the simulator's counters on /diagnostics."""
         s = self.summary()
-        st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id)
-        n = max(1, s["steps"])
-        ratio = s["deadline_misses"] / n
-        st.level = DiagnosticStatus.ERROR if ratio > 0.05 else (DiagnosticStatus.WARN if s["deadline_misses"]
-                                                                else DiagnosticStatus.OK)
-        st.message = f"{s['steps']} steps, {s['falls']} falls, {s['deadline_misses']} deadline misses"
+        level, message = self.loop.level()
+        st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id, level=bytes([level]), message=message)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items() if k not in ("final_state", "latency_ms_last")]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -1,0 +1,68 @@
+"""What every verb shares: the one-line error, JSON/text output, and the physical-parameter options."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+
+import numpy as np
+
+from ..physics.params import PAPER_2D, SPRINTER_3D, SlipParams
+
+
+class CliError(Exception):
+    """An error to be reported as one line, exit status 2."""
+
+
+
+def emit(args: argparse.Namespace, data: dict, text: Callable[[dict], str]) -> None:
+    """Print data as JSON (with --json; NaN becomes null) or as the text text(data) gives."""
+    if getattr(args, "json", False):
+        json.dump(jsonable(data), sys.stdout, indent=2, allow_nan=False)
+        sys.stdout.write("\n")
+    else:
+        print(text(data))
+
+
+
+def jsonable(o):
+    """Return o with numpy values and non-finite floats made JSON-able (NaN/inf -> None)."""
+    if isinstance(o, dict):
+        return {str(k): jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return jsonable(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        f = float(o)
+        return f if math.isfinite(f) else None
+    if isinstance(o, np.integer):
+        return int(o)
+    return o
+
+
+
+def params_from(args: argparse.Namespace) -> SlipParams:
+    """Return the model's SlipParams with the --mass/--leg-length/--stiffness/--gravity overrides."""
+    base = SPRINTER_3D if getattr(args, "model", "2d") == "3d" else PAPER_2D
+    changes = {}
+    for field in ("mass", "leg_length", "stiffness", "gravity"):
+        v = getattr(args, field, None)
+        if v is not None:
+            changes[field] = v
+    try:
+        return base.with_(**changes)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
+
+def add_params(p: argparse.ArgumentParser) -> None:
+    """Add the physical-parameter options to a verb's parser."""
+    p.add_argument("--mass", type=float, help="body mass, kg (default: the model's)")
+    p.add_argument("--leg-length", dest="leg_length", type=float, help="leg rest length l0, m")
+    p.add_argument("--stiffness", type=float, help="nominal leg stiffness k, N/m")
+    p.add_argument("--gravity", type=float, help="gravity, m/s^2")

@@ -1,0 +1,104 @@
+"""``slip deadbeat`` and ``slip deadbeat-domain``: Carver et al.'s 3D two-step deadbeat control."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import numpy as np
+
+from .common import CliError, emit
+
+NAMES = ("x", "vx", "y", "vy", "z")
+
+
+def parse_perturbations(items: list[str] | None) -> np.ndarray:
+    """Return the 5-vector of 'name=value' perturbations (names x, vx, y, vy, z)."""
+    d = np.zeros(5)
+    for it in items or []:
+        name, _, value = it.partition("=")
+        if name not in NAMES or not value:
+            raise CliError(f"perturbation {it!r}: expected NAME=VALUE with NAME one of {', '.join(NAMES)}")
+        try:
+            d[NAMES.index(name)] += float(value)
+        except ValueError:
+            raise CliError(f"perturbation {it!r}: {value!r} is not a number") from None
+    return d
+
+
+def cmd_deadbeat(args: argparse.Namespace) -> None:
+    """Solve the N-step schedule for a perturbed apex and simulate it on the exact map."""
+    from ..control.deadbeat3d import Deadbeat3D, rank_analysis
+
+    if args.model != "3d":
+        raise CliError("the two-step deadbeat framework is for --model 3d (the 2D law is `slip train --deadbeat`)")
+    d = parse_perturbations(args.perturb)
+    db = Deadbeat3D(lane_y=args.lane_y)
+    x0 = db.x_star.copy()
+    x0[2] = 0.0
+    x0 = x0 + d
+    s = db.solve(x0, args.synergy, args.criteria)
+    out = s.to_dict()
+    out.update(synergy=args.synergy, criteria=args.criteria, initial_apex=dict(zip(NAMES, x0.tolist())),
+               reference_apex=dict(zip(NAMES, db.x_star.tolist())), step_length=db.step_length)
+    if args.rank:
+        r = rank_analysis(db)
+        out["rank_analysis"] = {k: v for k, v in r.items() if k != "jacobian_r1"}
+
+    def text(o):
+        if not o["ok"]:
+            return f"no deadbeat schedule: {o['reason']} (outside the law's domain)"
+        lines = [f"{o['synergy']} / {o['criteria']}: solved in {o['solve_time_ms']:.1f} ms "
+                 f"({o['newton_iterations']} Newton iterations, {o['continuation_steps']} continuation steps)"]
+        for r in o["steps"]:
+            lines.append(f"  step {r['step']}: theta {np.degrees(r['touchdown_angle']):8.4f} deg  phi "
+                         f"{np.degrees(r['azimuth']):8.4f} deg  k_c {r['stiffness_compression']:9.1f}  "
+                         f"k_d {r['stiffness_decompression']:9.1f} N/m   apex error {r['apex_error']:.3e}")
+        if "rank_analysis" in o:
+            ra = o["rank_analysis"]
+            lines.append(f"  rank d r1/du = {ra['rank_dr1_du']} (5 needed), rank d r2/du = {ra['rank_dr2_du']}")
+        return "\n".join(lines)
+
+    emit(args, out, text)
+    if not s.ok:
+        raise CliError(s.reason)
+
+
+def cmd_domain(args: argparse.Namespace) -> None:
+    """Sweep a slice of initial (x, y) perturbations, write the PNG and the data."""
+    from ..reports.domain import domain_map
+    from ..reports.plots import plot_domain
+
+    res = domain_map(args.synergy, args.criteria, args.x_range, args.y_range, args.n, progress=not args.json)
+    os.makedirs(args.out, exist_ok=True)
+    npz = os.path.join(args.out, f"deadbeat_domain_{args.synergy}.npz")
+    np.savez(npz, **{k: v for k, v in res.items() if isinstance(v, np.ndarray)})
+    png = plot_domain(res, os.path.join(args.out, f"deadbeat_domain_{args.synergy}.png"))
+    ok = np.isfinite(res["distance"])
+    d = {"png": png, "data": npz, "points": int(ok.size), "in_domain": int(ok.sum()),
+         "max_distance": float(np.nanmax(res["distance"])) if ok.any() else None}
+    emit(args, d, lambda d: f"{d['in_domain']}/{d['points']} slice points admit a law; wrote {d['png']}, "
+                             f"{d['data']}")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the deadbeat verbs."""
+    p = sub.add_parser("deadbeat", help="solve a 3D two-step deadbeat schedule (Carver et al.)")
+    p.add_argument("--model", choices=("2d", "3d"), default="3d")
+    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1")
+    p.add_argument("--criteria", choices=("trajectory", "path", "compass"), default="trajectory")
+    p.add_argument("--perturb", action="append", metavar="NAME=VALUE", help="apex perturbation, e.g. vy=0.05")
+    p.add_argument("--lane-y", type=float, default=0.0, help="reference lane y* (a lane change), m")
+    p.add_argument("--rank", action="store_true", help="also report the rank argument (Appendix B)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_deadbeat)
+
+    p = sub.add_parser("deadbeat-domain", help="domain map of a 3D deadbeat law over an (x, y) slice (Fig. 7/9)")
+    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1")
+    p.add_argument("--criteria", choices=("trajectory", "path"), default="trajectory")
+    p.add_argument("--x-range", type=float, nargs=2, default=(-1.0, 1.0), metavar=("LO", "HI"))
+    p.add_argument("--y-range", type=float, nargs=2, default=(-0.6, 0.6), metavar=("LO", "HI"))
+    p.add_argument("--n", type=int, default=41, help="grid points per axis")
+    p.add_argument("--out", default="out/deadbeat")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_domain)

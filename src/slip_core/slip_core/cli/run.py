@@ -1,0 +1,85 @@
+"""``slip demo``: run the simulator and a controller (and the recorder) as separate processes."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import yaml
+
+from .common import CliError, emit
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    """Run the demo and print its summary."""
+    from ..artifacts.files import default_models_dir
+    from ..io.launcher import run_demo
+
+    root = os.environ.get("SLIP_ROOT", os.getcwd())
+    run_id = args.run_id or time.strftime(f"{args.controller}-%Y%m%d-%H%M%S")
+    z = args.initial_z if args.initial_z is not None else (1.075 if args.model == "2d" else 0.886)
+    vx = args.initial_vx if args.initial_vx is not None else (2.5 if args.model == "2d" else 8.2215)
+    opts = {"run_id": run_id, "controller": args.controller, "model": args.model, "steps": args.steps,
+            "initial_vx": vx, "initial_z": z, "models_dir": args.models_dir or default_models_dir(),
+            "record": not args.no_record, "bags_dir": args.bags_dir or os.path.join(root, "bags"),
+            "run_dir": os.path.join(args.logs_dir or os.path.join(root, "out", "runs"), run_id),
+            "real_time_factor": args.real_time_factor, "lockstep": args.lockstep,
+            "sim_params": _kv(args.sim_param), "controller_params": _kv(args.controller_param)}
+    if args.push:
+        opts["sim_params"]["perturb_schedule"] = ",".join(
+            f"{p.split(':')[0]}:0:0:0:{p.split(':')[1]}:0" if args.model == "3d" else p for p in args.push)
+    if args.lane_change:
+        opts["controller_params"]["lane_change"] = ",".join(args.lane_change)
+    try:
+        s = run_demo(opts, progress=not args.json)
+    except (RuntimeError, FileNotFoundError) as e:
+        raise CliError(str(e)) from None
+
+    def f(v, unit=" ms"):
+        return "n/a" if v is None else f"{v:.3f}{unit}"
+
+    emit(args, s, lambda s: (
+        f"run {s['run_id']}: {s['controller']} ({s['model']}){'  [interrupted]' if s['interrupted'] else ''}\n"
+        f"  steps {s['steps']}   falls {s['falls']}   deadline misses {s['deadline_misses']}   "
+        f"fallbacks {s['fallbacks']} (sim {s['sim_fallbacks']}, controller {s['controller_fallbacks']})   "
+        f"rejected {s['rejected']}\n"
+        f"  solve time p50 {f(s['solve_p50_ms'])}  p99 {f(s['solve_p99_ms'])}\n"
+        f"  end-to-end latency (apex published -> command received) p50 {f(s['latency_p50_ms'])}  "
+        f"p99 {f(s['latency_p99_ms'])}  max {f(s['latency_max_ms'])}\n"
+        f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
+        f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
+        f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))
+
+
+def _kv(items: list[str] | None) -> dict:
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise CliError(f"parameter {it!r} must be NAME=VALUE")
+        k, v = it.split("=", 1)
+        out[k] = yaml.safe_load(v)  # typed like a ROS parameter: 0.5 -> float, true -> bool
+    return out
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the demo verb."""
+    p = sub.add_parser("demo", help="run simulator + controller (+ recorder) as ROS 2 processes")
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--controller", default="nlqr-p2")
+    p.add_argument("--model", choices=("2d", "3d"), default="2d")
+    p.add_argument("--initial-vx", type=float)
+    p.add_argument("--initial-z", type=float)
+    p.add_argument("--no-record", action="store_true", help="do not record a bag")
+    p.add_argument("--real-time-factor", type=float, default=1.0)
+    p.add_argument("--lockstep", action="store_true", help="step as fast as the controller answers")
+    p.add_argument("--run-id")
+    p.add_argument("--models-dir")
+    p.add_argument("--bags-dir")
+    p.add_argument("--logs-dir")
+    p.add_argument("--push", action="append", metavar="STEP:DVY", help="3D: lateral push (m/s) at an apex")
+    p.add_argument("--lane-change", action="append", metavar="STEP:Y", help="3D: move the reference lane to Y (m)")
+    p.add_argument("--sim-param", action="append", metavar="NAME=VALUE", help="extra simulator parameter")
+    p.add_argument("--controller-param", action="append", metavar="NAME=VALUE", help="extra controller parameter")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_demo)

@@ -1,0 +1,1 @@
+"""Controllers: the answer type and protocol (command), one algorithm per module, the factory."""

@@ -1,0 +1,127 @@
+"""The one place that knows every controller: names, how each is built, and its declared fallback.
+
+Every controller answers ``solve(state, budget_s)`` with a :class:`~slip_core.control.command.Command`
+and never raises for a bad state (see :class:`~slip_core.control.command.Controller`).
+
+- ``dlqr``: one-step LQR on the map linearised at the fixed point (Bhounsule et al. 3.2.1);
+  ``dlqr-dare``: the infinite-horizon (Riccati) LQR on the same linearisation.
+- ``nlqr-<model>``: one-step NLQR (eq. 5) on a surrogate; ``nlqr-exact`` on the exact map.
+  Fallback: ``dlqr``.
+- ``deadbeat``: the offline law of :mod:`slip_core.control.deadbeat2d` read by interpolation;
+  fallback ``nlqr-nn-kd`` outside the law's domain.
+- 3D model: ``deadbeat`` (law, online Newton, then ``nlqr-nn-3d``), ``nlqr-p2-3d``, ``nlqr-nn-3d``
+  (fallback: the reference gait's control).
+
+Loading a controller imports only the run-time layers: no scikit-learn, tqdm, matplotlib or trainer.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+from ..artifacts.surrogate import load_model
+from ..physics.params import SPRINTER_3D, SlipParams
+from .command import Command, Controller
+from .lqr import InfiniteHorizonLQR, OneStepLQR
+from .nlqr import (
+    EXACT_SEARCH,
+    NLQR,
+    SURROGATE_SEARCH,
+    SURROGATE_SEARCH_2U,
+    SprinterNLQR,
+    exact_predictor,
+    surrogate_predictor,
+)
+from .reference import ConstantControl
+from .regulator import paper_regulator
+
+CONTROLLER_NAMES = ("dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat",
+                    "nlqr-p2-kd", "nlqr-gp-kd", "nlqr-nn-kd", "dlqr-dare")
+CONTROLLER_NAMES_3D = ("deadbeat", "nlqr-p2-3d", "nlqr-nn-3d")
+#: The fallback each 2D controller declares (``None``: it has none, it is a closed-form law).
+FALLBACKS = {"dlqr": None, "dlqr-dare": None, "deadbeat": "nlqr-nn-kd",
+             **{n: "dlqr" for n in CONTROLLER_NAMES if n.startswith("nlqr-")}}
+
+
+def make_controller(name: str, models_dir: str, params: SlipParams, stall: float = 0.0,
+                    enforce_touchdown: bool = True, model: str = "2d") -> Controller:
+    """Return the named controller with its fallbacks, loading (and verifying) its models from models_dir.
+
+    ``stall`` (s) is a test hook: the controller sleeps that long in every solve.
+    ``enforce_touchdown=False`` gives the paper's box-only constraint set.
+    """
+    ctl = _make_3d(name, models_dir) if model == "3d" else _make_2d(name, models_dir, params, enforce_touchdown)
+    return Stalling(ctl, stall) if stall > 0 else ctl
+
+
+def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: bool) -> Controller:
+    def reg_for(names=("touchdown_angle",)):
+        return paper_regulator(params, names, enforce_touchdown=enforce_touchdown)
+
+    if name == "dlqr":
+        return OneStepLQR(reg_for())
+    if name == "dlqr-dare":
+        return InfiniteHorizonLQR(reg_for())
+    if name == "deadbeat":
+        from .deadbeat2d import DeadbeatController
+
+        fallback = _make_2d(FALLBACKS["deadbeat"], models_dir, params, enforce_touchdown)
+        return DeadbeatController.from_dir(models_dir, params, fallback)
+    if name == "nlqr-exact":
+        reg = reg_for()
+        return NLQR(reg, name, exact_predictor(reg), lambda s: True, EXACT_SEARCH, fallback=OneStepLQR(reg))
+    if name in CONTROLLER_NAMES and name.startswith("nlqr-"):
+        model_name = name[len("nlqr-"):]
+        model = load_model(model_name, models_dir, params)
+        if model.state_names != ("vx", "z"):
+            raise ValueError(f"model {model_name} is not a 2D (vx, z) model")
+        reg = reg_for(model.control_names)
+        search = SURROGATE_SEARCH if len(model.control_names) == 1 else SURROGATE_SEARCH_2U
+        return NLQR(reg, name, surrogate_predictor(model), lambda s: model.in_domain(s, margin=0.1), search,
+                    fallback=OneStepLQR(reg_for()))
+    raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLER_NAMES)}")
+
+
+def _make_3d(name: str, models_dir: str) -> Controller:
+    from ..physics.gaits import fit_sprinter_gait
+
+    if name == "deadbeat":
+        from .deadbeat3d import DeadbeatController3D
+
+        return DeadbeatController3D.from_dir(models_dir, nlqr=_make_3d("nlqr-nn-3d", models_dir))
+    if name in ("nlqr-p2-3d", "nlqr-nn-3d"):
+        return SprinterNLQR(load_model(name[len("nlqr-"):], models_dir, SPRINTER_3D), name, fit_sprinter_gait())
+    raise ValueError(f"the 3D model runs {', '.join(CONTROLLER_NAMES_3D)}, not {name!r}")
+
+
+def fallback_for(model: str, params: SlipParams) -> Controller:
+    """Return the fallback the controller node publishes when a solve cannot answer in time.
+
+    2D: the one-step LQR (closed form, microseconds).  3D: the sprinter's reference control.
+    """
+    if model == "3d":
+        from ..physics.gaits import fit_sprinter_gait
+
+        g = fit_sprinter_gait()
+        return ConstantControl(g.control(), g.state())
+    return OneStepLQR(paper_regulator(params))
+
+
+class Stalling:
+    """Test hook: wraps a controller and sleeps ``stall`` seconds inside every solve."""
+
+    def __init__(self, inner: Controller, stall: float) -> None:
+        self.inner, self.stall, self.name = inner, stall, inner.name
+
+    def reset(self) -> None:
+        """Reset the wrapped controller."""
+        self.inner.reset()
+
+    def solve(self, state, budget: float = math.inf) -> Command:
+        """Sleep ``stall`` s, then solve (the command is late by construction)."""
+        t0 = time.perf_counter()
+        time.sleep(self.stall)
+        c = self.inner.solve(state, budget)
+        return replace(c, solve_time=time.perf_counter() - t0)

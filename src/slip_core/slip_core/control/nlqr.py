@@ -1,0 +1,174 @@
+"""One-step nonlinear quadratic regulator (Bhounsule et al., eq. 5) on a model of the step map.
+
+The model is a surrogate (``surrogate_predictor``) or the exact map (``exact_predictor``).  The
+solver evaluates a batch of candidate controls in one model call, then zooms: each stage re-grids
+the neighbourhood of the best candidate (one cell either side) with the same number of points, so
+the resolution shrinks geometrically while the time stays fixed and predictable; the previous
+step's answer is added as a candidate (warm start).  A narrow feasible window of the exact map
+(0.6 deg at (1.0, 0.95)) is found because the first grid is finer than it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..physics.maps import CONTROL_NAMES, step_batch
+from ..physics.params import RegulatorWeights
+from .command import Command, Controller, as_fallback
+from .reference import ConstantControl
+from .regulator import Regulator, valid_state
+
+
+@dataclass(frozen=True)
+class ZoomSearch:
+    """Batched grid search with zoom refinement over a box of controls.
+
+    ``points[k]`` candidates per control dimension at stage k; after each stage the box shrinks
+    to one cell either side of the best candidate.  The first grid sets robustness (it must be
+    finer than the narrowest feasible window), the later ones only resolution.
+    """
+
+    points: tuple[int, ...] = (128, 32, 32)
+
+    def run(self, evaluate, reg: Regulator, t0: float, budget: float, warm: np.ndarray | None,
+            bounds: np.ndarray | None = None):
+        """Return (u, x_pred, cost, stages_done) minimising reg.cost over evaluate's predictions."""
+        box = reg.bounds if bounds is None else bounds
+        lo, hi = box[:, 0].copy(), box[:, 1].copy()
+        if warm is not None and not (np.all(warm >= lo) and np.all(warm <= hi)):
+            warm = None
+        nu = lo.size
+        best_u, best_x, best_j = None, None, math.inf
+        done = 0
+        for stage, n in enumerate(self.points):
+            if nu == 1:
+                grid = np.linspace(lo[0], hi[0], n)[:, None]
+            else:
+                axes = [np.linspace(lo[i], hi[i], n) for i in range(nu)]
+                grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, nu)
+            if stage == 0 and warm is not None:
+                grid = np.vstack([grid, warm[None, :]])
+            x_next, feasible = evaluate(grid)
+            j = reg.cost(x_next, grid)
+            j[~feasible] = math.inf
+            k = int(np.argmin(j))
+            if j[k] < best_j:
+                best_u, best_x, best_j = grid[k].copy(), x_next[k].copy(), float(j[k])
+            done += 1
+            if best_u is None or not math.isfinite(best_j):
+                break  # nothing feasible: zooming cannot help
+            elapsed = time.perf_counter() - t0
+            if elapsed * (stage + 2) / (stage + 1) > budget:
+                break  # one more stage would likely overrun the budget: keep the best so far
+            cell = (hi - lo) / (n - 1)
+            lo = np.maximum(box[:, 0], best_u - cell)
+            hi = np.minimum(box[:, 1], best_u + cell)
+        return best_u, best_x, best_j, done
+
+
+class NLQR:
+    """One-step NLQR on a model of the step map, with a declared fallback for states it cannot answer."""
+
+    def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch,
+                 fallback: Controller, state_size: int = 2) -> None:
+        self.reg, self.name, self.search = reg, name, search
+        self.state_size = state_size
+        self._predict = predict  # (state, controls (N, n_u)) -> (x_next (N, n_x), feasible (N,))
+        self._in_domain = domain_check
+        self.fallback = fallback
+        self._warm: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._warm = None
+
+    def solve(self, state, budget: float = math.inf) -> Command:
+        """Return the NLQR command for the apex state, or the declared fallback's (with the reason)."""
+        t0 = time.perf_counter()
+        s = valid_state(state, self.state_size)
+        if s is None:
+            return as_fallback(self.fallback, state, self.name, "non-finite or invalid state", t0, budget)
+        if not self._in_domain(s):
+            return as_fallback(self.fallback, s, self.name, "state outside the model's training domain", t0, budget)
+        box = self.reg.bounds_for(s[-1])
+        if box is None:
+            return as_fallback(self.fallback, s, self.name, "no touchdown angle reaches the ground from this apex",
+                               t0, budget)
+        u, x_pred, j, done = self.search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, self._warm,
+                                             box)
+        if u is None or not math.isfinite(j):
+            return as_fallback(self.fallback, s, self.name, "no feasible control found", t0, budget)
+        self._warm = u
+        n = len(self.search.points)
+        reason = f"budget: best of {done} of {n} search stages" if done < n else ""
+        return self.reg.command(self.name, u, x_pred, j, t0, reason=reason)
+
+
+def surrogate_predictor(model):
+    """Return predict(state, controls) -> (x_next, feasible) for a 2D surrogate (feasible where finite)."""
+
+    def predict(state, controls):
+        x = model.predict_controls(state, controls)
+        return x, np.all(np.isfinite(x), axis=1)
+
+    return predict
+
+
+def exact_predictor(reg: Regulator):
+    """Return predict(state, controls) -> (x_next, success) on the exact map (serial batch)."""
+    params = reg.params
+
+    def predict(state, controls):
+        n = controls.shape[0]
+        states = np.broadcast_to(state, (n, 2))
+        res = step_batch(states, reg.full(controls), params, parallel=False)
+        return res.apex_2d, res.codes == 0
+
+    return predict
+
+
+def surrogate_predictor_3d(model, lane: list[float]):
+    """Return predict(apex (x, vx, y, vy, z), controls) -> ((vx, y - lane, vy, z) next, feasible) for a 3D surrogate."""
+
+    def predict(state, controls):
+        out = model.predict_controls(state[[1, 3, 4]], controls)  # (dx, vx, dy, vy, z)
+        nxt = np.column_stack([out[:, 1], state[2] + out[:, 2] - lane[0], out[:, 3], out[:, 4]])
+        return nxt, np.all(np.isfinite(nxt), axis=1)
+
+    return predict
+
+
+#: Surrogate NLQR: 128 candidates (0.43 deg apart), then 2 x 32: resolution ~0.002 deg.
+SURROGATE_SEARCH = ZoomSearch(points=(128, 32, 32))
+#: Two controls (theta, k_d): 16 x 16, then 4 x (8 x 8): ~0.03 deg and ~7 N/m.
+SURROGATE_SEARCH_2U = ZoomSearch(points=(16, 8, 8, 8, 8))
+#: Exact NLQR: 160 candidates first (0.35 deg apart, finer than the narrowest feasible window,
+#: 0.6 deg at (1.0, 0.95)), then 3 x 16: resolution ~1e-3 deg.
+EXACT_SEARCH = ZoomSearch(points=(160, 16, 16, 16))
+#: 3D NLQR weights on (vx, y, vy, z): the paper's 1 and 100 per unit of speed and of length.
+Q_3D = (1.0, 100.0, 1.0, 100.0)
+#: Four controls: 8^4 candidates, then 3 x 5^4.
+SURROGATE_SEARCH_4U = ZoomSearch(points=(8, 5, 5, 5))
+
+
+class SprinterNLQR(NLQR):
+    """One-step NLQR of the 3D sprinter on a 3D surrogate (controls theta, phi, k_c, k_d), regulating to a lane."""
+
+    def __init__(self, model, name: str, gait) -> None:
+        dom = model.domain
+        bounds = np.array([dom[3], dom[4], dom[5], dom[6]])  # the controls' training box
+        reg = Regulator(gait.params, np.array([gait.apex_speed, 0.0, 0.0, gait.apex_height]), CONTROL_NAMES,
+                        np.array(gait.control()), bounds, RegulatorWeights(state=Q_3D, control=(0.1,)))
+        self.model = model
+        self.lane = [0.0]  # lateral position (m) the step regulates y to
+        super().__init__(reg, name, surrogate_predictor_3d(model, self.lane),
+                         lambda s: model.in_domain(s[[1, 3, 4]], margin=0.05), SURROGATE_SEARCH_4U,
+                         fallback=ConstantControl(gait.control(), reg.x0), state_size=5)
+
+    def set_lane(self, y: float) -> None:
+        """Regulate the lateral position to y (m) from the next step on."""
+        self.lane[0] = float(y)

@@ -1,0 +1,25 @@
+"""Constant-control laws: the declared fallback that answers the reference gait's control."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .command import Command
+
+
+class ConstantControl:
+    """A declared fallback that always answers the same control (e.g. the reference gait's)."""
+
+    def __init__(self, control, x_pred, name: str = "reference") -> None:
+        self.u = tuple(float(v) for v in control)
+        self.x_pred = np.asarray(x_pred, dtype=float)
+        self.name = name
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def solve(self, state, budget: float = math.inf) -> Command:
+        """Return the constant control (rad, N/m), marked as a fallback."""
+        return Command(*self.u, self.name, self.x_pred, math.nan, 0.0, True, "reference control")

@@ -1,0 +1,1 @@
+"""Input and output of runs: MCAP bags (write, read, info) and launching the node processes."""

@@ -1,0 +1,1 @@
+"""Offline: datasets, surrogate estimators, the trainer, deadbeat-law tabulation (scikit-learn lives here)."""

@@ -1,0 +1,1 @@
+"""Numerics with no physics in them: finite differences and Newton with continuation."""

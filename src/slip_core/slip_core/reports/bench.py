@@ -1,0 +1,426 @@
+"""Benchmarks behind ``slip bench``: percentiles of repeated timings, baselines in the same run."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from ..artifacts.files import default_models_dir
+from ..physics.params import PAPER_2D, PAPER_THETA0
+
+
+def timings(fn: Callable[[], object], repeat: int, warmup: int = 3) -> np.ndarray:
+    """Return wall-clock durations (s) of ``repeat`` calls of fn after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    out = np.empty(repeat)
+    clock = time.perf_counter
+    for i in range(repeat):
+        t0 = clock()
+        fn()
+        out[i] = clock() - t0
+    return out
+
+
+def summary(t: np.ndarray, scale: float = 1e6, unit: str = "us") -> dict:
+    """Return {p50, p90, p99, max, mean, n, unit} of durations t scaled to the unit."""
+    s = np.asarray(t) * scale
+    return {"p50": float(np.percentile(s, 50)), "p90": float(np.percentile(s, 90)),
+            "p99": float(np.percentile(s, 99)), "max": float(s.max()), "mean": float(s.mean()),
+            "n": int(s.size), "unit": unit}
+
+
+def bench_step(repeat: int = 2000, baseline_repeat: int = 30) -> dict:
+    """Return timings of one exact 2D step, the 1080-point dataset and the scipy baseline."""
+    from ..learning.datasets import paper_grid
+    from ..physics.maps import step, step_batch
+    from ..physics.reference import reference_step
+
+    p = PAPER_2D
+    x = (2.04, 1.038)
+    u = PAPER_THETA0
+    ours = timings(lambda: step(x, u, p), repeat)
+    s, c = paper_grid()
+    step_batch(s, c, p)  # compile / warm
+    grid = timings(lambda: step_batch(s, c, p), 20, warmup=1)
+    ctrl = (u, 0.0, p.stiffness, p.stiffness)
+    base = timings(lambda: reference_step((0.0, x[0], 0.0, 0.0, x[1]), ctrl, p, rtol=1e-12, atol=1e-12),
+                   baseline_repeat, warmup=1)
+    # accuracy at equal footing: both against a 1e-13 reference on a sample of the grid
+    rng = np.random.default_rng(0)
+    res = step_batch(s, c, p)
+    ok = np.flatnonzero(res.codes == 0)
+    errs_ours, errs_base = [], []
+    for i in rng.choice(ok, size=min(20, ok.size), replace=False):
+        st = (0.0, s[i, 0], 0.0, 0.0, s[i, 1])
+        cc = (c[i, 0], 0.0, p.stiffness, p.stiffness)
+        _, ref = reference_step(st, cc, p, rtol=1e-13, atol=1e-13)
+        _, b12 = reference_step(st, cc, p, rtol=1e-12, atol=1e-12)
+        scale = np.abs(ref[[1, 4]])
+        errs_ours.append(np.max(np.abs(res.apex[i, [1, 4]] - ref[[1, 4]]) / scale))
+        errs_base.append(np.max(np.abs(b12[[1, 4]] - ref[[1, 4]]) / scale))
+    so, sb = summary(ours), summary(base)
+    return {
+        "step_2d": so,
+        "dataset_1080": summary(grid, 1.0, "s"),
+        "baseline_solve_ivp_dop853_rtol1e-12": sb,
+        "speedup_p50": sb["p50"] / so["p50"],
+        "max_rel_error_ours": float(max(errs_ours)),
+        "max_rel_error_baseline": float(max(errs_base)),
+        "targets": {"step_2d_p50_us": 100.0, "dataset_1080_s": 2.0, "speedup": 20.0},
+    }
+
+
+SECTIONS: dict[str, Callable[[], dict]] = {"step": bench_step}
+
+
+def format_section(name: str, res: dict) -> str:
+    """Return a human-readable table of one bench section."""
+    lines = [f"== {name}"]
+    for k, v in res.items():
+        if isinstance(v, dict) and "p50" in v:
+            u = v["unit"]
+            lines.append(f"  {k:44s} p50 {v['p50']:10.3f} {u}  p90 {v['p90']:10.3f}  p99 {v['p99']:10.3f}  "
+                         f"max {v['max']:10.3f}  (n={v['n']})")
+        elif isinstance(v, dict) and any(isinstance(x, dict) for x in v.values()):
+            lines.extend("  " + ln for ln in format_section(k, v).splitlines())
+        elif isinstance(v, float):
+            lines.append(f"  {k:44s} {v:.4g}" if math.isfinite(v) else f"  {k:44s} {v}")
+        else:
+            lines.append(f"  {k:44s} {v}")
+    return "\n".join(lines)
+
+
+def bench_surrogate(repeat: int = 2000) -> dict:
+    """Return per-point prediction time (us) in a batch of 64 and single-point call time per model."""
+
+    from ..artifacts.surrogate import load_model
+
+    models = default_models_dir()
+    out: dict = {}
+    rng = np.random.default_rng(0)
+    u = rng.uniform(0.1, 1.0, (64, 1))
+    for name, target in (("p2", 5.0), ("gp", 50.0), ("nn", 50.0)):
+        m = load_model(name, models, PAPER_2D)
+        batch = timings(lambda m=m: m.predict_controls([2.5, 1.075], u), repeat)
+        single = timings(lambda m=m: m.predict_controls([2.5, 1.075], u[:1]), repeat)
+        out[f"{name}_per_point_batch64"] = summary(batch / 64)
+        out[f"{name}_single_call"] = summary(single)
+        out[f"{name}_target_per_point_us"] = target
+    return out
+
+
+def _sklearn_p2_baseline(models: str):
+    """Return a grid + Brent P2 NLQR that uses scikit-learn's pipeline predict and scipy (the baseline)."""
+    from scipy.optimize import minimize_scalar
+    from sklearn.linear_model import LinearRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import PolynomialFeatures, StandardScaler
+
+    from ..control.regulator import paper_regulator
+    from ..learning.datasets import paper_dataset
+    from ..learning.training import split
+
+    ds = paper_dataset(PAPER_2D, progress=False)
+    ok = ds.success
+    x = np.hstack([ds.states[ok], ds.controls[ok]])
+    y = ds.next_states[ok]
+    tr, _ = split(len(x), 0)
+    pipe = make_pipeline(StandardScaler(), PolynomialFeatures(2), LinearRegression()).fit(x[tr], y[tr])
+    reg = paper_regulator(PAPER_2D)
+    lo, hi = reg.bounds[0]
+
+    def solve(state):
+        grid = np.linspace(lo, hi, 12)
+        xs = np.column_stack([np.tile(state, (grid.size, 1)), grid])
+        j = reg.cost(pipe.predict(xs), grid[:, None])
+        k = int(np.argmin(j))
+        a, b = grid[max(0, k - 1)], grid[min(grid.size - 1, k + 1)]
+        f = lambda th: float(reg.cost(pipe.predict(np.array([[state[0], state[1], th]])), np.array([[th]]))[0])  # noqa: E731
+        return minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-6}).x
+
+    return solve
+
+
+def _scipy_exact_baseline():
+    """Return an exact-map NLQR using solve_ivp steps and scipy's bounded scalar minimiser (the baseline)."""
+    from scipy.optimize import minimize_scalar
+
+    from ..control.regulator import paper_regulator
+    from ..physics.reference import reference_step
+
+    reg = paper_regulator(PAPER_2D)
+    lo, hi = reg.bounds[0]
+    p = PAPER_2D
+
+    def cost(state, th):
+        f, nxt = reference_step((0.0, state[0], 0.0, 0.0, state[1]), (th, 0.0, p.stiffness, p.stiffness), p,
+                                rtol=1e-12, atol=1e-12)
+        if f != 0:
+            return 1e6
+        return float(reg.cost(nxt[[1, 4]][None, :], np.array([[th]]))[0])
+
+    def solve(state):
+        return minimize_scalar(lambda th: cost(state, th), bounds=(lo, hi), method="bounded",
+                               options={"xatol": 1e-5}).x
+
+    return solve
+
+
+def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat: int = 5) -> dict:
+    """Return solve-time percentiles (ms) per controller, with same-run baselines and ratios."""
+
+    from ..control.factory import CONTROLLER_NAMES, make_controller
+    from .evaluation import initial_conditions
+
+    models = default_models_dir()
+    ics = initial_conditions()
+    rng = np.random.default_rng(0)
+    out: dict = {}
+    for name in CONTROLLER_NAMES:
+        ctl = make_controller(name, models, PAPER_2D)
+        n = exact_repeat if name in ("nlqr-exact", "nlqr-gp-kd") else repeat
+        states = [np.array(ics[i]) for i in rng.integers(0, len(ics), n)]
+        it = iter(states * 2)
+        ctl.solve(states[0])
+        t = timings(lambda ctl=ctl, it=it: ctl.solve(next(it), 0.14), n - 3)
+        out[name] = summary(t, 1e3, "ms")
+    if hasattr(make_controller("deadbeat", models, PAPER_2D), "law"):
+        law = make_controller("deadbeat", models, PAPER_2D).law
+        out["deadbeat_law_read"] = summary(timings(lambda: law([2.5, 1.075]), 2000), 1e3, "ms")
+    p2_base = _sklearn_p2_baseline(models)
+    ex_base = _scipy_exact_baseline()
+    out["baseline_p2_sklearn_grid_brent"] = summary(timings(lambda: p2_base(np.array([2.5, 1.075])), 200), 1e3, "ms")
+    out["baseline_exact_solve_ivp_brent"] = summary(
+        timings(lambda: ex_base(np.array([2.5, 1.075])), baseline_repeat, warmup=1), 1e3, "ms")
+    out["ratio_p2_baseline_over_ours_p50"] = out["baseline_p2_sklearn_grid_brent"]["p50"] / out["nlqr-p2"]["p50"]
+    out["ratio_exact_baseline_over_ours_p50"] = (out["baseline_exact_solve_ivp_brent"]["p50"]
+                                                / out["nlqr-exact"]["p50"])
+    out["targets_p99_ms"] = {"nlqr-p2": 0.3, "nlqr-gp": 3.0, "nlqr-nn": 3.0, "nlqr-exact": 20.0,
+                             "deadbeat_law_read": 0.1}
+    return out
+
+
+def _busy(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def _udp_echo(sock) -> None:
+    while True:
+        data, addr = sock.recvfrom(64)
+        sock.sendto(data, addr)
+        if data == b"q":
+            return
+
+
+def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> dict:
+    """Return this machine's real-time floor without ROS: scheduler freezes seen by a busy loop
+    (count per minute above 5/20/50/100 ms), the wall time of a 1 ms CPU task started after a
+    gait-like idle gap, and a raw UDP loopback round trip after the same gap (all ms)."""
+    import multiprocessing
+    import socket
+
+    from tqdm import tqdm
+
+    gaps = []
+    t0 = last = time.perf_counter()
+    while last - t0 < seconds:
+        t = time.perf_counter()
+        if t - last > 0.002:
+            gaps.append(t - last)
+        last = t
+    g = np.array(gaps) * 1e3
+    per_min = 60.0 / seconds
+    out: dict = {"busy_loop_seconds": seconds,
+                 "freezes_per_minute": {f">{b}ms": float((g > b).sum() * per_min) for b in (5, 20, 50, 100)},
+                 "freeze_max_ms": float(g.max()) if g.size else 0.0,
+                 "frozen_share": float(g.sum() / (seconds * 1e3))}
+    task = np.empty(tasks)
+    for i in tqdm(range(tasks), desc="1 ms task after idle", unit="task"):
+        time.sleep(gap)
+        t = time.perf_counter()
+        _busy(0.001)
+        task[i] = time.perf_counter() - t
+    out[f"cpu_task_1ms_after_idle_{gap}s"] = summary(task, 1e3, "ms")
+    srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    srv.bind(("127.0.0.1", 0))
+    echo = multiprocessing.get_context("fork").Process(target=_udp_echo, args=(srv,), daemon=True)
+    echo.start()
+    cli = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cli.settimeout(5.0)
+    rtt = np.empty(tasks)
+    try:
+        for i in tqdm(range(tasks), desc="UDP round trip after idle", unit="ping"):
+            time.sleep(gap)
+            t = time.perf_counter()
+            cli.sendto(b"x", srv.getsockname())
+            cli.recvfrom(64)
+            rtt[i] = time.perf_counter() - t
+        cli.sendto(b"q", srv.getsockname())
+    finally:
+        echo.join(2.0)
+        if echo.is_alive():
+            echo.terminate()
+        srv.close()
+        cli.close()
+    out[f"udp_round_trip_after_idle_{gap}s"] = summary(rtt, 1e3, "ms")
+    return out
+
+
+SECTIONS["machine"] = bench_machine
+
+
+def _cpu_seconds(pid: int) -> float:
+    """Return user + system CPU time (s) used so far by process pid (Linux /proc)."""
+    import os
+
+    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _recording_ab(models: str, tmp: str, steps: int = 500, pairs: int = 3) -> dict:
+    """Return latency percentiles (ms) with the recorder on and off, from alternating lockstep runs
+    (no idle gaps, so the comparison is not drowned by the machine's wake-up tail)."""
+    import json
+    import os
+
+    from ..io.launcher import run_demo
+
+    lat: dict[bool, list[float]] = {True: [], False: []}
+    for i in range(pairs):
+        for rec in (True, False):
+            run_dir = os.path.join(tmp, f"ab_{i}_{int(rec)}")
+            run_demo({"run_id": f"bench-ab-{i}-{int(rec)}", "controller": "nlqr-p2", "model": "2d", "steps": steps,
+                      "initial_vx": 2.5, "initial_z": 1.075, "models_dir": models, "record": rec, "lockstep": True,
+                      "bags_dir": os.path.join(tmp, "bags"), "run_dir": run_dir, "timeout": 600.0,
+                      "sim_params": {"perturb_every": 5, "perturb_std_vx": 0.05, "perturb_std_z": 0.005}},
+                     progress=True)
+            with open(os.path.join(run_dir, "sim_summary.json"), encoding="utf-8") as fh:
+                lat[rec].extend(json.load(fh)["latency_ms_last"][-steps:])
+    out = {}
+    for rec in (True, False):
+        v = np.array(lat[rec])
+        out["record" if rec else "no-record"] = {f"p{q}": float(np.percentile(v, q)) for q in (50, 90, 99)} | {
+            "n": int(v.size)}
+    out["delta_ms"] = {q: out["record"][q] - out["no-record"][q] for q in ("p50", "p90", "p99")}
+    return out
+
+
+def bench_ros(args=None) -> dict:
+    """Return real-time end-to-end latency over ROS 2 for nlqr-p2 and nlqr-exact, the transport floor,
+    recording on vs off, and SingleThreaded vs Events executor (separate processes, real DDS)."""
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    from ..io.launcher import find_executable, ros_args, run_demo
+
+    steps = getattr(args, "ros_steps", None) or 1000
+    rtf = getattr(args, "ros_real_time_factor", None) or 1.0
+    models = default_models_dir()
+    tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
+    out: dict = {"steps_per_run": steps, "real_time_factor": rtf}
+    out["machine_floor"] = bench_machine()  # the same floor without ROS, in the same run
+    # transport floor: ping-pong between two processes, back to back and with the idle gaps of a gait,
+    # with the pong spun by the SingleThreadedExecutor and by rclpy's EventsExecutor
+    for ex, configs in (("single", (("transport_round_trip", 1000, 0.0),
+                                    ("transport_round_trip_after_idle_0.3s", 100, 0.3))),
+                        ("events", (("transport_round_trip_events_executor", 200, 0.0),))):
+        pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"),
+                                 *ros_args({"mode": "pong", "executor": ex})],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            for key, count, period in configs:
+                rtt_file = os.path.join(tmp, f"rtt_{ex}_{count}.json")
+                cpu0, t0 = _cpu_seconds(pong.pid), time.monotonic()
+                subprocess.run([find_executable("slip_bringup", "slip_ping"),
+                                *ros_args({"mode": "ping", "count": count, "out": rtt_file, "period": period})],
+                               check=True, timeout=600, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                pong_cpu = (_cpu_seconds(pong.pid) - cpu0) / (time.monotonic() - t0)
+                with open(rtt_file) as fh:
+                    raw = json.load(fh)
+                answered = np.array([v for v in raw if v is not None])
+                out[key] = summary(answered, 1e3, "ms") if answered.size else {}
+                out[key + "_delivery"] = {"sent": len(raw), "answered": int(answered.size),
+                                          "pong_cpu_share": round(pong_cpu, 3)}
+        finally:
+            pong.kill()  # the EventsExecutor pong does not react to SIGTERM
+            pong.wait()
+    runs = [("nlqr-p2", "single", True), ("nlqr-p2", "single", False), ("nlqr-exact", "single", True)]
+    for ctl, ex, rec in runs:  # ex names the controller's executor in the keys (SingleThreadedExecutor)
+        key = f"{ctl}/{ex}/{'record' if rec else 'no-record'}"
+        opts = {"run_id": f"bench-{ctl}-{ex}-{int(rec)}", "controller": ctl, "model": "2d", "steps": steps,
+                "initial_vx": 2.5, "initial_z": 1.075, "models_dir": models, "record": rec,
+                "bags_dir": os.path.join(tmp, "bags"), "run_dir": os.path.join(tmp, key.replace("/", "_")),
+                "real_time_factor": rtf, "timeout": 3600.0,
+                "sim_params": {"perturb_every": 5, "perturb_std_vx": 0.05, "perturb_std_z": 0.005}}
+        s = run_demo(opts, progress=True)
+        out[key] = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
+                                      "solve_p50_ms", "solve_p99_ms", "latency_p50_ms", "latency_p99_ms",
+                                      "latency_max_ms", "timer_lateness_p99_ms", "timer_lateness_max_ms",
+                                      "transport_margin_ms")}
+    p2r, p2n = out["nlqr-p2/single/record"], out["nlqr-p2/single/no-record"]
+    out["recording_latency_p99_delta_ms"] = p2r["latency_p99_ms"] - p2n["latency_p99_ms"]
+    out["recording_ab_lockstep"] = _recording_ab(models, tmp)
+    out["targets"] = {"nlqr-p2 latency_p99_ms": 5.0, "nlqr-exact latency_p99_ms": 25.0, "misses": 0,
+                      "recording_latency_p99_delta_ms": 0.5}
+    return out
+
+
+def bench_recording() -> dict:
+    """Return the recorder's effect on end-to-end latency (ms), from alternating lockstep runs."""
+    import tempfile
+
+    models = default_models_dir()
+    return _recording_ab(models, tempfile.mkdtemp(prefix="slip-bench-rec-"))
+
+
+SECTIONS.update({"surrogate": bench_surrogate, "controller": bench_controller, "ros": bench_ros,
+                 "recording": bench_recording})
+
+
+def bench_deadbeat3d(repeat: int = 300) -> dict:
+    """Return timings (ms) of the 3D law read, the run-time controller and the full Newton solve."""
+
+    from ..artifacts.laws import LAW_BOX
+    from ..control.deadbeat3d import Deadbeat3D, DeadbeatController3D
+
+    models = default_models_dir()
+    ctl = DeadbeatController3D.from_dir(models)
+    db = Deadbeat3D()
+    rng = np.random.default_rng(0)
+    states = []
+    for _ in range(repeat + 10):
+        x = db.x_star.copy()
+        x[[1, 2, 3, 4]] += rng.uniform(LAW_BOX[:, 0] * 0.6, LAW_BOX[:, 1] * 0.6)
+        states.append(x)
+    it1, it2, it3 = iter(states), iter(states), iter(states[:40])
+    out = {"law_read": summary(timings(lambda: ctl.law(next(it1)), repeat), 1e3, "ms")}
+
+    def run_ctl():
+        ctl.reset()
+        ctl.solve(next(it2), 0.03)
+
+    out["controller_law_plus_newton_polish"] = summary(timings(run_ctl, repeat), 1e3, "ms")
+    ok_t, fail_t = [], []
+    for x in states[:60]:
+        t0 = time.perf_counter()
+        s = db.solve(x, "E1s", "trajectory", budget=0.050)
+        (ok_t if s.ok else fail_t).append(time.perf_counter() - t0)
+    out["full_newton_continuation_E1s_solved"] = summary(np.array(ok_t), 1e3, "ms")
+    out["full_newton_continuation_solved_share"] = len(ok_t) / 60
+    if fail_t:
+        out["full_newton_continuation_failed_max_ms"] = 1e3 * max(fail_t)
+    del it3
+    out["targets_p99_ms"] = {"law_read": 0.2, "full_newton_continuation": 50.0}
+    return out
+
+
+SECTIONS["deadbeat3d"] = bench_deadbeat3d

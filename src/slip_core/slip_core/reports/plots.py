@@ -1,0 +1,137 @@
+"""Every plot of the stack (matplotlib, Agg backend, PNG): evaluation, deadbeat domain, run report."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
+
+from ..physics.params import SlipParams  # noqa: E402
+from .evaluation import Rollout
+
+
+def plot_report(report: dict, out_dir: str) -> list[str]:
+    """Write the run's PNG plots (matplotlib, Agg); return their paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    s = report["series"]
+    fig, ax = plt.subplots(2, 3, figsize=(14, 7))
+    ax[0, 0].plot(s["step"], s["vx"], ".-")
+    ax[0, 0].set_title("apex speed vx (m/s)")
+    ax[0, 1].plot(s["step"], s["z"], ".-")
+    ax[0, 1].set_title("apex height z (m)")
+    ax[0, 2].semilogy(s["step"], np.maximum(s["distance_to_fixed_point"], 1e-12), ".-")
+    ax[0, 2].set_title("relative distance to the fixed point")
+    ax[1, 0].plot(np.degrees(s["touchdown_angle"]), ".-")
+    ax[1, 0].set_title("touchdown angle applied (deg)")
+    for m in report["missed_steps"]:
+        ax[1, 0].axvline(m, color="r", alpha=0.3)
+    if s["solve_ms"]:
+        ax[1, 1].hist(s["solve_ms"], bins=40)
+    ax[1, 1].set_title("solve time (ms)")
+    if s["latency_ms"]:
+        ax[1, 2].hist(s["latency_ms"], bins=40)
+    ax[1, 2].set_title("apex -> command latency (ms)")
+    for a in ax[0]:
+        a.set_xlabel("step")
+    fig.suptitle(f"{', '.join(report['run_ids'])}: {report['steps']} steps, {report['falls']} falls, "
+                 f"{report['deadline_misses']} deadline misses")
+    fig.tight_layout()
+    p = os.path.join(out_dir, "run_report.png")
+    fig.savefig(p, dpi=100)
+    plt.close(fig)
+    paths = [p]
+    if any(abs(v) > 0 for v in s["y"]):
+        fig, a = plt.subplots(figsize=(10, 3.5))
+        a.plot(s["x"], s["y"], "o-", label="apex")
+        a.plot(s["foot_x"], s["foot_y"], "r*", ms=9, label="foot placement")
+        a.set_xlabel("x (m)")
+        a.set_ylabel("y (m)")
+        a.set_title("ground track")
+        a.legend()
+        fig.tight_layout()
+        p = os.path.join(out_dir, "ground_track.png")
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+def plot_results(results: dict[str, list[Rollout]], x_star: np.ndarray, out_dir: str, params: SlipParams) -> list[str]:
+    """Write Fig. 5 (stabilised region per controller) and Fig. 6 (rollout from (2.5, 1.075)); return paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    names = list(results)
+    paths = []
+    ncol = min(3, len(names))
+    nrow = math.ceil(len(names) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.4 * nrow), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        rs = results[name]
+        vx = np.array([r.initial[0] for r in rs])
+        z = np.array([r.initial[1] for r in rs])
+        ok = np.array([r.stabilized for r in rs])
+        conv = np.array([r.converged(x_star) for r in rs])
+        ax.scatter(vx[ok], z[ok], s=60, c="0.6", marker="s", label="stabilised")
+        ax.scatter(vx[conv], z[conv], s=14, c="tab:green", marker="o", label="converged (1 %)")
+        ax.scatter(vx[~ok], z[~ok], s=20, c="tab:red", marker="x", label="fell")
+        ax.plot(*x_star, "k+", ms=12, mew=2)
+        ax.set_title(f"{name}: {100 * ok.mean():.1f} % stabilised")
+        ax.set_xlabel("apex speed vx (m/s)")
+        ax.set_ylabel("apex height z (m)")
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    p = os.path.join(out_dir, "fig5_stabilised_region.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5))
+    for name in names:
+        r = next((r for r in results[name] if np.allclose(r.initial, (2.5, 1.075))), None)
+        if r is None:
+            continue
+        k = np.arange(len(r.states))
+        st = np.array(r.states)
+        axes[0, 0].plot(k, st[:, 0], "o-", label=name)
+        axes[0, 1].plot(k, st[:, 1], "o-", label=name)
+        kk = np.arange(1, len(r.commands) + 1)
+        axes[0, 2].plot(kk, np.degrees([c[0] for c in r.commands]), "o-", label=name)
+        axes[1, 0].semilogy(kk, np.maximum(np.array(r.costs, dtype=float), 1e-12), "o-", label=name)
+        axes[1, 1].semilogy(kk, np.array(r.solve_times) * 1e3, "o-", label=name)
+        axes[1, 2].plot(kk, np.array(r.deadlines) * 1e3, "o-", label=name)
+    titles = ["apex speed vx (m/s)", "apex height z (m)", "touchdown angle (deg)", "predicted one-step cost",
+              "solve time (ms)", "apex-to-touchdown time = deadline (ms)"]
+    for ax, t in zip(axes.flat, titles):
+        ax.set_title(t)
+        ax.set_xlabel("step")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("From (vx, z) = (2.5, 1.075): paper Fig. 6")
+    fig.tight_layout()
+    p = os.path.join(out_dir, "fig6_rollout_2.5_1.075.png")
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+def plot_domain(res: dict, path: str) -> str:
+    """Write the domain map PNG (shade = distance from one-step correction, white = no law)."""
+    fig, ax = plt.subplots(figsize=(7, 5))
+    d = np.ma.masked_invalid(res["distance"].T)
+    # as in the paper: brightest green = one-step correction, darker = farther (white = no law)
+    cmap = LinearSegmentedColormap.from_list("carver", ["#66ff33", "#0b3d0b"])
+    im = ax.pcolormesh(res["x"], res["y"], d, cmap=cmap, shading="nearest")
+    fig.colorbar(im, ax=ax, label="2-norm to the reference after step 1 (0 = one-step correction)")
+    ax.plot(0, 0, "k*", ms=12)
+    ax.set_xlabel("initial in-line perturbation x (m)")
+    ax.set_ylabel("initial lateral perturbation y (m)")
+    ax.set_title(f"domain of the two-step deadbeat law, synergies {res['synergy']} (white: no law)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

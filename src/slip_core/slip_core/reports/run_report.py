@@ -1,0 +1,109 @@
+"""What a recorded run shows: the step-by-step report, foot placements, and a controller re-run on the apexes."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+from ..io.bags import BagContents
+from ..physics.maps import step
+from ..physics.params import PAPER_2D, SPRINTER_3D
+from ..runtime.topics import TOPICS
+
+
+# ------------------------------------------------------------------------------ analysis
+def _stamp(t) -> float:
+    return t.sec + t.nanosec * 1e-9
+
+
+
+def analyze(contents: BagContents, x_star: np.ndarray | None = None) -> dict:
+    """Return the per-run report: counts, misses by step, percentiles, per-step series."""
+    outs = sorted(contents.messages.get("/slip/step_outcome", []), key=lambda m: m.step)
+    cmds = contents.messages.get("/slip/touchdown_command", [])
+    apexes = sorted(contents.messages.get("/slip/apex_state", []), key=lambda m: m.step)
+    if x_star is None:
+        x_star = np.array([2.040249, 1.038])
+    solve = np.array([c.solve_time for c in cmds if math.isfinite(c.solve_time)]) * 1e3
+    lat = np.array([o.command_latency for o in outs if math.isfinite(o.command_latency)]) * 1e3
+    pct = lambda a, q: float(np.percentile(a, q)) if a.size else None  # noqa: E731
+    dist = []
+    for a in apexes:
+        dist.append(float(np.hypot((a.vx - x_star[0]) / x_star[0], (a.z - x_star[1]) / x_star[1])))
+    run_ids = sorted({o.run_id for o in outs} | {a.run_id for a in apexes})
+    feet = _foot_placements(contents, apexes, outs)
+    controllers = sorted({c.controller for c in cmds})
+    return {
+        "bag": contents.path, "run_ids": run_ids, "controllers": controllers,
+        "truncated": contents.truncated, "problems": contents.problems,
+        "steps": len(outs), "falls": sum(1 for o in outs if not o.success),
+        "deadline_misses": sum(1 for o in outs if o.deadline_missed),
+        "missed_steps": [int(o.step) for o in outs if o.deadline_missed],
+        "rejected": sum(1 for o in outs if o.rejected),
+        "fallbacks": sum(1 for o in outs if o.fallback_applied) + sum(1 for c in cmds if c.fallback),
+        "solve_p50_ms": pct(solve, 50), "solve_p99_ms": pct(solve, 99),
+        "solve_max_ms": float(solve.max()) if solve.size else None,
+        "latency_p50_ms": pct(lat, 50), "latency_p99_ms": pct(lat, 99),
+        "latency_max_ms": float(lat.max()) if lat.size else None,
+        "final_distance_to_fixed_point": dist[-1] if dist else None,
+        "series": {
+            "step": [int(a.step) for a in apexes], "vx": [a.vx for a in apexes], "z": [a.z for a in apexes],
+            "x": [a.x for a in apexes], "y": [a.y for a in apexes],
+            "distance_to_fixed_point": dist,
+            "touchdown_angle": [o.touchdown_angle for o in outs],
+            "stiffness_decompression": [o.stiffness_decompression for o in outs],
+            "solve_ms": solve.tolist(), "latency_ms": lat.tolist(),
+            "foot_x": [f[0] for f in feet], "foot_y": [f[1] for f in feet],
+            "vy": [a.vy for a in apexes],
+        },
+        "counts": {t: contents.count(t) for t in TOPICS},
+    }
+
+
+
+def _foot_placements(contents: BagContents, apexes: list, outs: list) -> list[tuple[float, float]]:
+    """Return the foot placement of each step, recomputed from its apex and the applied command."""
+
+
+    try:
+        model = json.loads(contents.metadata.get("slip_run", {}).get("parameters", "{}")).get("model", "2d")
+    except json.JSONDecodeError:
+        model = "2d"
+    params = SPRINTER_3D if model == "3d" else PAPER_2D
+    by_step = {a.step: a for a in apexes}
+    feet = []
+    for o in outs:
+        a = by_step.get(o.step)
+        if a is None:
+            continue
+        try:
+            r = step((a.x, a.vx, a.y, a.vy, a.z), (o.touchdown_angle, o.azimuth, o.stiffness_compression,
+                                                    o.stiffness_decompression), params)
+            feet.append(r.foot)
+        except ValueError:
+            feet.append((math.nan, math.nan))
+    return feet
+
+
+
+def rerun_controller(contents: BagContents, controller, params=None) -> dict:
+    """Return the step-by-step comparison of a controller re-run on the recorded apex stream."""
+    apexes = sorted(contents.messages.get("/slip/apex_state", []), key=lambda m: m.step)
+    recorded = {c.step: c for c in contents.messages.get("/slip/touchdown_command", [])}
+    rows = []
+    for a in apexes:
+        cmd = controller.solve([a.vx, a.z])
+        old = recorded.get(a.step)
+        row = {"step": int(a.step), "new_touchdown_angle": cmd.touchdown_angle,
+               "new_stiffness_decompression": cmd.stiffness_decompression, "new_solve_ms": cmd.solve_time * 1e3}
+        if old is not None:
+            row.update(recorded_controller=old.controller, recorded_touchdown_angle=old.touchdown_angle,
+                       recorded_stiffness_decompression=old.stiffness_decompression,
+                       d_touchdown_angle=cmd.touchdown_angle - old.touchdown_angle,
+                       d_stiffness_decompression=cmd.stiffness_decompression - old.stiffness_decompression)
+        rows.append(row)
+    d = [abs(r["d_touchdown_angle"]) for r in rows if "d_touchdown_angle" in r]
+    return {"controller": controller.name, "steps": len(rows), "compared": len(d),
+            "max_abs_d_touchdown_angle": max(d) if d else None, "rows": rows}

@@ -1,0 +1,184 @@
+"""The simulator node's step cycle, without ROS: publish an apex, take the first valid command, step at the deadline.
+
+:class:`SimLoop` owns the rules with a clock in them: the deadline of each apex (the step's budget
+scaled by the real-time factor), which command counts (the first valid one for the current step,
+received before the deadline), what a miss is and whether the machine froze (the deadline timer
+itself fired ``stall_threshold`` late), and when the next apex is due.  The node owns the timer and
+the topics and passes the time in, so every rule is tested with a fake clock (tests/test_runtime.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .monitoring import ERROR, OK, WARN, Rolling
+from .simulation import Apex, Outcome, Simulator
+
+#: Share of missed deadlines at which the simulator's diagnostics turn ERROR (any miss is a WARN).
+ERROR_MISS_RATIO = 0.05
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Timing of the simulator loop (s, on the node clock)."""
+
+    real_time_factor: float = 1.0  # simulated seconds per wall second
+    lockstep: bool = False  # step as soon as the command arrives instead of at the deadline
+    stall_threshold: float = 0.020  # a deadline timer this late means the machine froze
+    max_steps: int = 0  # 0 = unlimited
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.real_time_factor) and self.real_time_factor > 0):
+            raise ValueError(f"real_time_factor must be a positive finite number, got {self.real_time_factor!r}")
+        if self.max_steps < 0:
+            raise ValueError(f"steps must be >= 0, got {self.max_steps!r}")
+
+
+@dataclass(frozen=True)
+class PublishedApex:
+    """An apex to publish now: its content, its stamp and deadline (node clock, s), and the timer delay."""
+
+    apex: Apex
+    stamp: float
+    deadline: float
+    delay: float  # s from now until the deadline
+
+
+@dataclass(frozen=True)
+class CommandVerdict:
+    """What became of one received command."""
+
+    accepted: bool
+    reason: str = ""  # why it was not taken ('' when accepted, or when it is a duplicate)
+    late: bool = False
+    step_now: bool = False  # lockstep: fire the deadline at once
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """What happened at a deadline: the outcome, whether the miss was a machine stall, and what comes next."""
+
+    outcome: Outcome
+    timer_late: float  # s by which the deadline timer fired late
+    machine_stall: bool  # a miss while the machine was frozen
+    next_delay: float | None  # s until the next apex; None when the run is over
+
+
+@dataclass
+class SimLoop:
+    """The step/deadline state machine of the simulator node."""
+
+    sim: Simulator
+    cfg: LoopConfig = field(default_factory=LoopConfig)
+    schedule: dict[int, np.ndarray] = field(default_factory=dict)  # step -> perturbation applied at that apex
+
+    def __post_init__(self) -> None:
+        self.schedule = dict(self.schedule)
+        self.latency = Rolling(100_000)  # apex published -> command received, s
+        self.timer_lateness = Rolling(10_000)  # how late our own timers fire: the machine's floor
+        self.machine_stall_misses = 0
+        self.late_commands = 0
+        self._awaiting: tuple[int, float] | None = None  # (step, deadline)
+        self._received: tuple[tuple[float, float, float, float], str, float] | None = None
+        self._rejected = False
+        self._apex_time = 0.0
+
+    @property
+    def finished(self) -> bool:
+        """Return True when the run is over (a fall with on_fall=stop, or the step count reached)."""
+        m = self.cfg.max_steps
+        return self.sim.stopped or bool(m and self.sim.step_index >= m)
+
+    def timer_fired(self, now: float, due: float) -> None:
+        """Record how late one of the node's timers fired (s)."""
+        self.timer_lateness.add(max(0.0, now - due))
+
+    # ------------------------------------------------------------------ apex
+    def publish_apex(self, now: float) -> PublishedApex:
+        """Return the apex to publish now (a scheduled perturbation applied first) and arm its deadline."""
+        k = self.sim.step_index
+        if k in self.schedule:
+            self.sim.perturb_now(self.schedule.pop(k))
+        a = self.sim.apex()
+        delay = a.budget / self.cfg.real_time_factor
+        self._apex_time = now
+        self._awaiting = (a.step, now + delay)
+        self._received, self._rejected = None, False
+        return PublishedApex(a, now, now + delay, delay)
+
+    # ------------------------------------------------------------------ commands
+    def on_command(self, now: float, step: int, control: tuple[float, float, float, float],
+                   controller: str = "") -> CommandVerdict:
+        """Take the step's first valid command received before its deadline; say why any other is not taken."""
+        if self._awaiting is None or step < self._awaiting[0]:
+            self.late_commands += 1
+            return CommandVerdict(False, f"late command for step {step} (current {self.sim.step_index})", late=True)
+        if self._received is not None:
+            return CommandVerdict(False)  # already have this step's command
+        reason = self.sim.check(step, control)
+        if reason:
+            self._rejected = True
+            return CommandVerdict(False, reason)
+        if now > self._awaiting[1]:
+            self.late_commands += 1
+            return CommandVerdict(False, f"command for step {step} arrived after its deadline", late=True)
+        latency = now - self._apex_time
+        self._received = (tuple(float(v) for v in control), controller, latency)
+        self.latency.add(latency)
+        return CommandVerdict(True, step_now=self.cfg.lockstep)
+
+    def on_malformed_command(self) -> None:
+        """Count a command whose fields could not be read (it counts as a rejection for this step)."""
+        self._rejected = True
+
+    # ------------------------------------------------------------------ deadline
+    def on_deadline(self, now: float) -> StepReport | None:
+        """Step with the command received (or the fallback); return the report, or None if no apex is pending."""
+        if self._awaiting is None:
+            return None
+        deadline = self._awaiting[1]
+        self._awaiting = None
+        late = max(0.0, now - deadline)
+        stall = False
+        if self._received is not None:
+            control, controller, latency = self._received
+            out = self.sim.advance(control, controller, self._rejected, latency)
+        else:
+            out = self.sim.advance(None, "", self._rejected)
+            if late >= self.cfg.stall_threshold:
+                stall = True
+                self.machine_stall_misses += 1
+        if self.finished:
+            nxt = None
+        elif self.cfg.lockstep:
+            nxt = 0.0
+        else:
+            nxt = max(0.0, self._apex_time + out.duration / self.cfg.real_time_factor - now)
+        return StepReport(out, late, stall, nxt)
+
+    # ------------------------------------------------------------------ summary
+    def level(self) -> tuple[int, str]:
+        """Return the diagnostic level (OK/WARN/ERROR) and a one-line message of the run so far."""
+        c = self.sim.counts
+        misses = c["deadline_misses"]
+        ratio = misses / max(1, c["steps"])
+        level = ERROR if ratio > ERROR_MISS_RATIO else (WARN if misses else OK)
+        return level, f"{c['steps']} steps, {c['falls']} falls, {misses} deadline misses"
+
+    def summary(self) -> dict:
+        """Return the run's counts and latency / timer-lateness percentiles (ms)."""
+        ms = lambda v: None if not math.isfinite(v) else v * 1e3  # noqa: E731
+        c = dict(self.sim.counts)
+        c.update(late_commands=self.late_commands, latency_p50_ms=ms(self.latency.percentile(50)),
+                 latency_p99_ms=ms(self.latency.percentile(99)),
+                 latency_max_ms=ms(self.latency.max) if self.latency.count else None,
+                 latency_n=self.latency.count, machine_stall_misses=self.machine_stall_misses,
+                 timer_lateness_p50_ms=ms(self.timer_lateness.percentile(50)),
+                 timer_lateness_p99_ms=ms(self.timer_lateness.percentile(99)),
+                 timer_lateness_max_ms=ms(self.timer_lateness.max) if self.timer_lateness.count else None,
+                 final_state=[float(v) for v in self.sim.state],
+                 latency_ms_last=[round(v * 1e3, 4) for v in list(self.latency.values)[-1000:]])
+        return c

@@ -1,0 +1,207 @@
+"""The simulator's step logic, independent of ROS: apexes, deadlines, command checks, fallbacks.
+
+The ROS node (slip_sim_node) owns the clock and the topics; this class owns the physics and the
+rules: which command is applied at each step, why a command is rejected, what the fallback is,
+when a perturbation hits, what happens after a fall.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..physics.failures import Failure
+from ..physics.maps import step
+from ..physics.params import PAPER_2D, PAPER_THETA0, ControlBounds, SlipParams
+
+FALLBACKS = ("hold_last", "nominal")
+ON_FALL = ("stop", "reset")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything the simulator needs, in SI units."""
+
+    params: SlipParams = PAPER_2D
+    model: str = "2d"
+    initial_state: tuple[float, float, float, float, float] = (0.0, 2.5, 0.0, 0.0, 1.075)  # x, vx, y, vy, z
+    nominal_control: tuple[float, float, float, float] = (PAPER_THETA0, 0.0, 10_000.0, 10_000.0)
+    fallback: str = "hold_last"
+    on_fall: str = "reset"
+    actuation_margin: float = 0.010  # s, leg placement time subtracted from the fall time
+    min_budget: float = 0.020  # s, the controller always gets at least this long
+    bounds: ControlBounds = field(default_factory=lambda: ControlBounds(
+        touchdown_angle=(math.radians(1.0), math.radians(75.0)),
+        azimuth=(-math.radians(45.0), math.radians(45.0)),
+        stiffness_compression=(1_000.0, 100_000.0), stiffness_decompression=(1_000.0, 100_000.0)))
+    earliest_angle: float = math.radians(5.0)  # smallest admissible theta: the earliest touchdown
+    perturb_every: int = 0  # steps between random apex perturbations (0 = none)
+    perturb_std: tuple[float, float, float, float, float] = (0.0, 0.1, 0.0, 0.0, 0.01)
+    perturb_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.model not in ("2d", "3d"):
+            raise ValueError(f"model must be '2d' or '3d', got {self.model!r}")
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
+        if self.on_fall not in ON_FALL:
+            raise ValueError(f"on_fall must be one of {ON_FALL}, got {self.on_fall!r}")
+        s = np.asarray(self.initial_state, dtype=float)
+        if s.shape != (5,) or not np.all(np.isfinite(s)) or s[4] <= 0:
+            raise ValueError(f"initial state must be 5 finite numbers with z > 0, got {list(s)}")
+
+
+@dataclass(frozen=True)
+class Apex:
+    """An apex to publish: step index, state (x, vx, y, vy, z) and timing (s)."""
+
+    step: int
+    state: np.ndarray
+    time_to_touchdown: float  # nominal fall time for the earliest admissible angle
+    budget: float  # time from apex to the command deadline (sim time)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What happened in one step (the StepOutcome message's content)."""
+
+    step: int
+    failure: Failure
+    control: tuple[float, float, float, float]
+    controller: str
+    fallback_applied: bool
+    deadline_missed: bool
+    rejected: bool
+    command_latency: float  # s, NaN when no valid command arrived
+    next_state: np.ndarray  # NaN on failure
+    duration: float  # s of sim time from this apex to the next (or to the failure)
+    foot: tuple[float, float]
+    reset: bool  # the simulator reset to the initial state after a fall
+
+    @property
+    def success(self) -> bool:
+        """Return True when the step reached the next apex."""
+        return self.failure == Failure.NONE
+
+
+class Simulator:
+    """Steps the exact SLIP map once per apex with the command received (or the fallback)."""
+
+    def __init__(self, config: SimConfig) -> None:
+        self.cfg = config
+        self.state = np.asarray(config.initial_state, dtype=float).copy()
+        self.step_index = 0
+        self.last_control = tuple(float(v) for v in config.nominal_control)
+        self.rng = np.random.default_rng(config.perturb_seed)
+        self.pending = np.zeros(5)
+        self.stopped = False
+        self.counts = {"steps": 0, "falls": 0, "deadline_misses": 0, "rejected": 0, "fallbacks": 0, "resets": 0,
+                       "perturbations": 0}
+
+    # ------------------------------------------------------------------ apex
+    def apex(self) -> Apex:
+        """Return the current apex with the time available for the command."""
+        p = self.cfg.params
+        z = float(self.state[4])
+        z_td = min(z, p.leg_length * math.cos(self.cfg.earliest_angle))
+        fall = math.sqrt(max(0.0, 2.0 * (z - z_td) / p.gravity))
+        budget = max(self.cfg.min_budget, fall - self.cfg.actuation_margin)
+        return Apex(self.step_index, self.state.copy(), fall, budget)
+
+    # ------------------------------------------------------------------ commands
+    def check(self, step: int, control: tuple[float, float, float, float]) -> str:
+        """Return '' when the command may be applied to the current step, else the reason."""
+        if step != self.step_index:
+            return f"stale: command for step {step}, current step is {self.step_index}"
+        c = np.asarray(control, dtype=float)
+        if c.shape != (4,) or not np.all(np.isfinite(c)):
+            return "non-finite command"
+        b = self.cfg.bounds
+        names = ("touchdown_angle", "azimuth", "stiffness_compression", "stiffness_decompression")
+        for v, n in zip(c, names):
+            lo, hi = getattr(b, n)
+            if self.cfg.model == "2d" and n == "azimuth":
+                if v != 0.0:
+                    return "azimuth must be 0 in the 2D model"
+                continue
+            if not lo <= v <= hi:
+                return f"{n} {v:.6g} outside [{lo:.6g}, {hi:.6g}]"
+        return ""
+
+    def fallback_control(self) -> tuple[float, float, float, float]:
+        """Return the configured fallback command (last applied, or nominal)."""
+        if self.cfg.fallback == "nominal":
+            return tuple(float(v) for v in self.cfg.nominal_control)
+        return self.last_control
+
+    def inject(self, delta: np.ndarray) -> None:
+        """Queue an apex perturbation (x, vx, y, vy, z), applied at the next apex."""
+        d = np.asarray(delta, dtype=float).ravel()
+        if d.size == 2:
+            d = np.array([0.0, d[0], 0.0, 0.0, d[1]])
+        if d.size != 5 or not np.all(np.isfinite(d)):
+            raise ValueError("perturbation must be 2 (dvx, dz) or 5 (dx, dvx, dy, dvy, dz) finite numbers")
+        self.pending = self.pending + d
+
+    # ------------------------------------------------------------------ step
+    def advance(self, control: tuple[float, float, float, float] | None, controller: str = "",
+                rejected: bool = False, latency: float = math.nan) -> Outcome:
+        """Apply the command (None = none valid arrived in time) and step to the next apex."""
+        missed = control is None
+        if missed:
+            control = self.fallback_control()
+            controller = f"fallback:{self.cfg.fallback}"
+            self.counts["deadline_misses"] += 1
+            self.counts["fallbacks"] += 1
+        if rejected:
+            self.counts["rejected"] += 1
+        control = tuple(float(v) for v in control)
+        r = step(self.state, control, self.cfg.params)
+        self.counts["steps"] += 1
+        k = self.step_index
+        self.step_index += 1
+        reset = False
+        if r.success:
+            self.last_control = control
+            nxt = r.apex.copy()
+            if self.cfg.model == "2d":
+                nxt[2] = nxt[3] = 0.0
+            self.state = nxt
+            self._maybe_perturb()
+            duration = r.t_apex
+        else:
+            self.counts["falls"] += 1
+            duration = r.t_liftoff if math.isfinite(r.t_liftoff) else (r.t_touchdown if math.isfinite(r.t_touchdown)
+                                                                         else 0.0)
+            if self.cfg.on_fall == "reset":
+                self.state = np.asarray(self.cfg.initial_state, dtype=float).copy()
+                self.last_control = tuple(float(v) for v in self.cfg.nominal_control)
+                self.counts["resets"] += 1
+                reset = True
+            else:
+                self.stopped = True
+        return Outcome(k, r.failure, control, controller, missed, missed, rejected, latency,
+                       r.apex.copy(), float(duration), r.foot, reset)
+
+    def perturb_now(self, delta: np.ndarray) -> None:
+        """Apply a perturbation (2 or 5 components, as :meth:`inject`) to the current apex at once."""
+        self.inject(delta)
+        self._apply_pending()
+
+    def _maybe_perturb(self) -> None:
+        every = self.cfg.perturb_every
+        if every > 0 and self.step_index % every == 0:
+            self.pending = self.pending + self.rng.normal(0.0, 1.0, 5) * np.asarray(self.cfg.perturb_std)
+        self._apply_pending()
+
+    def _apply_pending(self) -> None:
+        if np.any(self.pending != 0.0):
+            s = self.state + self.pending
+            if self.cfg.model == "2d":
+                s[2] = s[3] = 0.0
+            s[4] = max(s[4], 1e-3)
+            self.state = s
+            self.pending = np.zeros(5)
+            self.counts["perturbations"] += 1

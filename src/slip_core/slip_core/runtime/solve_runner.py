@@ -1,0 +1,178 @@
+"""The controller node's solve runner: one apex at a time, a budget, a watchdog and a declared fallback.
+
+The node hands each apex to :meth:`SolveRunner.on_apex` and calls :meth:`SolveRunner.on_watchdog`
+when the timer it armed fires; the runner decides what is published and when.  The solve runs
+through ``submit`` (by default a one-thread pool, so the executor is never blocked); whichever of
+the solve and the watchdog comes first answers the apex, and a newer apex supersedes an older one.
+Clocks are passed in, so every branch is tested with a fake clock (tests/test_runtime.py).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+from ..control.command import Command, Controller
+from .monitoring import DeadlineMonitor, Rolling
+
+#: An apex delivery delay outside [0, this) s cannot be one (a clock across machines is off): ignored.
+MAX_DELIVERY_DELAY = 1.0
+
+
+@dataclass
+class Job:
+    """One apex being answered (times: ``stamp``/``deadline`` on the node clock, ``t0`` on the perf clock, s)."""
+
+    step: int
+    state: list[float]
+    stamp: float
+    deadline: float
+    budget: float
+    t0: float
+    t_started: float | None = None
+    answered: bool = False
+
+
+@dataclass(frozen=True)
+class Answer:
+    """What the node publishes for a job: the command, and whether it is a fallback or missed its budget."""
+
+    job: Job
+    command: Command
+    fallback: bool
+    missed: bool
+    reason: str
+    elapsed: float  # s from the apex's arrival to this answer (perf clock)
+    latency: float  # s from the apex stamp to this answer (node clock)
+
+
+class TransportMargin:
+    """The time reserved for the command's way back: the larger of a floor and the measured delivery p99.
+
+    The p99 is taken over the last ``window`` apex delivery delays once ``min_samples`` are in,
+    and never reserves more than half the time left.
+    """
+
+    def __init__(self, floor: float, window: int = 200, min_samples: int = 20) -> None:
+        self.floor = float(floor)
+        self.min_samples = min_samples
+        self.delivery = Rolling(window)
+        self.margin = self.floor
+
+    def update(self, delay: float, time_left: float) -> float:
+        """Record one apex delivery delay (s); return the margin (s) to reserve for this apex."""
+        if 0.0 <= delay < MAX_DELIVERY_DELAY:
+            self.delivery.add(delay)
+        p99 = self.delivery.percentile(99) if self.delivery.count >= self.min_samples else 0.0
+        self.margin = max(self.floor, min(p99, 0.5 * max(time_left, 0.0)))
+        return self.margin
+
+
+Submit = Callable[[Callable[[], Command], Callable[[Command | None, BaseException | None], None]], None]
+
+
+class WorkerThread:
+    """Runs solves on one background thread: ``submit(solve, done)`` calls ``done(command, error)`` there."""
+
+    def __init__(self) -> None:
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solve")
+
+    def __call__(self, solve: Callable[[], Command], done) -> None:
+        """Start solve() on the worker; done(result, None) or done(None, error) follows on the worker."""
+        fut = self.pool.submit(solve)
+        fut.add_done_callback(lambda f: done(None, f.exception()) if f.exception() else done(f.result(), None))
+
+    def close(self) -> None:
+        """Stop the worker without waiting for a running solve."""
+        self.pool.shutdown(wait=False, cancel_futures=True)
+
+
+@dataclass
+class SolveRunner:
+    """Answers each apex with the controller's command or, when that cannot be in time, the fallback's."""
+
+    controller: Controller
+    fallback: Controller
+    publish: Callable[[Answer], None]
+    arm_watchdog: Callable[[float], None]  # (s from now) the node fires on_watchdog() then
+    margin: TransportMargin
+    monitor: DeadlineMonitor = field(default_factory=DeadlineMonitor)
+    now: Callable[[], float] = time.time  # node clock, s (the apex stamps' clock)
+    perf: Callable[[], float] = time.perf_counter
+    submit: Submit | None = None  # default: a WorkerThread
+    pending: Job | None = None
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+        if self.submit is None:
+            self.submit = WorkerThread()
+
+    # ------------------------------------------------------------------ events
+    def on_apex(self, step: int, state: list[float], stamp: float, deadline: float) -> Job:
+        """Start answering an apex (stamp and deadline on the node clock, s); return its job."""
+        t0 = self.perf()
+        now = self.now()
+        margin = self.margin.update(now - stamp, deadline - now)
+        job = Job(int(step), list(state), stamp, deadline, deadline - now - margin, t0)
+        self.monitor.counts["apexes"] += 1
+        if not all(math.isfinite(v) for v in state):
+            self.monitor.counts["bad_inputs"] += 1
+        with self._lock:
+            if self.pending is not None and not self.pending.answered:
+                self.pending.answered = True  # a newer apex supersedes the old one: never published
+            self.pending = job
+        if job.budget <= 0:
+            self._answer_fallback(job, "no time left when the apex arrived")
+            return job
+        self.arm_watchdog(job.budget)
+        self.submit(lambda: self._solve(job), lambda cmd, err: self._on_solved(job, cmd, err))
+        return job
+
+    def on_watchdog(self) -> None:
+        """The budget of the pending apex ran out: answer it with the fallback unless it is answered."""
+        job = self.pending
+        if job is not None:
+            self._answer_fallback(job, "solve overran its budget")
+
+    # ------------------------------------------------------------------ internals
+    def _solve(self, job: Job) -> Command:
+        job.t_started = self.perf()
+        return self.controller.solve(job.state, job.budget - (job.t_started - job.t0))
+
+    def _on_solved(self, job: Job, cmd: Command | None, err: BaseException | None) -> None:
+        if err is not None or cmd is None:
+            self._answer_fallback(job, f"solver error: {type(err).__name__}: {err}")
+            return
+        if not self._claim(job):
+            return  # the watchdog (or a newer apex) came first
+        elapsed = self.perf() - job.t0
+        late = elapsed > job.budget
+        self._emit(job, cmd, cmd.fallback, late, "answered after its budget" if late else cmd.reason, elapsed)
+
+    def _answer_fallback(self, job: Job, reason: str) -> None:
+        if not self._claim(job):
+            return
+        cmd = self.fallback.solve(job.state, math.inf)
+        self._emit(job, cmd, True, True, reason, self.perf() - job.t0)
+
+    def _claim(self, job: Job) -> bool:
+        with self._lock:
+            if job.answered:
+                return False
+            job.answered = True
+            return True
+
+    def _emit(self, job: Job, cmd: Command, fallback: bool, missed: bool, reason: str, elapsed: float) -> None:
+        latency = self.now() - job.stamp
+        self.monitor.record(job.step, elapsed, latency, missed, fallback)
+        self.publish(Answer(job, cmd, fallback, missed, reason, elapsed, latency))
+
+    def close(self) -> None:
+        """Stop the worker (if the runner made it)."""
+        close = getattr(self.submit, "close", None)
+        if close is not None:
+            close()

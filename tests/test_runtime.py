@@ -1,0 +1,284 @@
+"""The run-time rules without ROS, on a fake clock: the simulator's step loop and the controller's solve runner."""
+
+import math
+
+import numpy as np
+import pytest
+
+from slip_core.control.command import Command
+from slip_core.physics.params import PAPER_THETA0
+from slip_core.runtime.monitoring import ERROR, OK, WARN
+from slip_core.runtime.schedules import parse_lane_schedule, parse_perturb_schedule
+from slip_core.runtime.sim_loop import LoopConfig, SimLoop
+from slip_core.runtime.simulation import SimConfig, Simulator
+from slip_core.runtime.solve_runner import SolveRunner, TransportMargin
+
+NOMINAL = (PAPER_THETA0, 0.0, 10_000.0, 10_000.0)
+
+
+def make_loop(**cfg) -> SimLoop:
+    return SimLoop(Simulator(SimConfig()), LoopConfig(**cfg))
+
+
+# ---------------------------------------------------------------------------------------- SimLoop
+def test_command_before_deadline_is_applied_and_its_latency_recorded():
+    loop = make_loop()
+    p = loop.publish_apex(100.0)
+    assert p.stamp == 100.0 and p.deadline == pytest.approx(100.0 + p.apex.budget)
+    v = loop.on_command(100.004, 0, NOMINAL, "nlqr-p2")
+    assert v.accepted and not v.step_now
+    r = loop.on_deadline(p.deadline)
+    assert r.outcome.controller == "nlqr-p2" and not r.outcome.deadline_missed
+    assert r.outcome.command_latency == pytest.approx(0.004)
+    assert loop.summary()["latency_p50_ms"] == pytest.approx(4.0)
+    # the next apex comes one step duration after this one, on the node clock
+    assert r.next_delay == pytest.approx(100.0 + r.outcome.duration - p.deadline)
+
+
+def test_late_command_is_not_applied_and_the_step_misses():
+    loop = make_loop()
+    p = loop.publish_apex(0.0)
+    v = loop.on_command(p.deadline + 0.001, 0, NOMINAL)
+    assert not v.accepted and v.late and "after its deadline" in v.reason
+    r = loop.on_deadline(p.deadline + 0.002)
+    assert r.outcome.deadline_missed and r.outcome.controller == "fallback:hold_last"
+    assert not r.machine_stall  # the timer fired 2 ms late: the machine was awake
+    assert loop.summary()["late_commands"] == 1
+
+
+def test_command_for_a_past_step_is_late_and_a_duplicate_is_ignored():
+    loop = make_loop()
+    p = loop.publish_apex(0.0)
+    assert loop.on_command(0.001, 0, NOMINAL, "first").accepted
+    dup = loop.on_command(0.002, 0, (0.5, 0.0, 1e4, 1e4), "second")
+    assert not dup.accepted and dup.reason == ""
+    r = loop.on_deadline(p.deadline)
+    assert r.outcome.controller == "first"
+    loop.publish_apex(1.0)
+    old = loop.on_command(1.001, 0, NOMINAL)
+    assert not old.accepted and old.late and "late command for step 0" in old.reason
+
+
+def test_invalid_command_is_rejected_with_its_reason_and_counted():
+    loop = make_loop()
+    p = loop.publish_apex(0.0)
+    v = loop.on_command(0.001, 0, (math.nan, 0.0, 1e4, 1e4))
+    assert not v.accepted and v.reason == "non-finite command"
+    loop.on_malformed_command()
+    r = loop.on_deadline(p.deadline)
+    assert r.outcome.rejected and r.outcome.deadline_missed
+
+
+def test_a_deadline_timer_that_fires_far_too_late_is_a_machine_stall():
+    loop = make_loop(stall_threshold=0.020)
+    p = loop.publish_apex(0.0)
+    r = loop.on_deadline(p.deadline + 0.050)
+    assert r.machine_stall and r.timer_late == pytest.approx(0.050)
+    assert loop.summary()["machine_stall_misses"] == 1
+
+
+def test_lockstep_steps_at_once_and_the_run_ends_after_its_steps():
+    loop = make_loop(lockstep=True, max_steps=2)
+    loop.publish_apex(0.0)
+    assert loop.on_command(0.001, 0, NOMINAL).step_now
+    r = loop.on_deadline(0.001)
+    assert r.next_delay == 0.0
+    loop.publish_apex(0.001)
+    loop.on_command(0.002, 1, NOMINAL)
+    r = loop.on_deadline(0.002)
+    assert r.next_delay is None and loop.finished
+    assert loop.on_deadline(0.003) is None  # nothing pending
+
+
+def test_real_time_factor_scales_the_deadline():
+    fast = make_loop(real_time_factor=2.0).publish_apex(0.0)
+    real = make_loop().publish_apex(0.0)
+    assert fast.delay == pytest.approx(real.delay / 2)
+
+
+def test_scheduled_perturbation_is_applied_once_at_its_step():
+    loop = SimLoop(Simulator(SimConfig()), LoopConfig(), {0: np.array([0.5, 0.0])})
+    p = loop.publish_apex(0.0)
+    assert p.apex.state[1] == pytest.approx(3.0)  # 2.5 + 0.5 m/s
+    assert loop.sim.counts["perturbations"] == 1
+
+
+def test_scheduled_and_random_perturbation_at_the_same_step_draw_once():
+    cfg = SimConfig(perturb_every=1, perturb_std=(0.0, 0.05, 0.0, 0.0, 0.0))
+    a = SimLoop(Simulator(cfg), LoopConfig(), {1: np.array([0.1, 0.0])})
+    b = SimLoop(Simulator(cfg), LoopConfig())
+    for loop in (a, b):
+        p = loop.publish_apex(0.0)
+        loop.on_command(0.001, 0, NOMINAL)
+        loop.on_deadline(p.deadline)
+    # the same random draw in both; the schedule adds exactly its 0.1 m/s on top
+    assert a.publish_apex(1.0).apex.state[1] - b.publish_apex(1.0).apex.state[1] == pytest.approx(0.1)
+
+
+def test_diagnostic_level_follows_the_miss_ratio():
+    loop = make_loop()
+    assert loop.level()[0] == OK
+    for k in range(40):
+        p = loop.publish_apex(float(k))
+        if k:  # one miss in 40 steps: WARN; more than 5 %: ERROR
+            loop.on_command(k + 0.001, k, loop.sim.last_control)
+        loop.on_deadline(p.deadline)
+    assert loop.level()[0] == WARN
+    for k in range(40, 43):
+        loop.on_deadline(loop.publish_apex(float(k)).deadline)
+    assert loop.level()[0] == ERROR
+
+
+def test_loop_config_refuses_nonsense():
+    with pytest.raises(ValueError, match="real_time_factor"):
+        LoopConfig(real_time_factor=0.0)
+    with pytest.raises(ValueError, match="steps"):
+        LoopConfig(max_steps=-5)
+
+
+def test_schedules_parse_and_refuse_with_a_reason():
+    assert list(parse_perturb_schedule("3:0.1:0.01, 7:0:0:0.02:0:0")) == [3, 7]
+    assert parse_lane_schedule("10:0.2,20:-0.1") == {10: 0.2, 20: -0.1}
+    for bad in ("3:0.1", "x:1:2", "-1:0:0", "2:nan:0"):
+        with pytest.raises(ValueError, match="perturb_schedule item"):
+            parse_perturb_schedule(bad)
+    with pytest.raises(ValueError, match="lane_change item"):
+        parse_lane_schedule("10")
+
+
+# ------------------------------------------------------------------------------------ SolveRunner
+class Clock:
+    """A fake clock: the runner's node clock and perf clock both read it."""
+
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def cmd(name: str, fallback: bool = False) -> Command:
+    return Command(0.35, 0.0, 1e4, 1e4, name, np.zeros(2), 0.0, 0.0, fallback, "")
+
+
+class Ctl:
+    """A controller whose solve advances the fake clock by ``cost`` seconds (or raises)."""
+
+    def __init__(self, clock: Clock, name: str, cost: float = 0.0, error: Exception | None = None) -> None:
+        self.clock, self.name, self.cost, self.error = clock, name, cost, error
+        self.calls = 0
+
+    def reset(self) -> None:
+        pass
+
+    def solve(self, state, budget=math.inf) -> Command:
+        self.calls += 1
+        self.clock.t += self.cost
+        if self.error:
+            raise self.error
+        return cmd(self.name)
+
+
+class Deferred:
+    """A submit that holds solves until the test runs them: the worker thread, under the test's control."""
+
+    def __init__(self) -> None:
+        self.jobs = []
+
+    def __call__(self, solve, done) -> None:
+        self.jobs.append((solve, done))
+
+    def run(self, i: int = 0) -> None:
+        solve, done = self.jobs.pop(i)
+        try:
+            c = solve()
+        except Exception as e:  # noqa: BLE001
+            done(None, e)
+            return
+        done(c, None)
+
+
+def make_runner(clock, controller, margin=0.005):
+    published, watchdogs = [], []
+    submit = Deferred()
+    r = SolveRunner(controller, Ctl(clock, "fallback"), published.append, watchdogs.append, TransportMargin(margin),
+                    now=clock, perf=clock, submit=submit)
+    return r, published, watchdogs, submit
+
+
+def test_solve_in_time_is_published_with_the_watchdog_armed_at_the_budget():
+    clock = Clock()
+    r, pub, dogs, sub = make_runner(clock, Ctl(clock, "nlqr-p2", cost=0.002))
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t - 0.001, deadline=clock.t + 0.100)
+    assert dogs == [pytest.approx(0.095)]  # 100 ms left minus the 5 ms transport margin
+    sub.run()
+    assert len(pub) == 1 and pub[0].command.controller == "nlqr-p2"
+    assert not pub[0].fallback and not pub[0].missed
+    assert pub[0].elapsed == pytest.approx(0.002) and pub[0].latency == pytest.approx(0.003)
+    r.on_watchdog()  # the timer firing after the answer changes nothing
+    assert len(pub) == 1 and r.monitor.counts["commands"] == 1
+
+
+def test_watchdog_firing_publishes_the_fallback_and_drops_the_late_solve():
+    clock = Clock()
+    r, pub, _, sub = make_runner(clock, Ctl(clock, "nlqr-exact", cost=0.2))
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    clock.t += 0.095
+    r.on_watchdog()
+    assert len(pub) == 1 and pub[0].fallback and pub[0].missed
+    assert pub[0].command.controller == "fallback" and "overran" in pub[0].reason
+    sub.run()  # the solve finishes after the watchdog: never published
+    assert len(pub) == 1 and r.monitor.counts["misses"] == 1
+
+
+def test_answer_after_its_budget_but_before_the_watchdog_is_flagged_missed():
+    clock = Clock()
+    r, pub, _, sub = make_runner(clock, Ctl(clock, "nlqr-exact", cost=0.2))
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    sub.run()
+    assert pub[0].missed and not pub[0].fallback and pub[0].reason == "answered after its budget"
+
+
+def test_a_newer_apex_supersedes_the_one_still_being_solved():
+    clock = Clock()
+    r, pub, _, sub = make_runner(clock, Ctl(clock, "nlqr-p2", cost=0.001))
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    clock.t += 0.3
+    r.on_apex(1, [2.4, 1.07], stamp=clock.t, deadline=clock.t + 0.1)
+    sub.run(0)  # step 0's solve ends now: superseded, dropped
+    sub.run(0)
+    assert [a.job.step for a in pub] == [1]
+
+
+def test_no_time_left_when_the_apex_arrives_gives_the_fallback_without_solving():
+    clock = Clock()
+    ctl = Ctl(clock, "nlqr-p2")
+    r, pub, dogs, sub = make_runner(clock, ctl)
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t - 0.2, deadline=clock.t + 0.003)  # 3 ms left, 5 ms margin
+    assert pub[0].fallback and "no time left" in pub[0].reason
+    assert dogs == [] and sub.jobs == [] and ctl.calls == 0
+
+
+def test_solver_error_is_answered_by_the_fallback():
+    clock = Clock()
+    r, pub, _, sub = make_runner(clock, Ctl(clock, "nlqr-p2", error=RuntimeError("boom")))
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    sub.run()
+    assert pub[0].fallback and "RuntimeError: boom" in pub[0].reason
+
+
+def test_non_finite_apex_is_counted_as_bad_input_and_still_answered():
+    clock = Clock()
+    r, pub, _, sub = make_runner(clock, Ctl(clock, "nlqr-p2"))
+    r.on_apex(0, [math.nan, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    sub.run()
+    assert r.monitor.counts["bad_inputs"] == 1 and len(pub) == 1
+
+
+def test_transport_margin_grows_to_the_measured_delivery_p99_but_at_most_half_the_time_left():
+    m = TransportMargin(0.005, window=200, min_samples=20)
+    for _ in range(19):
+        assert m.update(0.012, 0.1) == 0.005  # too few samples: the floor
+    assert m.update(0.012, 0.1) == pytest.approx(0.012)
+    assert m.update(0.012, 0.016) == pytest.approx(0.008)  # half of the 16 ms left
+    assert m.update(5.0, 0.1) == pytest.approx(0.012)  # not a delivery delay: ignored
