@@ -154,14 +154,22 @@ def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
 
 
 def test_3d_surrogates_are_accurate(models_dir):
-    from slip_core.artifacts.manifest import read_manifest
+    """On fresh exact steps around the sprinter gait (another Sobol seed than the training set)."""
+    from slip_core.artifacts.surrogate import load_model
+    from slip_core.learning.datasets import sprinter_dataset
+    from slip_core.physics.params import SPRINTER_3D
 
-    m = read_manifest(models_dir)["models"]
+    ds = sprinter_dataset(SPRINTER_3D, 8, seed=123, progress=False)
+    ok = ds.success
+    x, y = np.hstack([ds.states[ok], ds.controls[ok]]), ds.next_states[ok]
     for name in ("p2-3d", "nn-3d"):
-        assert m[name]["control_names"] == ["touchdown_angle", "azimuth", "stiffness_compression",
-                                            "stiffness_decompression"]
-        assert m[name]["output_names"] == ["dx", "vx", "dy", "vy", "z"]
-    assert m["nn-3d"]["metrics_test"]["dy"]["rmse"] < 0.002 and m["nn-3d"]["metrics_test"]["vy"]["rmse"] < 0.005
+        m = load_model(name, models_dir, SPRINTER_3D)
+        assert m.control_names == ("touchdown_angle", "azimuth", "stiffness_compression", "stiffness_decompression")
+        assert m.output_names == ("dx", "vx", "dy", "vy", "z") == ds.output_names
+    inside = np.array([load_model("nn-3d", models_dir, SPRINTER_3D).in_domain(r[:3], r[3:]) for r in x])
+    err = load_model("nn-3d", models_dir, SPRINTER_3D).predict(x[inside]) - y[inside]
+    rmse = np.sqrt(np.mean(err**2, axis=0))
+    assert inside.sum() > 100 and rmse[2] < 0.002 and rmse[3] < 0.005, rmse
 
 
 @pytest.mark.parametrize("name", ["nlqr-nn-3d", "nlqr-p2-3d"])

@@ -9,7 +9,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def table():
-    names = "dlqr,nlqr-p2,nlqr-gp,nlqr-nn,nlqr-exact,deadbeat,nlqr-nn-kd"
+    names = "dlqr,nlqr-p2,nlqr-gp,nlqr-nn,nlqr-exact,deadbeat,nlqr-nn-kd,dlqr-dare"
     r = subprocess.run([sys.executable, "-m", "slip_core", "eval", "--controllers", names, "--json"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
@@ -21,7 +21,6 @@ def table():
                                                ("nlqr-nn", 93.0, 10)])
 def test_stabilised_share_near_paper(table, name, paper, margin):
     assert abs(table[name]["stabilized_pct"] - paper) <= margin
-    assert table[name]["paper_stabilized_pct"] == paper
 
 
 def test_exact_nlqr_reaches_the_ceiling(table):
@@ -38,6 +37,12 @@ def test_stiffness_control_stabilises_and_converges(table):
 def test_theta_only_control_cannot_reach_the_fixed_point_energy(table):
     """Energy is conserved with theta alone, so almost no condition converges to x* itself."""
     assert table["nlqr-exact"]["converged_pct"] < 5.0
+
+
+def test_riccati_lqr_is_no_better_than_the_papers_one_step_lqr(table):
+    """The energy mode is uncontrollable with theta alone: the infinite-horizon gain cannot help there."""
+    assert table["dlqr-dare"]["stabilized_pct"] <= table["dlqr"]["stabilized_pct"] + 100 * 2 / 90
+    assert table["dlqr-dare"]["converged_pct"] < 5.0
 
 
 def test_json_keys(table):

@@ -14,7 +14,7 @@ from slip_core.artifacts.registry import verify_models
 from slip_core.artifacts.surrogate import load_model, load_surrogate
 from slip_core.learning.datasets import Dataset, paper_dataset
 from slip_core.learning.estimators import fit_surrogate
-from slip_core.learning.training import DEFAULT_SPECS, ModelSpec, split, train
+from slip_core.learning.training import DEFAULT_SPECS, ModelSpec, metrics, split, train
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +47,10 @@ def test_array_predictor_equals_sklearn(paper, grid, kind):
                                rtol=1e-12)
 
 
-def test_constants_per_output_match_paper(models_dir):
-    m = read_manifest(models_dir)["models"]
-    assert m["p2"]["constants_per_output"] == 10  # paper: 10
-    assert m["nn"]["constants_per_output"] == 71  # paper: 71 (one hidden layer of 14 tanh units)
+def test_constants_per_output_match_paper(models_dir, paper):
+    """Counted from the loaded arrays: P2 10 and the 14-unit network 71 constants per output (paper, sec. 5)."""
+    assert load_model("p2", models_dir, paper).n_constants() == 10
+    assert load_model("nn", models_dir, paper).n_constants() == 71
 
 
 def test_committed_models_verify_and_are_small(models_dir):
@@ -60,23 +60,65 @@ def test_committed_models_verify_and_are_small(models_dir):
     assert total < 5 * 2**20
 
 
-def test_committed_accuracy_near_paper(models_dir):
-    m = read_manifest(models_dir)["models"]
+def _test_accuracy(models_dir, name, paper, grid):
+    """Within-90 % accuracy (percent) of a model on the paper grid's test split, computed now."""
+    x, y = grid
+    _, te = split(len(x), seed=0)
+    return metrics(y[te], load_model(name, models_dir, paper).predict(x[te]), ("vx", "z"))
+
+
+def test_committed_accuracy_near_paper(models_dir, paper, grid):
     for name, paper_vx in (("p2", 87.0), ("gp", 91.0), ("nn", 91.0)):
-        acc = m[name]["metrics_test"]
+        acc = _test_accuracy(models_dir, name, paper, grid)
         assert abs(acc["vx"]["within_90pct_accuracy"] - paper_vx) <= 10.0
         assert acc["z"]["within_90pct_accuracy"] >= 95.0
 
 
-def test_retraining_reproduces_committed_models(tmp_path, models_dir, paper):
-    specs = tuple(s for s in DEFAULT_SPECS if s.design == "paper-grid")
-    train(specs, str(tmp_path), paper, seed=0, progress=False)
+@pytest.fixture(scope="module")
+def retrained(tmp_path_factory, paper):
+    d = tmp_path_factory.mktemp("retrained")
+    train(tuple(s for s in DEFAULT_SPECS if s.design == "paper-grid"), str(d), paper, seed=0, progress=False)
+    return str(d)
+
+
+def test_retraining_reproduces_p2_to_1e_12(retrained, models_dir, paper):
+    """Least squares has one answer: the same to 1e-12 on every machine (OpenBLAS kernels included)."""
     rng = np.random.default_rng(1)
     x = np.column_stack([rng.uniform(0.5, 5, 200), rng.uniform(0.95, 1.15, 200), rng.uniform(0.1, 1.0, 200)])
-    for s in specs:
-        a = load_model(s.name, models_dir, paper).predict(x)
-        b = load_model(s.name, str(tmp_path), paper).predict(x)
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    a = load_model("p2", models_dir, paper).predict(x)
+    b = load_model("p2", retrained, paper).predict(x)
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["gp", "nn"])
+def test_retrained_gp_and_nn_are_as_accurate_as_the_committed(retrained, models_dir, paper, grid, name):
+    """Iterative fits may land on another optimum on another CPU: what must hold is their accuracy."""
+    a = _test_accuracy(models_dir, name, paper, grid)
+    b = _test_accuracy(retrained, name, paper, grid)
+    for out in ("vx", "z"):
+        assert abs(a[out]["within_90pct_accuracy"] - b[out]["within_90pct_accuracy"]) <= 3.0
+        assert b[out]["rmse"] <= 1.5 * a[out]["rmse"] + 1e-6
+
+
+def test_retrained_models_give_the_same_eval_shares(retrained, models_dir, paper):
+    """The controllers on the retrained GP and NN stabilise the same share of the 90 conditions (to 2)."""
+    from slip_core.control.regulator import paper_regulator
+    from slip_core.reports.evaluation import evaluate, summarise
+
+    x_star = paper_regulator(paper).x0
+    names = ["nlqr-gp", "nlqr-nn"]
+    ours = summarise(evaluate(names, models_dir, paper, progress=False), x_star)
+    new = summarise(evaluate(names, retrained, paper, progress=False), x_star)
+    for n in names:
+        assert abs(ours[n]["stabilized_pct"] - new[n]["stabilized_pct"]) <= 100 * 2 / 90 + 1e-9, (n, ours, new)
+
+
+def test_fit_settings_are_recorded_in_the_manifest(retrained):
+    m = read_manifest(retrained)["models"]
+    assert m["gp"]["fit_settings"] == {"ard": False, "n_restarts": 2, "random_state": 0}
+    assert m["nn"]["fit_settings"]["hidden"] == 14 and m["nn"]["fit_settings"]["random_state"] == 0
+    assert m["p2"]["fit_settings"] == {"degree": 2}
+    assert read_manifest(retrained)["library_versions"]["threadpoolctl"]
 
 
 def _copy_models(models_dir, tmp_path):

@@ -21,12 +21,31 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import BagWriter, qos_profiles
 from slip_core.runtime.monitoring import freeze_heap
+from slip_core.runtime import topics
 from slip_core.runtime.topics import TOPICS
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-TYPES = {"/slip/apex_state": ApexState, "/slip/touchdown_command": TouchdownCommand,
-         "/slip/step_outcome": StepOutcome, "/diagnostics": DiagnosticArray, "/rosout": Log}
+TYPES = {topics.APEX_STATE: ApexState, topics.TOUCHDOWN_COMMAND: TouchdownCommand,
+         topics.STEP_OUTCOME: StepOutcome, topics.DIAGNOSTICS: DiagnosticArray, topics.ROSOUT: Log}
+
+
+PARAMETERS = [
+    ("bag_dir", "", ParameterDescriptor(description="bag directory to create (must not exist)")),
+    ("run_id", "", ParameterDescriptor(description="run identifier, stored as metadata")),
+    ("run_parameters", "{}", ParameterDescriptor(description="JSON of the run's parameters, stored")),
+    ("models_dir", default_models_dir(),
+     ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
+    ("ready_path", "", ParameterDescriptor(
+        description="write this file once every slip topic has a matched publisher (launch ordering)")),
+    ("nice", 10, ParameterDescriptor(
+        description="lower this process's CPU priority by this much (os.nice): the control loop "
+                    "comes first when the cores are busy",
+        integer_range=[IntegerRange(from_value=0, to_value=19, step=1)])),
+    ("flush_period", 0.5, ParameterDescriptor(
+        description="flush the open chunk this often, s (bounds what a crash loses)",
+        floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
+]
 
 
 class Recorder(Node):
@@ -34,22 +53,7 @@ class Recorder(Node):
 
     def __init__(self) -> None:
         super().__init__("slip_recorder")
-        self.declare_parameters("", [
-            ("bag_dir", "", ParameterDescriptor(description="bag directory to create (must not exist)")),
-            ("run_id", "", ParameterDescriptor(description="run identifier, stored as metadata")),
-            ("run_parameters", "{}", ParameterDescriptor(description="JSON of the run's parameters, stored")),
-            ("models_dir", default_models_dir(),
-             ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
-            ("ready_path", "", ParameterDescriptor(
-                description="write this file once every slip topic has a matched publisher (launch ordering)")),
-            ("nice", 10, ParameterDescriptor(
-                description="lower this process's CPU priority by this much (os.nice): the control loop "
-                            "comes first when the cores are busy",
-                integer_range=[IntegerRange(from_value=0, to_value=19, step=1)])),
-            ("flush_period", 0.5, ParameterDescriptor(
-                description="flush the open chunk this often, s (bounds what a crash loses)",
-                floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
-        ])
+        self.declare_parameters("", PARAMETERS)
         g = lambda n: self.get_parameter(n).value  # noqa: E731
         bag_dir = g("bag_dir") or os.path.join("bags", g("run_id") or "run")
         meta = {"slip_run": {"run_id": g("run_id"), "parameters": g("run_parameters")}}

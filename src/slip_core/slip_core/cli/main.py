@@ -130,7 +130,7 @@ def cmd_bench(args: argparse.Namespace) -> None:
     """Run benchmark sections and print percentiles and ratios."""
     from ..reports.bench import SECTIONS, format_section
 
-    names = args.only.split(",") if args.only else [n for n in SECTIONS if n not in ("ros", "recording")]
+    names = args.only.split(",") if args.only else [n for n in SECTIONS if n not in ("ros", "recording", "startup")]
     if args.ros and "ros" not in names:
         names.append("ros")
     unknown = [n for n in names if n not in SECTIONS]
@@ -199,10 +199,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks with percentiles and baselines")
     p.add_argument("--only", help="comma-separated sections: step, surrogate, controller, deadbeat3d, machine, "
-                                  "recording, ros (default: all but the ROS 2 ones, recording and ros)")
+                                  "recording, ros, startup (default: all but the ROS 2 ones: recording, ros, startup)")
     p.add_argument("--ros", action="store_true", help="also run the ROS 2 section (real-time runs, minutes)")
     p.add_argument("--ros-steps", type=int, help="steps per real-time run in the ros section (default 1000)")
     p.add_argument("--ros-real-time-factor", type=float, help="real_time_factor of those runs (default 1.0)")
+    p.add_argument("--startup-runs", type=int, help="startup section: node starts per controller (default 5)")
+    p.add_argument("--startup-baseline", metavar="TREE",
+                   help="startup section: also time the controller node of this source tree (another commit's "
+                        "checkout), alternating, and give the ratio")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_bench)
 
