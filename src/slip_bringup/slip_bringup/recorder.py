@@ -20,8 +20,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import BagWriter, qos_profiles
-from slip_core.runtime.monitoring import freeze_heap
 from slip_core.runtime import topics
+from slip_core.runtime.monitoring import freeze_heap
 from slip_core.runtime.topics import TOPICS
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
