@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from slip_core.control.deadbeat2d import Deadbeat2D
-from slip_core.control.factory import make_controller
+from slip_core.control.factory import CONTROLLER_NAMES, make_controller
 from slip_core.control.lqr import InfiniteHorizonLQR, OneStepLQR
 from slip_core.control.regulator import paper_regulator
 from slip_core.physics.maps import step, step_batch
@@ -15,8 +15,7 @@ from slip_core.physics.params import PAPER_2D
 
 @pytest.fixture(scope="module")
 def ctls(models_dir):
-    names = ["dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat", "nlqr-nn-kd"]
-    return {n: make_controller(n, models_dir, PAPER_2D) for n in names}
+    return {n: make_controller(n, models_dir, PAPER_2D) for n in CONTROLLER_NAMES}
 
 
 def _linear_cost(c, dx, du):
@@ -55,7 +54,7 @@ def test_dare_lqr_solves_the_riccati_equation():
     assert dare.solve(reg.x0).touchdown_angle == pytest.approx(math.radians(20))
 
 
-@pytest.mark.parametrize("name", ["dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat", "nlqr-nn-kd"])
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
 @pytest.mark.parametrize("bad", [[np.nan, 1.0], [2.0, np.inf], [40.0, 3.0], [2.0, -1.0]])
 def test_bad_states_get_a_declared_fallback_never_an_exception(ctls, name, bad):
     cmd = ctls[name].solve(bad, 0.1)
