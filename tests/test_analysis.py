@@ -34,3 +34,14 @@ def test_sprinter_gait_reproduces_measurements():
     assert g.mean_contact_speed == pytest.approx(8.1, abs=1e-9)
     r = step(g.state(), g.control(), g.params)
     np.testing.assert_allclose(r.apex[1:], g.state()[1:], atol=1e-9)  # period one, no lateral motion
+
+
+def test_cli_main_runs_twice_in_one_process(capsys):
+    """The verbs are registered per parser, not into a module-level list: a second main() works."""
+    from slip_core.cli import main
+
+    assert main(["fixed-point", "--json"]) == 0
+    assert main(["fixed-point", "--json"]) == 0
+    assert main(["train", "--models", "bogus"]) == 2  # the extra verbs are there, and a bad name is one line
+    err = capsys.readouterr().err
+    assert "unknown model(s) ['bogus']" in err and "Traceback" not in err

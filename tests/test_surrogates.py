@@ -208,3 +208,23 @@ def test_altered_dataset_file_refused(tmp_path, paper):
     np.savez(p, **z)
     with pytest.raises(ValueError, match="hash"):
         Dataset.load(str(p))
+
+
+def test_unknown_model_kind_is_refused_by_name(models_dir, tmp_path):
+    d = _copy_models(models_dir, tmp_path)
+    m = json.loads((d / "manifest.json").read_text())
+    m["models"]["deadbeat-2d"]["kind"] = "bogus"
+    (d / "manifest.json").write_text(json.dumps(m))
+    rows = {r["name"]: r for r in verify_models(str(d))}
+    assert not rows["deadbeat-2d"]["ok"] and "unknown kind 'bogus'" in rows["deadbeat-2d"]["problem"]
+    assert rows["p2"]["ok"]
+
+
+def test_manifest_file_outside_the_models_directory_is_refused(models_dir, tmp_path, paper):
+    d = _copy_models(models_dir, tmp_path)
+    shutil.copy(d / "p2.npz", tmp_path / "outside.npz")
+    m = json.loads((d / "manifest.json").read_text())
+    m["models"]["p2"]["file"] = "../outside.npz"
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ModelFileError, match="outside the models directory"):
+        load_model("p2", str(d), paper)
