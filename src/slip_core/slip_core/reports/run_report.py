@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from ..control.command import Controller
 from ..io.bags import BagContents
 from ..physics.maps import step
 from ..physics.params import PAPER_2D, SPRINTER_3D
@@ -88,7 +89,7 @@ def _foot_placements(contents: BagContents, apexes: list, outs: list) -> list[tu
 
 
 
-def rerun_controller(contents: BagContents, controller, params=None) -> dict:
+def rerun_controller(contents: BagContents, controller: Controller) -> dict:
     """Return the step-by-step comparison of a controller re-run on the recorded apex stream."""
     apexes = sorted(contents.messages.get("/slip/apex_state", []), key=lambda m: m.step)
     recorded = {c.step: c for c in contents.messages.get("/slip/touchdown_command", [])}
