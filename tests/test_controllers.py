@@ -159,3 +159,17 @@ def test_law_interpolation_equals_scipy(models_dir):
             assert not np.all(np.isfinite(b))
         else:
             np.testing.assert_allclose(a, b, rtol=1e-12)
+
+
+def test_deadbeat_keeps_the_narrow_window_condition_with_the_exact_search(ctls):
+    """(1.0, 0.95): the surrogate's answer slows the hopper below its data and it falls two steps later;
+    the exact check sends the answer to the exact-map NLQR, which finds the 0.6 deg window."""
+    ctl = ctls["deadbeat"]
+    ctl.reset()
+    x = np.array([1.0, 0.95])
+    for _ in range(5):
+        cmd = ctl.solve(x, 0.14)
+        r = step(x, cmd.control(), PAPER_2D)
+        assert r.success, (x, cmd.reason)
+        x = r.apex_2d
+    assert "nlqr-exact" in ctl.solve(np.array([1.0, 0.95]), 0.14).reason

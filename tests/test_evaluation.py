@@ -34,6 +34,12 @@ def test_stiffness_control_stabilises_and_converges(table):
     assert table["deadbeat"]["converged_within_2_steps_pct"] >= 90.0
 
 
+def test_deadbeat_is_at_least_as_good_as_the_best_search(table):
+    """Outside its law the deadbeat falls back to a search checked on the exact map: it loses no
+    condition that the exact-map NLQR keeps (88 of 90 is the ceiling)."""
+    assert table["deadbeat"]["stabilized_pct"] >= table["nlqr-exact"]["stabilized_pct"]
+
+
 def test_theta_only_control_cannot_reach_the_fixed_point_energy(table):
     """Energy is conserved with theta alone, so almost no condition converges to x* itself."""
     assert table["nlqr-exact"]["converged_pct"] < 5.0

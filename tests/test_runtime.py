@@ -30,7 +30,7 @@ def test_command_before_deadline_is_applied_and_its_latency_recorded():
     r = loop.on_deadline(p.deadline)
     assert r.outcome.controller == "nlqr-p2" and not r.outcome.deadline_missed
     assert r.outcome.command_latency == pytest.approx(0.004)
-    assert loop.summary()["latency_p50_ms"] == pytest.approx(4.0)
+    assert loop.summary()["latency_p50_ms"] == pytest.approx(4.0, rel=1e-3)  # HdrHistogram: 3 digits
     # the next apex comes one step duration after this one, on the node clock
     assert r.next_delay == pytest.approx(100.0 + r.outcome.duration - p.deadline)
 
@@ -115,18 +115,51 @@ def test_scheduled_and_random_perturbation_at_the_same_step_draw_once():
     assert a.publish_apex(1.0).apex.state[1] - b.publish_apex(1.0).apex.state[1] == pytest.approx(0.1)
 
 
+def _step(loop, t, answer=True, late=0.0):
+    """One step on the loop's own schedule: publish at t (+ late), answer 1 ms later; return the next apex time."""
+    p = loop.publish_apex(t + late)
+    if answer:
+        loop.on_command(t + late + 0.001, p.apex.step, loop.sim.last_control, "ctl")
+    r = loop.on_deadline(p.deadline)
+    return p, r, p.deadline + r.next_delay
+
+
 def test_diagnostic_level_follows_the_miss_ratio():
     loop = make_loop()
     assert loop.level()[0] == OK
-    for k in range(40):
-        p = loop.publish_apex(float(k))
-        if k:  # one miss in 40 steps: WARN; more than 5 %: ERROR
-            loop.on_command(k + 0.001, k, loop.sim.last_control)
-        loop.on_deadline(p.deadline)
+    t = 0.0
+    for k in range(40):  # one miss in 40 steps: WARN
+        _, _, t = _step(loop, t, answer=k > 0)
     assert loop.level()[0] == WARN
-    for k in range(40, 43):
-        loop.on_deadline(loop.publish_apex(float(k)).deadline)
+    for _ in range(3):  # more than 5 %: ERROR
+        _, _, t = _step(loop, t, answer=False)
     assert loop.level()[0] == ERROR
+
+
+def test_the_next_apex_keeps_to_the_physical_schedule_and_a_late_timer_is_latency():
+    loop = make_loop()
+    p0, r0, t1 = _step(loop, 0.0)
+    assert t1 == pytest.approx(r0.outcome.duration)  # one step of simulated time after the first apex
+    p1, r1, _ = _step(loop, t1, late=0.004)  # the apex timer fired 4 ms late
+    assert p1.apex_time == pytest.approx(t1) and p1.stamp == pytest.approx(t1 + 0.004)
+    assert p1.deadline == pytest.approx(t1 + p1.apex.budget)  # the deadline does not move with the timer
+    assert r1.outcome.command_latency == pytest.approx(0.005)  # measured from the physical apex time
+    st = r1.stamps.stages()
+    assert st["sim_timer"] == pytest.approx(0.004) and st["apex_to_command"] == pytest.approx(0.005)
+
+
+def test_the_controllers_stamps_fill_the_breakdown():
+    loop = make_loop()
+    p = loop.publish_apex(10.0)
+    stamps = {"apex_received": 10.0005, "solve_started": 10.0006, "solve_done": 10.0016, "command_published": 10.0018}
+    loop.on_command(10.0021, 0, NOMINAL, "nlqr-p2", stamps)
+    r = loop.on_deadline(p.deadline)
+    st = r.stamps.stages()
+    for k, v in {"dds_in": 0.0005, "queue": 0.0001, "solve": 0.001, "publish": 0.0002, "dds_out": 0.0003}.items():
+        assert st[k] == pytest.approx(v, abs=1e-9), k
+    assert st["apply"] == pytest.approx(p.deadline - 10.0021)
+    stages = loop.summary()["stages"]
+    assert stages["solve"]["n"] == 1 and stages["solve"]["p50"] == pytest.approx(1.0, rel=1e-3)
 
 
 def test_loop_config_refuses_nonsense():
@@ -282,3 +315,44 @@ def test_transport_margin_grows_to_the_measured_delivery_p99_but_at_most_half_th
     assert m.update(0.012, 0.1) == pytest.approx(0.012)
     assert m.update(0.012, 0.016) == pytest.approx(0.008)  # half of the 16 ms left
     assert m.update(5.0, 0.1) == pytest.approx(0.012)  # not a delivery delay: ignored
+
+
+def test_a_bounded_controller_is_answered_inline_without_watchdog_or_worker():
+    clock = Clock()
+    ctl = Ctl(clock, "nlqr-p2", cost=0.0005)
+    ctl.bounded = True
+    published, dogs = [], []
+    r = SolveRunner(ctl, Ctl(clock, "fallback"), published.append, dogs.append, TransportMargin(0.005),
+                    now=clock, perf=clock)
+    assert r.inline and r.submit is None
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t - 0.001, deadline=clock.t + 0.1, received=clock.t)
+    assert dogs == [] and len(published) == 1 and not published[0].fallback
+    job = published[0].job
+    assert job.solve_done - job.solve_started == pytest.approx(0.0005) and job.solve_started == job.received
+
+
+def test_an_inline_solver_error_is_answered_by_the_fallback():
+    clock = Clock()
+    ctl = Ctl(clock, "nlqr-p2", error=ValueError("bad"))
+    published = []
+    r = SolveRunner(ctl, Ctl(clock, "fallback"), published.append, lambda b: None, TransportMargin(0.005),
+                    now=clock, perf=clock, inline=True)
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    assert published[0].fallback and "ValueError: bad" in published[0].reason
+
+
+def test_busy_poll_window_and_period_estimate():
+    from slip_core.runtime.spin import BusyPoll, PeriodEstimate
+
+    bp = BusyPoll(lead=0.002, idle=0.1)
+    assert bp.timeout(5.0) == 0.1  # no window: block
+    bp.expect(at=5.3, until=5.5)
+    assert bp.timeout(5.0) == pytest.approx(0.1) and bp.timeout(5.25) == pytest.approx(0.048)
+    assert bp.timeout(5.299) == 0.0 and bp.timeout(5.4) == 0.0
+    bp.clear()
+    assert bp.timeout(5.4) == 0.1
+    pe = PeriodEstimate()
+    assert math.isnan(pe.add(1.0))
+    assert pe.add(1.3) == pytest.approx(0.3)
+    pe.add(10.0)  # a pause, not a period
+    assert pe.period == pytest.approx(0.3)

@@ -3,16 +3,19 @@
 mode:=pong echoes every ApexState on /slip_ping/ping back on /slip_ping/pong, spun by
 executor:=single (SingleThreadedExecutor) or executor:=events (rclpy.experimental.EventsExecutor);
 mode:=ping sends ``count`` messages, one at a time, and writes the round-trip times (s; null for
-a ping not answered within 1 s; it stops after 3 of those in a row) as JSON to ``out``.
+a ping not answered within 1 s; it stops after 3 of those in a row) as JSON to ``out``.  busy:=true
+polls with a zero timeout (a core kept awake) instead of blocking in the wait.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
 import rclpy
+import rclpy.node
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -30,7 +33,21 @@ def main(args: list[str] | None = None) -> int:
                                  ("count", 1000, ParameterDescriptor(description="round trips to time")),
                                  ("out", "", ParameterDescriptor(description="JSON output file")),
                                  ("period", 0.0, ParameterDescriptor(description="idle time between pings, s")),
-                                 ("executor", "single", ParameterDescriptor(description="pong: 'single' or 'events'"))])
+                                 ("executor", "single", ParameterDescriptor(description="pong: 'single' or 'events'")),
+                                 ("busy", False, ParameterDescriptor(
+                                     description="poll with a short timeout instead of blocking (both modes)")),
+                                 ("poll_timeout", 0.0, ParameterDescriptor(
+                                     description="busy: the wait's timeout, s (0: yield the core between polls)"))])
+    busy = bool(node.get_parameter("busy").value)
+    poll_timeout = float(node.get_parameter("poll_timeout").value)
+
+    def poll(ex_or_node) -> None:
+        if isinstance(ex_or_node, rclpy.node.Node):
+            rclpy.spin_once(ex_or_node, timeout_sec=poll_timeout)
+        else:
+            ex_or_node.spin_once(timeout_sec=poll_timeout)
+        if poll_timeout == 0.0:
+            os.sched_yield()
     mode = node.get_parameter("mode").value
     try:
         if mode == "pong":
@@ -43,7 +60,11 @@ def main(args: list[str] | None = None) -> int:
             else:
                 ex = SingleThreadedExecutor()
             ex.add_node(node)  # after the entities exist
-            ex.spin()
+            if busy:
+                while rclpy.ok():
+                    poll(ex)
+            else:
+                ex.spin()
             return 0
         pub = node.create_publisher(ApexState, "/slip_ping/ping", QOS)
         got: list[int] = []
@@ -63,7 +84,10 @@ def main(args: list[str] | None = None) -> int:
             pub.publish(ApexState(step=k))
             deadline = t0 + 1.0
             while (not got or got[-1] != k) and time.perf_counter() < deadline:
-                rclpy.spin_once(node, timeout_sec=0.01)
+                if busy:
+                    poll(node)
+                else:
+                    rclpy.spin_once(node, timeout_sec=0.01)
             answered = bool(got) and got[-1] == k
             unanswered = 0 if answered else unanswered + 1
             if k >= 20 or not answered:  # the first ones warm the connection

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 
@@ -31,6 +32,7 @@ from slip_core.runtime import topics
 from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin
+from slip_core.runtime.spin import SPIN_MODES, BusyPoll, PeriodEstimate
 from slip_msgs.msg import ApexState, TouchdownCommand
 
 QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.RELIABLE,
@@ -60,6 +62,10 @@ PARAMETERS = [
     ("summary_path", "", _desc("write a JSON summary here at exit")),
     ("slow_answer_log", 0.005, _desc("log answers slower than this, with where the time went, s", 0.0, 10.0)),
     ("lane_change", "", _desc("3D: scheduled reference-lane changes 'step:y[,step:y]' (also topic /slip/lane_change)")),
+    ("answer", "auto", _desc("where the solve runs: 'auto' (in the apex callback for a controller whose solve is "
+                             "bounded, else on a worker with a watchdog), 'inline' or 'worker'")),
+    ("spin", "blocking", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
+                               "the core awake from just before the next apex is due until it arrives)")),
     ("test_stall", 0.0, _desc("TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0)),
     ("test_solve_delay", 0.0, _desc("TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0)),
 ]
@@ -83,6 +89,10 @@ class SlipController(Node):
         self.summary_path = g("summary_path")
         self.slow_answer = float(g("slow_answer_log"))
         self.lane_schedule = parse_lane_schedule(g("lane_change"))
+        self.spin_mode = g("spin")
+        if self.spin_mode not in SPIN_MODES:
+            raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
+        self.poll, self.period = BusyPoll(), PeriodEstimate()
         monitor = DeadlineMonitor(Thresholds(g("warn_miss_ratio"), g("error_miss_ratio"), g("warn_solve_p99"),
                                              g("error_solve_p99")))
         # warm up (numba compiles on a fresh checkout) before any endpoint exists: a matched
@@ -94,20 +104,28 @@ class SlipController(Node):
         self.pub_cmd = self.create_publisher(TouchdownCommand, topics.TOUCHDOWN_COMMAND, QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
         self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
+        answer = g("answer")
+        if answer not in ("auto", "inline", "worker"):
+            raise ValueError(f"answer must be 'auto', 'inline' or 'worker', got {answer!r}")
         self.runner = SolveRunner(self.ctl, self.fallback, self._publish, self._arm_watchdog,
-                                  TransportMargin(float(g("transport_margin"))), monitor, now=self._now)
+                                  TransportMargin(float(g("transport_margin"))), monitor, now=self._now,
+                                  inline=None if answer == "auto" else answer == "inline")
         self.monitor = self.runner.monitor
         self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS)
         self.create_subscription(Float64, topics.LANE_CHANGE, self.on_lane_change, QOS)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
-        self.get_logger().info(f"slip_controller ready: {name} ({self.model}), models {g('models_dir')}")
+        mode = "inline" if self.runner.inline else "worker + watchdog"
+        self.get_logger().info(f"slip_controller ready: {name} ({self.model}, {mode}, spin {self.spin_mode}), "
+                               f"models {g('models_dir')}")
 
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        return time.time()  # the node clock: system time, as the ROS clock without use_sim_time
 
     # ------------------------------------------------------------------ per apex
     def on_apex(self, msg: ApexState) -> None:
         """Hand the apex to the solve runner (a malformed message is counted and dropped)."""
+        received = self._now()
+        self.poll.clear()
         if self.stall > 0:
             time.sleep(self.stall)  # test hook: a hung controller
         try:
@@ -124,7 +142,10 @@ class SlipController(Node):
             return
         if step_k in self.lane_schedule:
             self.on_lane_change(Float64(data=self.lane_schedule.pop(step_k)))
-        self.runner.on_apex(step_k, state, stamp, deadline)
+        period = self.period.add(stamp)
+        self.runner.on_apex(step_k, state, stamp, deadline, received)
+        if math.isfinite(period):  # the next apex is due about one period after this one
+            self.poll.expect(stamp + period, stamp + 1.5 * period)
 
     def _arm_watchdog(self, budget: float) -> None:
         self._watchdog.cancel()
@@ -159,6 +180,10 @@ class SlipController(Node):
         m.solve_time = a.elapsed
         m.predicted_cost = float(cmd.predicted_cost) if math.isfinite(cmd.predicted_cost) else math.nan
         m.fallback = bool(a.fallback)
+        for field, t in (("apex_received", job.received), ("solve_started", job.solve_started),
+                         ("solve_done", job.solve_done)):
+            if math.isfinite(t):
+                getattr(m, field).sec, getattr(m, field).nanosec = divmod(int(round(t * 1e9)), 1_000_000_000)
         self.pub_cmd.publish(m)
         log = self.get_logger()
         if a.fallback and a.missed and a.reason != "answered after its budget":
@@ -211,7 +236,14 @@ def main(args: list[str] | None = None) -> int:
     ex.add_node(node)
     freeze_heap()  # no 30 ms full-GC pauses at run time
     try:
-        ex.spin()
+        if node.spin_mode == "busy_poll":
+            while rclpy.ok():
+                t = node.poll.timeout(time.time())
+                ex.spin_once(timeout_sec=t)
+                if t == 0.0:
+                    os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for
+        else:
+            ex.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

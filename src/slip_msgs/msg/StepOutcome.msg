@@ -35,3 +35,15 @@ float64 next_y
 float64 next_z
 float64 next_vx
 float64 next_vy
+
+# latency breakdown of this step's command, on the node clock (zero time when no valid command arrived):
+# apex_time -> apex_published (simulator timer) -> apex_received (DDS in) -> solve_started (queue)
+# -> solve_done (solve) -> command_published -> command_received (DDS out) -> applied (the step)
+builtin_interfaces/Time apex_time
+builtin_interfaces/Time apex_published
+builtin_interfaces/Time apex_received
+builtin_interfaces/Time solve_started
+builtin_interfaces/Time solve_done
+builtin_interfaces/Time command_published
+builtin_interfaces/Time command_received
+builtin_interfaces/Time applied

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import replace
@@ -27,10 +28,12 @@ from std_msgs.msg import Float64MultiArray
 from slip_core.physics.maps import step
 from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.runtime import topics
+from slip_core.runtime.latency import STAMPS
 from slip_core.runtime.monitoring import freeze_heap
 from slip_core.runtime.schedules import parse_perturb_schedule
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
+from slip_core.runtime.spin import SPIN_MODES, BusyPoll
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.RELIABLE,
@@ -81,7 +84,20 @@ PARAMETERS = [
     ("summary_path", "", _desc("write a JSON summary here at exit")),
     ("progress_path", "", _desc("keep the number of completed steps in this file")),
     ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
+    ("spin", "blocking", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
+                               "the core awake from just before an apex is due until its command arrives)")),
 ]
+
+
+def _secs(t) -> float:
+    """Return a builtin_interfaces/Time as s (NaN for the zero time: not stamped)."""
+    return t.sec + t.nanosec * 1e-9 if (t.sec or t.nanosec) else math.nan
+
+
+def _set_time(t, seconds: float) -> None:
+    """Set a builtin_interfaces/Time from s (left zero when NaN)."""
+    if math.isfinite(seconds):
+        t.sec, t.nanosec = divmod(int(round(seconds * 1e9)), 1_000_000_000)
 
 
 class SlipSim(Node):
@@ -142,6 +158,10 @@ class SlipSim(Node):
         self.settle = float(g("startup_settle"))
         self.expected_subscribers = int(g("expected_subscribers"))
         self._start_timer = self.create_timer(0.05, self._wait_then_start)
+        self.spin_mode = g("spin")
+        if self.spin_mode not in SPIN_MODES:
+            raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
+        self.poll = BusyPoll()
         c = self.loop.cfg
         self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor "
                                f"{c.real_time_factor}, lockstep {c.lockstep}, steps {c.max_steps or 'unlimited'}")
@@ -193,8 +213,10 @@ class SlipSim(Node):
         msg.run_id = self.run_id
         msg.x, msg.vx, msg.y, msg.vy, msg.z = (float(v) for v in a.state)
         msg.deadline.sec, msg.deadline.nanosec = divmod(deadline_ns, 1_000_000_000)
+        _set_time(msg.apex_time, p.apex_time)
         msg.time_to_touchdown = a.time_to_touchdown
         self.pub_apex.publish(msg)
+        self.poll.expect(p.stamp, p.deadline)  # the command is due: stay awake until it comes
         self._one_shot(p.delay, self.on_deadline)
 
     def on_command(self, msg: TouchdownCommand) -> None:
@@ -204,10 +226,14 @@ class SlipSim(Node):
             control = (float(msg.touchdown_angle), float(msg.azimuth), float(msg.stiffness_compression),
                        float(msg.stiffness_decompression))
             step_k = int(msg.step)
-        except (TypeError, ValueError):
+            stamps = {"apex_received": _secs(msg.apex_received), "solve_started": _secs(msg.solve_started),
+                      "solve_done": _secs(msg.solve_done), "command_published": _secs(msg.header.stamp)}
+        except (TypeError, ValueError, AttributeError):
             self.loop.on_malformed_command()
             return
-        v = self.loop.on_command(now, step_k, control, msg.controller)
+        v = self.loop.on_command(now, step_k, control, msg.controller, stamps)
+        if v.accepted:
+            self.poll.clear()
         if v.reason and v.late:
             self.get_logger().warn(f"{v.reason}: ignored")
         elif v.reason:
@@ -221,24 +247,25 @@ class SlipSim(Node):
         if r is None:
             return
         out = r.outcome
+        if r.next_due is not None:  # arm the next apex first: nothing below may delay it
+            self.poll.expect(r.next_due, r.next_due + 1.0)  # awake for the apex timer, then until its command
+            self._one_shot(r.next_due - self._wall(), self.publish_apex)
         if out.deadline_missed:
             stall = (f" (machine stall: this deadline timer itself fired {r.timer_late * 1e3:.0f} ms late)"
                      if r.machine_stall else "")
             self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}{stall}")
-        self.publish_outcome(out)
+        self.publish_outcome(out, r.stamps)
         if self.progress_path:
             with open(self.progress_path, "w", encoding="ascii") as fh:
                 fh.write(str(self.sim.step_index))
         if out.failure:
             self.get_logger().warn(f"step {out.step}: fell ({out.failure.name})"
                                    + ("; reset to the initial state" if out.reset else ""))
-        if r.next_delay is None:
+        if r.next_due is None:
             self.finish()
-            return
-        self._one_shot(r.next_delay, self.publish_apex)
 
-    def publish_outcome(self, out) -> None:
-        """Publish a StepOutcome for one step."""
+    def publish_outcome(self, out, stamps=None) -> None:
+        """Publish a StepOutcome for one step, with its latency stamps when a command was applied."""
         m = StepOutcome()
         m.header.stamp = self.get_clock().now().to_msg()
         m.header.frame_id = "world"
@@ -255,6 +282,9 @@ class SlipSim(Node):
         m.command_latency = float(out.command_latency)
         ns = out.next_state
         m.next_x, m.next_vx, m.next_y, m.next_vy, m.next_z = (float(v) for v in ns)
+        if stamps is not None:
+            for name in STAMPS:
+                _set_time(getattr(m, name), getattr(stamps, name))
         self.pub_outcome.publish(m)
 
     def on_perturb(self, msg: Float64MultiArray) -> None:
@@ -274,7 +304,10 @@ class SlipSim(Node):
         s = self.summary()
         level, message = self.loop.level()
         st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id, level=bytes([level]), message=message)
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items() if k not in ("final_state", "latency_ms_last")]
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items()
+                     if k not in ("final_state", "latency_ms_last", "stages")]
+        st.values += [KeyValue(key=f"{stage}_{q}_ms", value=str(v[q]))
+                      for stage, v in s["stages"].items() for q in ("p50", "p99", "max")]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]
@@ -307,9 +340,13 @@ def main(args: list[str] | None = None) -> int:
     freeze_heap()  # no 30 ms full-GC pauses at run time
     ex = SingleThreadedExecutor()
     ex.add_node(node)
+    busy = node.spin_mode == "busy_poll"
     try:
         while rclpy.ok() and not node.done:
-            ex.spin_once(timeout_sec=0.1)
+            t = node.poll.timeout(time.time()) if busy else 0.1
+            ex.spin_once(timeout_sec=t)
+            if t == 0.0:
+                os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for
         if node.done:  # let the last messages leave before the process ends
             end = time.monotonic() + 0.3
             while time.monotonic() < end:

@@ -45,8 +45,10 @@ def cmd_demo(args: argparse.Namespace) -> None:
         f"fallbacks {s['fallbacks']} (sim {s['sim_fallbacks']}, controller {s['controller_fallbacks']})   "
         f"rejected {s['rejected']}\n"
         f"  solve time p50 {f(s['solve_p50_ms'])}  p99 {f(s['solve_p99_ms'])}\n"
-        f"  end-to-end latency (apex published -> command received) p50 {f(s['latency_p50_ms'])}  "
+        f"  end-to-end latency (apex physical time -> command received) p50 {f(s['latency_p50_ms'])}  "
         f"p99 {f(s['latency_p99_ms'])}  max {f(s['latency_max_ms'])}\n"
+        + "".join(f"    {k:16s} p50 {f(v.get('p50'))}  p99 {f(v.get('p99'))}  max {f(v.get('max'))}\n"
+                  for k, v in s.get("stages", {}).items()) +
         f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
         f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))

@@ -49,7 +49,9 @@ def as_fallback(fallback: Controller, state, name: str, reason: str, t0: float,
                 budget: float = math.inf) -> Command:
     """Return the fallback's command for ``state``, marked as ``name``'s fallback with the reason.
 
-    The solve time (s) runs from ``t0`` (``time.perf_counter``) so it includes the primary's attempt.
+    The solve time (s) runs from ``t0`` (``time.perf_counter``) so it includes the primary's attempt;
+    the fallback's own reason, if any, follows in parentheses.
     """
     c = fallback.solve(state, budget)
-    return replace(c, controller=name, solve_time=time.perf_counter() - t0, fallback=True, reason=reason)
+    why = f"{reason} ({c.reason})" if c.reason else reason
+    return replace(c, controller=name, solve_time=time.perf_counter() - t0, fallback=True, reason=why)

@@ -29,7 +29,7 @@ from ..artifacts.laws import LAW_NAME_2D, DeadbeatLaw, load_law
 from ..numerics.differences import FD_STEP, fd_points, fd_residual_jac
 from ..numerics.newton import newton_continuation
 from ..physics.gaits import fixed_point_2d
-from ..physics.maps import step_batch
+from ..physics.maps import step, step_batch
 from ..physics.params import PAPER_2D, PAPER_THETA0, PAPER_VX, PAPER_Z, SlipParams
 from .command import Command, Controller, as_fallback
 
@@ -145,6 +145,7 @@ class DeadbeatController:
 
     def __init__(self, law: DeadbeatLaw, fallback: Controller, params: SlipParams) -> None:
         self.law, self.fallback, self.params = law, fallback, params
+        self.bounded = bool(getattr(fallback, "bounded", False))  # the law read itself is microseconds
         self.x_star = np.asarray(law.header["x_star"])
 
     @classmethod
@@ -157,10 +158,17 @@ class DeadbeatController:
         self.fallback.reset()
 
     def solve(self, state, budget: float = math.inf) -> Command:
-        """Return the law's command, or the fallback's (with the reason) outside its domain."""
+        """Return the law's command, or the fallback's (with the reason) where the law has no valid answer.
+
+        The interpolated command is checked with one exact step (tens of microseconds): near the edge of
+        the law's domain an interpolation between solved grid points can fail on the real map.
+        """
         t0 = time.perf_counter()
         u = self.law(state)
         if u is None:
             return as_fallback(self.fallback, state, self.name, "state outside the deadbeat law's domain", t0, budget)
+        if not step(np.asarray(state, dtype=float), tuple(u), self.params).success:
+            return as_fallback(self.fallback, state, self.name, "the law's interpolated command fails on the exact map",
+                               t0, budget)
         return Command(float(u[0]), float(u[1]), float(u[2]), float(u[3]), self.name, self.x_star.copy(), 0.0,
                        time.perf_counter() - t0)

@@ -261,6 +261,7 @@ class DeadbeatController3D:
     """3D stack controller: the fitted law; outside its box the online Newton solve; then the reference."""
 
     name = "deadbeat"
+    bounded = False  # the Newton polish and the online solve can take tens of ms: worker and watchdog
 
     def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s",
                  nlqr: Controller | None = None) -> None:

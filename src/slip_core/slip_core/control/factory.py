@@ -8,7 +8,7 @@ and never raises for a bad state (see :class:`~slip_core.control.command.Control
 - ``nlqr-<model>``: one-step NLQR (eq. 5) on a surrogate; ``nlqr-exact`` on the exact map.
   Fallback: ``dlqr``.
 - ``deadbeat``: the offline law of :mod:`slip_core.control.deadbeat2d` read by interpolation;
-  fallback ``nlqr-nn-kd`` outside the law's domain.
+  outside the law's domain ``nlqr-nn-kd``, checked by one exact step, else ``nlqr-exact``.
 - 3D model: ``deadbeat`` (law, online Newton, then ``nlqr-nn-3d``), ``nlqr-p2-3d``, ``nlqr-nn-3d``
   (fallback: the reference gait's control).
 
@@ -21,12 +21,14 @@ import math
 import time
 from dataclasses import replace
 
+from ..artifacts.laws import LAW_NAME_2D, load_law
 from ..artifacts.surrogate import load_model
 from ..physics.params import SPRINTER_3D, SlipParams
 from .command import Command, Controller
 from .lqr import InfiniteHorizonLQR, OneStepLQR
 from .nlqr import (
     EXACT_SEARCH,
+    EXACT_SEARCH_2U,
     NLQR,
     SURROGATE_SEARCH,
     SURROGATE_SEARCH_2U,
@@ -38,7 +40,7 @@ from .reference import ConstantControl
 from .regulator import paper_regulator
 
 CONTROLLER_NAMES = ("dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat",
-                    "nlqr-p2-kd", "nlqr-gp-kd", "nlqr-nn-kd", "dlqr-dare")
+                    "nlqr-p2-kd", "nlqr-gp-kd", "nlqr-nn-kd", "dlqr-dare", "nlqr-exact-kd")
 CONTROLLER_NAMES_3D = ("deadbeat", "nlqr-p2-3d", "nlqr-nn-3d")
 #: The fallback each 2D controller declares (``None``: it has none, it is a closed-form law).
 FALLBACKS = {"dlqr": None, "dlqr-dare": None, "deadbeat": "nlqr-nn-kd",
@@ -65,13 +67,20 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
     if name == "dlqr-dare":
         return InfiniteHorizonLQR(reg_for())
     if name == "deadbeat":
+        from .checked import ExactChecked
         from .deadbeat2d import DeadbeatController
 
-        fallback = _make_2d(FALLBACKS["deadbeat"], models_dir, params, enforce_touchdown)
-        return DeadbeatController.from_dir(models_dir, params, fallback)
-    if name == "nlqr-exact":
-        reg = reg_for()
-        return NLQR(reg, name, exact_predictor(reg), lambda s: True, EXACT_SEARCH, fallback=OneStepLQR(reg))
+        surrogate = _make_2d(FALLBACKS["deadbeat"], models_dir, params, enforce_touchdown)
+        law = load_law(LAW_NAME_2D, models_dir, params)
+        fallback = ExactChecked(surrogate, _make_2d("nlqr-exact", models_dir, params, enforce_touchdown), params,
+                                trusted=lambda x: law(x) is not None or surrogate.model.in_domain(x))
+        return DeadbeatController(law, fallback, params)
+    if name in ("nlqr-exact", "nlqr-exact-kd"):
+        kd = name.endswith("-kd")
+        reg = reg_for(("touchdown_angle", "stiffness_decompression") if kd else ("touchdown_angle",))
+        search = EXACT_SEARCH_2U if kd else EXACT_SEARCH
+        return NLQR(reg, name, exact_predictor(reg), lambda s: True, search, fallback=OneStepLQR(reg_for()),
+                    bounded=False)
     if name in CONTROLLER_NAMES and name.startswith("nlqr-"):
         model_name = name[len("nlqr-"):]
         model = load_model(model_name, models_dir, params)
@@ -80,7 +89,7 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
         reg = reg_for(model.control_names)
         search = SURROGATE_SEARCH if len(model.control_names) == 1 else SURROGATE_SEARCH_2U
         return NLQR(reg, name, surrogate_predictor(model), lambda s: model.in_domain(s, margin=0.1), search,
-                    fallback=OneStepLQR(reg_for()))
+                    fallback=OneStepLQR(reg_for()), model=model)
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLER_NAMES)}")
 
 
@@ -111,6 +120,8 @@ def fallback_for(model: str, params: SlipParams) -> Controller:
 
 class Stalling:
     """Test hook: wraps a controller and sleeps ``stall`` seconds inside every solve."""
+
+    bounded = False  # it overruns by construction: the runtime must guard it with the watchdog
 
     def __init__(self, inner: Controller, stall: float) -> None:
         self.inner, self.stall, self.name = inner, stall, inner.name

@@ -23,6 +23,8 @@ from .regulator import Regulator, valid_state
 class OneStepLQR:
     """One-step (horizon 1) discrete LQR on the linearised exact map, clipped to the bounds."""
 
+    bounded = True  # closed form: microseconds, answered inline by the runtime
+
     def __init__(self, reg: Regulator, name: str = "dlqr") -> None:
         self.reg, self.name = reg, name
         lin = linearize_2d(reg.params, reg.x0, reg.u0, reg.control_names)

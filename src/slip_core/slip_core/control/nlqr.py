@@ -27,12 +27,13 @@ from .regulator import Regulator, valid_state
 class ZoomSearch:
     """Batched grid search with zoom refinement over a box of controls.
 
-    ``points[k]`` candidates per control dimension at stage k; after each stage the box shrinks
-    to one cell either side of the best candidate.  The first grid sets robustness (it must be
-    finer than the narrowest feasible window), the later ones only resolution.
+    ``points[k]`` candidates per control dimension at stage k (an int for every dimension, or a
+    tuple with one count per dimension); after each stage the box shrinks to one cell either side
+    of the best candidate.  The first grid sets robustness (it must be finer than the narrowest
+    feasible window), the later ones only resolution.
     """
 
-    points: tuple[int, ...] = (128, 32, 32)
+    points: tuple[int | tuple[int, ...], ...] = (128, 32, 32)
 
     def run(self, evaluate, reg: Regulator, t0: float, budget: float, warm: np.ndarray | None,
             bounds: np.ndarray | None = None):
@@ -44,11 +45,12 @@ class ZoomSearch:
         nu = lo.size
         best_u, best_x, best_j = None, None, math.inf
         done = 0
-        for stage, n in enumerate(self.points):
+        for stage, pts in enumerate(self.points):
+            n = np.broadcast_to(np.asarray(pts, dtype=int), (nu,))
             if nu == 1:
-                grid = np.linspace(lo[0], hi[0], n)[:, None]
+                grid = np.linspace(lo[0], hi[0], n[0])[:, None]
             else:
-                axes = [np.linspace(lo[i], hi[i], n) for i in range(nu)]
+                axes = [np.linspace(lo[i], hi[i], n[i]) for i in range(nu)]
                 grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, nu)
             if stage == 0 and warm is not None:
                 grid = np.vstack([grid, warm[None, :]])
@@ -74,8 +76,12 @@ class NLQR:
     """One-step NLQR on a model of the step map, with a declared fallback for states it cannot answer."""
 
     def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch,
-                 fallback: Controller, state_size: int = 2) -> None:
+                 fallback: Controller, state_size: int = 2, bounded: bool = True, model=None) -> None:
         self.reg, self.name, self.search = reg, name, search
+        self.model = model  # the surrogate it solves on (None: the exact map)
+        #: True when one solve costs a fixed, small time (a surrogate: one batched call per stage);
+        #: False for the exact map, whose tail the runtime guards with a worker and a watchdog.
+        self.bounded = bounded
         self.state_size = state_size
         self._predict = predict  # (state, controls (N, n_u)) -> (x_next (N, n_x), feasible (N,))
         self._in_domain = domain_check
@@ -119,7 +125,7 @@ def surrogate_predictor(model):
 
 
 def exact_predictor(reg: Regulator):
-    """Return predict(state, controls) -> (x_next, success) on the exact map (serial batch)."""
+    """Return predict(state, controls) -> (x_next, success) on the exact map (serial batch, any controls)."""
     params = reg.params
 
     def predict(state, controls):
@@ -149,6 +155,8 @@ SURROGATE_SEARCH_2U = ZoomSearch(points=(16, 8, 8, 8, 8))
 #: Exact NLQR: 160 candidates first (0.35 deg apart, finer than the narrowest feasible window,
 #: 0.6 deg at (1.0, 0.95)), then 3 x 16: resolution ~1e-3 deg.
 EXACT_SEARCH = ZoomSearch(points=(160, 16, 16, 16))
+#: Exact NLQR on (theta, k_d): 160 angles (finer than the 0.6 deg window) x 9 stiffnesses, then 3 x (16 x 8).
+EXACT_SEARCH_2U = ZoomSearch(points=((160, 9), (16, 8), (16, 8), (16, 8)))
 #: 3D NLQR weights on (vx, y, vy, z): the paper's 1 and 100 per unit of speed and of length.
 Q_3D = (1.0, 100.0, 1.0, 100.0)
 #: Four controls: 8^4 candidates, then 3 x 5^4.
@@ -163,11 +171,10 @@ class SprinterNLQR(NLQR):
         bounds = np.array([dom[3], dom[4], dom[5], dom[6]])  # the controls' training box
         reg = Regulator(gait.params, np.array([gait.apex_speed, 0.0, 0.0, gait.apex_height]), CONTROL_NAMES,
                         np.array(gait.control()), bounds, RegulatorWeights(state=Q_3D, control=(0.1,)))
-        self.model = model
         self.lane = [0.0]  # lateral position (m) the step regulates y to
         super().__init__(reg, name, surrogate_predictor_3d(model, self.lane),
                          lambda s: model.in_domain(s[[1, 3, 4]], margin=0.05), SURROGATE_SEARCH_4U,
-                         fallback=ConstantControl(gait.control(), reg.x0), state_size=5)
+                         fallback=ConstantControl(gait.control(), reg.x0), state_size=5, model=model)
 
     def set_lane(self, y: float) -> None:
         """Regulate the lateral position to y (m) from the next step on."""

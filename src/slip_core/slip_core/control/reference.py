@@ -12,6 +12,8 @@ from .command import Command
 class ConstantControl:
     """A declared fallback that always answers the same control (e.g. the reference gait's)."""
 
+    bounded = True
+
     def __init__(self, control, x_pred, name: str = "reference") -> None:
         self.u = tuple(float(v) for v in control)
         self.x_pred = np.asarray(x_pred, dtype=float)

@@ -182,6 +182,7 @@ def run_demo(opts: dict, progress: bool = True) -> dict:
         "timer_lateness_p99_ms": s.get("timer_lateness_p99_ms"),
         "timer_lateness_max_ms": s.get("timer_lateness_max_ms"),
         "transport_margin_ms": fl(c.get("transport_margin_ms")),
+        "stages": s.get("stages", {}),
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }
 

@@ -330,18 +330,20 @@ def bench_ros(args=None) -> dict:
     out["machine_floor"] = bench_machine()  # the same floor without ROS, in the same run
     # transport floor: ping-pong between two processes, back to back and with the idle gaps of a gait,
     # with the pong spun by the SingleThreadedExecutor and by rclpy's EventsExecutor
-    for ex, configs in (("single", (("transport_round_trip", 1000, 0.0),
-                                    ("transport_round_trip_after_idle_0.3s", 100, 0.3))),
-                        ("events", (("transport_round_trip_events_executor", 200, 0.0),))):
+    for ex, busy, configs in (("single", False, (("transport_round_trip", 1000, 0.0),
+                                                 ("transport_round_trip_after_idle_0.3s", 100, 0.3))),
+                              ("single", True, (("transport_round_trip_after_idle_0.3s_busy_poll", 100, 0.3),)),
+                              ("events", False, (("transport_round_trip_events_executor", 200, 0.0),))):
         pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"),
-                                 *ros_args({"mode": "pong", "executor": ex})],
+                                 *ros_args({"mode": "pong", "executor": ex, "busy": busy})],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             for key, count, period in configs:
-                rtt_file = os.path.join(tmp, f"rtt_{ex}_{count}.json")
+                rtt_file = os.path.join(tmp, f"rtt_{ex}_{busy}_{count}.json")
                 cpu0, t0 = _cpu_seconds(pong.pid), time.monotonic()
                 subprocess.run([find_executable("slip_bringup", "slip_ping"),
-                                *ros_args({"mode": "ping", "count": count, "out": rtt_file, "period": period})],
+                                *ros_args({"mode": "ping", "count": count, "out": rtt_file, "period": period,
+                                           "busy": busy})],
                                check=True, timeout=600, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
                 pong_cpu = (_cpu_seconds(pong.pid) - cpu0) / (time.monotonic() - t0)
                 with open(rtt_file) as fh:
@@ -353,25 +355,65 @@ def bench_ros(args=None) -> dict:
         finally:
             pong.kill()  # the EventsExecutor pong does not react to SIGTERM
             pong.wait()
-    runs = [("nlqr-p2", "single", True), ("nlqr-p2", "single", False), ("nlqr-exact", "single", True)]
-    for ctl, ex, rec in runs:  # ex names the controller's executor in the keys (SingleThreadedExecutor)
-        key = f"{ctl}/{ex}/{'record' if rec else 'no-record'}"
-        opts = {"run_id": f"bench-{ctl}-{ex}-{int(rec)}", "controller": ctl, "model": "2d", "steps": steps,
-                "initial_vx": 2.5, "initial_z": 1.075, "models_dir": models, "record": rec,
-                "bags_dir": os.path.join(tmp, "bags"), "run_dir": os.path.join(tmp, key.replace("/", "_")),
-                "real_time_factor": rtf, "timeout": 3600.0,
-                "sim_params": {"perturb_every": 5, "perturb_std_vx": 0.05, "perturb_std_z": 0.005}}
+    out["machine"] = _floor_verdict(out)
+    runs = ROS_RUNS if not getattr(args, "ros_runs", None) else tuple(
+        r for r in ROS_RUNS if r[0] in args.ros_runs.split(","))
+    for key, ctl, model, ctl_params, rec in runs:
+        opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": ctl, "model": model, "steps": steps,
+                "initial_vx": 2.5 if model == "2d" else 8.2215, "initial_z": 1.075 if model == "2d" else 0.886,
+                "models_dir": models, "record": rec, "bags_dir": os.path.join(tmp, "bags"),
+                "run_dir": os.path.join(tmp, key.replace("/", "_")), "real_time_factor": rtf, "timeout": 7200.0,
+                "controller_params": dict(ctl_params),
+                "sim_params": {"spin": ctl_params.get("spin", "blocking"), "perturb_every": 5,
+                               "perturb_std_vx": 0.05, "perturb_std_z": 0.005}}
         s = run_demo(opts, progress=True)
-        out[key] = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
-                                      "solve_p50_ms", "solve_p99_ms", "latency_p50_ms", "latency_p99_ms",
-                                      "latency_max_ms", "timer_lateness_p99_ms", "timer_lateness_max_ms",
-                                      "transport_margin_ms")}
-    p2r, p2n = out["nlqr-p2/single/record"], out["nlqr-p2/single/no-record"]
-    out["recording_latency_p99_delta_ms"] = p2r["latency_p99_ms"] - p2n["latency_p99_ms"]
-    out["recording_ab_lockstep"] = _recording_ab(models, tmp)
-    out["targets"] = {"nlqr-p2 latency_p99_ms": 5.0, "nlqr-exact latency_p99_ms": 25.0, "misses": 0,
-                      "recording_latency_p99_delta_ms": 0.5}
+        row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
+                                 "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
+                                 "timer_lateness_max_ms", "transport_margin_ms")}
+        row["stages_ms"] = s.get("stages", {})
+        row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
+        out[key] = row
+    # the same solves outside ROS, in this invocation: the in-node solve against the bench's
+    bench_solve = bench_controller(repeat=300)
+    rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
+    for key, ctl, model, _, _ in runs:
+        row = out[key]
+        b = bench_solve.get(ctl, {}).get("p50") if model == "2d" else None
+        if b and row.get("in_node_solve_p50_ms"):
+            row["in_node_over_bench_solve_p50"] = row["in_node_solve_p50_ms"] / b
+        if rtt_idle and row.get("latency_p99_ms"):
+            row["latency_p99_over_idle_round_trip_p99"] = row["latency_p99_ms"] / rtt_idle
+    if "nlqr-p2/blocking/record" in out and "nlqr-p2/blocking/no-record" in out:
+        out["recording_latency_p99_delta_ms"] = (out["nlqr-p2/blocking/record"]["latency_p99_ms"]
+                                                 - out["nlqr-p2/blocking/no-record"]["latency_p99_ms"])
+    out["targets"] = {"latency_p99_ms": {"nlqr-p2": 2.0, "nlqr-nn": 2.0, "deadbeat": 2.0, "nlqr-exact": 15.0},
+                      "in_node_over_bench_solve_p50": 1.5, "nlqr-p2 latency_p99_over_idle_round_trip_p99": 3.0,
+                      "controller_misses": 0}
     return out
+
+
+#: The real-time runs of the ros section: key, controller, model, controller parameters, record.
+#: The first three are the A/B of the answer path (inline vs worker) and of the spin (blocking vs busy poll).
+ROS_RUNS = (
+    ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
+    ("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "blocking", "answer": "worker"}, True),
+    ("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-p2/blocking/no-record", "nlqr-p2", "2d", {"spin": "blocking"}, False),
+    ("nlqr-nn/blocking/record", "nlqr-nn", "2d", {"spin": "blocking"}, True),
+    ("deadbeat/blocking/record", "deadbeat", "2d", {"spin": "blocking"}, True),
+    ("nlqr-exact/blocking/record", "nlqr-exact", "2d", {"spin": "blocking"}, True),
+    ("deadbeat-3d/blocking/record", "deadbeat", "3d", {"spin": "blocking"}, True),
+)
+
+
+def _floor_verdict(out: dict) -> dict:
+    """Return whether the machine was quiet in this invocation, from the floor it measured."""
+    m = out.get("machine_floor", {})
+    freeze = m.get("freeze_max_ms", 0.0)
+    quiet = freeze < 5.0
+    return {"quiet": quiet, "freeze_max_ms": freeze,
+            "verdict": "quiet: the targets apply as stated" if quiet else
+            f"freezing (busy loop saw a {freeze:.0f} ms freeze): judge the latencies as ratios to the floor"}
 
 
 def bench_recording() -> dict:

@@ -46,6 +46,9 @@ def plot_report(report: dict, out_dir: str) -> list[str]:
     fig.savefig(p, dpi=100)
     plt.close(fig)
     paths = [p]
+    bd = report.get("latency_breakdown", {})
+    if bd.get("steps"):
+        paths.append(plot_latency_breakdown(bd, os.path.join(out_dir, "latency_breakdown.png")))
     if any(abs(v) > 0 for v in s["y"]):
         fig, a = plt.subplots(figsize=(10, 3.5))
         a.plot(s["x"], s["y"], "o-", label="apex")
@@ -133,5 +136,37 @@ def plot_domain(res: dict, path: str) -> str:
     ax.set_title(f"domain of the two-step deadbeat law, synergies {res['synergy']} (white: no law)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_latency_breakdown(bd: dict, path: str) -> str:
+    """Write the per-step stacked stages (apex -> command received) and a histogram per stage; return path."""
+    from ..runtime.latency import STAGES
+
+    stages = [k for k in STAGES if k != "apply"]  # apply is the wait for the deadline, not latency
+    steps = np.array(bd["steps"])
+    fig, ax = plt.subplots(1, 2, figsize=(15, 5), gridspec_kw={"width_ratios": [2, 1]})
+    bottom = np.zeros(len(steps))
+    for k in stages:
+        v = np.nan_to_num(np.array(bd["series_ms"][k]), nan=0.0).clip(min=0.0)
+        ax[0].bar(steps, v, bottom=bottom, width=1.0, label=k, linewidth=0)
+        bottom += v
+    ax[0].set_xlabel("step")
+    ax[0].set_ylabel("ms from the apex (physical time)")
+    ax[0].set_title("apex -> command received, stage by stage")
+    ax[0].legend(fontsize=8, ncol=3)
+    lo = 1e-3
+    for k in stages:
+        v = np.array([x for x in bd["series_ms"][k] if np.isfinite(x)]).clip(min=lo)
+        if v.size:
+            ax[1].hist(v, bins=np.logspace(-3, 2, 60), histtype="step", label=k)
+    ax[1].set_xscale("log")
+    ax[1].set_xlabel("ms")
+    ax[1].set_ylabel("steps")
+    ax[1].set_title("per-stage histogram")
+    ax[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

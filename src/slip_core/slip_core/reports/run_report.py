@@ -11,12 +11,38 @@ from ..control.command import Controller
 from ..io.bags import BagContents
 from ..physics.maps import step
 from ..physics.params import PAPER_2D, SPRINTER_3D
+from ..runtime.latency import APEX_TO_COMMAND, STAGES, STAMPS, Stamps
 from ..runtime.topics import TOPICS
 
 
 # ------------------------------------------------------------------------------ analysis
-def _stamp(t) -> float:
+def _secs(t) -> float:
+    """Return a builtin_interfaces/Time as s; NaN when absent or zero (not stamped)."""
+    if t is None or not (t.sec or t.nanosec):
+        return math.nan
     return t.sec + t.nanosec * 1e-9
+
+
+def latency_breakdown(outs: list) -> dict:
+    """Return per-step stage durations (ms) from the StepOutcome stamps, and their p50/p99/max.
+
+    Bags recorded before the stamps existed give empty series.
+    """
+    steps: list[int] = []
+    series: dict[str, list[float]] = {k: [] for k in (*STAGES, APEX_TO_COMMAND)}
+    for o in outs:
+        st = Stamps(**{k: _secs(getattr(o, k, None)) for k in STAMPS})
+        if not (math.isfinite(st.apex_time) and math.isfinite(st.command_received)):
+            continue
+        steps.append(int(o.step))
+        for k, v in st.stages().items():
+            series[k].append(v * 1e3)
+    summary = {}
+    for k, v in series.items():
+        a = np.array([x for x in v if math.isfinite(x)])
+        summary[k] = ({"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+                       "max": float(a.max()), "n": int(a.size)} if a.size else {"n": 0})
+    return {"steps": steps, "series_ms": series, "summary_ms": summary}
 
 
 
@@ -60,6 +86,7 @@ def analyze(contents: BagContents, x_star: np.ndarray | None = None) -> dict:
             "vy": [a.vy for a in apexes],
         },
         "counts": {t: contents.count(t) for t in TOPICS},
+        "latency_breakdown": latency_breakdown(outs),
     }
 
 

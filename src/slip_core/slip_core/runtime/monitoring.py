@@ -1,4 +1,8 @@
-"""Deadline-miss monitoring: rolling percentiles, counters and diagnostic levels (no ROS here)."""
+"""Deadline-miss monitoring: counters, latency histograms and diagnostic levels (no ROS here).
+
+``Rolling`` (a short window, for the transport-margin policy that must follow the recent past)
+is the only sorted window left; every run-long percentile is an HdrHistogram (runtime.latency).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,8 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
+
+from .latency import LatencyHistogram
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 
@@ -57,10 +63,10 @@ class Thresholds:
 class DeadlineMonitor:
     """Counts answers, misses and fallbacks; keeps solve-time and latency percentiles."""
 
-    def __init__(self, thresholds: Thresholds = Thresholds(), window: int = 1000) -> None:
+    def __init__(self, thresholds: Thresholds = Thresholds()) -> None:
         self.thresholds = thresholds
-        self.solve = Rolling(window)
-        self.latency = Rolling(window)
+        self.solve = LatencyHistogram()  # apex arrival -> answer published, s
+        self.latency = LatencyHistogram()  # apex stamp -> answer published, s
         self.counts = {"apexes": 0, "commands": 0, "misses": 0, "fallbacks": 0, "bad_inputs": 0}
         self.missed_steps: deque[int] = deque(maxlen=50)
 

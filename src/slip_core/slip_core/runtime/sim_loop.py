@@ -10,11 +10,13 @@ the topics and passes the time in, so every rule is tested with a fake clock (te
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .monitoring import ERROR, OK, WARN, Rolling
+from .latency import Breakdown, LatencyHistogram, Stamps
+from .monitoring import ERROR, OK, WARN
 from .simulation import Apex, Outcome, Simulator
 
 #: Share of missed deadlines at which the simulator's diagnostics turn ERROR (any miss is a WARN).
@@ -39,12 +41,13 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class PublishedApex:
-    """An apex to publish now: its content, its stamp and deadline (node clock, s), and the timer delay."""
+    """An apex to publish now: its content, its physical time, stamp and deadline (node clock, s), the timer delay."""
 
     apex: Apex
-    stamp: float
-    deadline: float
-    delay: float  # s from now until the deadline
+    apex_time: float  # when the hopper was at this apex in simulated real time
+    stamp: float  # now: when the message goes out
+    deadline: float  # apex_time + the step's budget (a late timer shortens the time left, as in physics)
+    delay: float  # s from now until the deadline (0 when it has passed)
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,8 @@ class StepReport:
     timer_late: float  # s by which the deadline timer fired late
     machine_stall: bool  # a miss while the machine was frozen
     next_delay: float | None  # s until the next apex; None when the run is over
+    stamps: Stamps | None = None  # the step's latency stamps (None when no valid command arrived)
+    next_due: float | None = None  # node clock: the next apex's physical time (arm the timer for it)
 
 
 @dataclass
@@ -77,14 +82,18 @@ class SimLoop:
 
     def __post_init__(self) -> None:
         self.schedule = dict(self.schedule)
-        self.latency = Rolling(100_000)  # apex published -> command received, s
-        self.timer_lateness = Rolling(10_000)  # how late our own timers fire: the machine's floor
+        self.latency = LatencyHistogram()  # apex (physical time) -> command received, s
+        self.latency_last: deque[float] = deque(maxlen=1000)  # the raw last values, for benches
+        self.timer_lateness = LatencyHistogram()  # how late our own timers fire: the machine's floor
+        self.breakdown = Breakdown()
         self.machine_stall_misses = 0
         self.late_commands = 0
         self._awaiting: tuple[int, float] | None = None  # (step, deadline)
-        self._received: tuple[tuple[float, float, float, float], str, float] | None = None
+        self._received: tuple[tuple[float, float, float, float], str, float, dict] | None = None
         self._rejected = False
-        self._apex_time = 0.0
+        self._apex_time = 0.0  # physical time of the current apex
+        self._published = 0.0
+        self._due: float | None = None  # physical time of the next apex
 
     @property
     def finished(self) -> bool:
@@ -98,21 +107,29 @@ class SimLoop:
 
     # ------------------------------------------------------------------ apex
     def publish_apex(self, now: float) -> PublishedApex:
-        """Return the apex to publish now (a scheduled perturbation applied first) and arm its deadline."""
+        """Return the apex to publish now (a scheduled perturbation applied first) and arm its deadline.
+
+        The apex's physical time is when the previous step said it would be (now for the first apex and
+        in lockstep); the deadline counts from it, so a timer that fires late costs the controller time.
+        """
         k = self.sim.step_index
         if k in self.schedule:
             self.sim.perturb_now(self.schedule.pop(k))
         a = self.sim.apex()
-        delay = a.budget / self.cfg.real_time_factor
-        self._apex_time = now
-        self._awaiting = (a.step, now + delay)
+        apex_time = now if self._due is None or self.cfg.lockstep else min(self._due, now)
+        deadline = apex_time + a.budget / self.cfg.real_time_factor
+        self._apex_time, self._published = apex_time, now
+        self._awaiting = (a.step, deadline)
         self._received, self._rejected = None, False
-        return PublishedApex(a, now, now + delay, delay)
+        return PublishedApex(a, apex_time, now, deadline, max(0.0, deadline - now))
 
     # ------------------------------------------------------------------ commands
     def on_command(self, now: float, step: int, control: tuple[float, float, float, float],
-                   controller: str = "") -> CommandVerdict:
-        """Take the step's first valid command received before its deadline; say why any other is not taken."""
+                   controller: str = "", stamps: dict[str, float] | None = None) -> CommandVerdict:
+        """Take the step's first valid command received before its deadline; say why any other is not taken.
+
+        ``stamps`` are the controller's (apex_received, solve_started, solve_done, command_published; s).
+        """
         if self._awaiting is None or step < self._awaiting[0]:
             self.late_commands += 1
             return CommandVerdict(False, f"late command for step {step} (current {self.sim.step_index})", late=True)
@@ -126,8 +143,10 @@ class SimLoop:
             self.late_commands += 1
             return CommandVerdict(False, f"command for step {step} arrived after its deadline", late=True)
         latency = now - self._apex_time
-        self._received = (tuple(float(v) for v in control), controller, latency)
+        st = dict(stamps or {}, command_received=now)
+        self._received = (tuple(float(v) for v in control), controller, latency, st)
         self.latency.add(latency)
+        self.latency_last.append(latency)
         return CommandVerdict(True, step_now=self.cfg.lockstep)
 
     def on_malformed_command(self) -> None:
@@ -143,21 +162,21 @@ class SimLoop:
         self._awaiting = None
         late = max(0.0, now - deadline)
         stall = False
+        stamps = None
         if self._received is not None:
-            control, controller, latency = self._received
+            control, controller, latency, st = self._received
             out = self.sim.advance(control, controller, self._rejected, latency)
+            stamps = Stamps(apex_time=self._apex_time, apex_published=self._published, applied=now,
+                            **{k: float(v) for k, v in st.items() if k in Stamps.__dataclass_fields__})
+            self.breakdown.add(stamps)
         else:
             out = self.sim.advance(None, "", self._rejected)
             if late >= self.cfg.stall_threshold:
                 stall = True
                 self.machine_stall_misses += 1
-        if self.finished:
-            nxt = None
-        elif self.cfg.lockstep:
-            nxt = 0.0
-        else:
-            nxt = max(0.0, self._apex_time + out.duration / self.cfg.real_time_factor - now)
-        return StepReport(out, late, stall, nxt)
+        self._due = now if self.cfg.lockstep else self._apex_time + out.duration / self.cfg.real_time_factor
+        nxt = None if self.finished else max(0.0, self._due - now)
+        return StepReport(out, late, stall, nxt, stamps, None if self.finished else self._due)
 
     # ------------------------------------------------------------------ summary
     def level(self) -> tuple[int, str]:
@@ -173,12 +192,12 @@ class SimLoop:
         ms = lambda v: None if not math.isfinite(v) else v * 1e3  # noqa: E731
         c = dict(self.sim.counts)
         c.update(late_commands=self.late_commands, latency_p50_ms=ms(self.latency.percentile(50)),
-                 latency_p99_ms=ms(self.latency.percentile(99)),
-                 latency_max_ms=ms(self.latency.max) if self.latency.count else None,
+                 latency_p99_ms=ms(self.latency.percentile(99)), latency_max_ms=ms(self.latency.max),
                  latency_n=self.latency.count, machine_stall_misses=self.machine_stall_misses,
                  timer_lateness_p50_ms=ms(self.timer_lateness.percentile(50)),
                  timer_lateness_p99_ms=ms(self.timer_lateness.percentile(99)),
-                 timer_lateness_max_ms=ms(self.timer_lateness.max) if self.timer_lateness.count else None,
+                 timer_lateness_max_ms=ms(self.timer_lateness.max),
                  final_state=[float(v) for v in self.sim.state],
-                 latency_ms_last=[round(v * 1e3, 4) for v in list(self.latency.values)[-1000:]])
+                 stages=self.breakdown.summary_ms(),
+                 latency_ms_last=[round(v * 1e3, 4) for v in self.latency_last])
         return c

@@ -1,9 +1,12 @@
 """The controller node's solve runner: one apex at a time, a budget, a watchdog and a declared fallback.
 
 The node hands each apex to :meth:`SolveRunner.on_apex` and calls :meth:`SolveRunner.on_watchdog`
-when the timer it armed fires; the runner decides what is published and when.  The solve runs
-through ``submit`` (by default a one-thread pool, so the executor is never blocked); whichever of
-the solve and the watchdog comes first answers the apex, and a newer apex supersedes an older one.
+when the timer it armed fires; the runner decides what is published and when.  A controller whose
+solve is bounded well inside any budget (``controller.bounded``: the LQRs, the surrogate NLQRs, the
+tabulated deadbeat law) is answered inline, in the apex callback, with no hand-off and no watchdog.
+Any other solve runs through ``submit`` (by default a one-thread pool, so the executor is never
+blocked); whichever of the solve and the watchdog comes first answers the apex, and a newer apex
+supersedes an older one.
 Clocks are passed in, so every branch is tested with a fake clock (tests/test_runtime.py).
 """
 
@@ -33,7 +36,10 @@ class Job:
     deadline: float
     budget: float
     t0: float
-    t_started: float | None = None
+    received: float = math.nan  # node clock: the apex reached the callback
+    t_started: float | None = None  # perf clock
+    solve_started: float = math.nan  # node clock
+    solve_done: float = math.nan  # node clock
     answered: bool = False
 
 
@@ -57,18 +63,22 @@ class TransportMargin:
     and never reserves more than half the time left.
     """
 
-    def __init__(self, floor: float, window: int = 200, min_samples: int = 20) -> None:
+    def __init__(self, floor: float, window: int = 200, min_samples: int = 20, every: int = 10) -> None:
         self.floor = float(floor)
         self.min_samples = min_samples
+        self.every = every  # recompute the p99 every this many samples (a sort of the window costs ~30 us)
         self.delivery = Rolling(window)
         self.margin = self.floor
+        self._p99 = 0.0
 
     def update(self, delay: float, time_left: float) -> float:
         """Record one apex delivery delay (s); return the margin (s) to reserve for this apex."""
         if 0.0 <= delay < MAX_DELIVERY_DELAY:
             self.delivery.add(delay)
-        p99 = self.delivery.percentile(99) if self.delivery.count >= self.min_samples else 0.0
-        self.margin = max(self.floor, min(p99, 0.5 * max(time_left, 0.0)))
+            n = self.delivery.count
+            if n >= self.min_samples and (n - self.min_samples) % self.every == 0:
+                self._p99 = self.delivery.percentile(99)
+        self.margin = max(self.floor, min(self._p99, 0.5 * max(time_left, 0.0)))
         return self.margin
 
 
@@ -104,20 +114,27 @@ class SolveRunner:
     now: Callable[[], float] = time.time  # node clock, s (the apex stamps' clock)
     perf: Callable[[], float] = time.perf_counter
     submit: Submit | None = None  # default: a WorkerThread
+    inline: bool | None = None  # answer in the callback; default: the controller's ``bounded``
     pending: Job | None = None
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
-        if self.submit is None:
+        if self.inline is None:
+            self.inline = bool(getattr(self.controller, "bounded", False))
+        if self.submit is None and not self.inline:
             self.submit = WorkerThread()
 
     # ------------------------------------------------------------------ events
-    def on_apex(self, step: int, state: list[float], stamp: float, deadline: float) -> Job:
-        """Start answering an apex (stamp and deadline on the node clock, s); return its job."""
+    def on_apex(self, step: int, state: list[float], stamp: float, deadline: float,
+                received: float | None = None) -> Job:
+        """Start answering an apex; return its job.
+
+        ``stamp``, ``deadline`` and ``received`` (when the apex reached the callback) are node-clock s.
+        """
         t0 = self.perf()
-        now = self.now()
+        now = self.now() if received is None else received
         margin = self.margin.update(now - stamp, deadline - now)
-        job = Job(int(step), list(state), stamp, deadline, deadline - now - margin, t0)
+        job = Job(int(step), list(state), stamp, deadline, deadline - now - margin, t0, received=now)
         self.monitor.counts["apexes"] += 1
         if not all(math.isfinite(v) for v in state):
             self.monitor.counts["bad_inputs"] += 1
@@ -127,6 +144,13 @@ class SolveRunner:
             self.pending = job
         if job.budget <= 0:
             self._answer_fallback(job, "no time left when the apex arrived")
+            return job
+        if self.inline:
+            try:
+                cmd, err = self._solve(job), None
+            except Exception as e:  # noqa: BLE001 - a solver bug must not kill the node
+                cmd, err = None, e
+            self._on_solved(job, cmd, err)
             return job
         self.arm_watchdog(job.budget)
         self.submit(lambda: self._solve(job), lambda cmd, err: self._on_solved(job, cmd, err))
@@ -141,7 +165,11 @@ class SolveRunner:
     # ------------------------------------------------------------------ internals
     def _solve(self, job: Job) -> Command:
         job.t_started = self.perf()
-        return self.controller.solve(job.state, job.budget - (job.t_started - job.t0))
+        job.solve_started = self.now()
+        try:
+            return self.controller.solve(job.state, job.budget - (job.t_started - job.t0))
+        finally:
+            job.solve_done = self.now()
 
     def _on_solved(self, job: Job, cmd: Command | None, err: BaseException | None) -> None:
         if err is not None or cmd is None:
@@ -156,7 +184,10 @@ class SolveRunner:
     def _answer_fallback(self, job: Job, reason: str) -> None:
         if not self._claim(job):
             return
+        if math.isnan(job.solve_started):  # the fallback is this answer's solve
+            job.solve_started = self.now()
         cmd = self.fallback.solve(job.state, math.inf)
+        job.solve_done = self.now()
         self._emit(job, cmd, True, True, reason, self.perf() - job.t0)
 
     def _claim(self, job: Job) -> bool:

@@ -1,0 +1,96 @@
+"""Where each millisecond of the apex-to-command path goes: stamps on one clock, stages, HdrHistograms.
+
+Every step carries eight stamps on the node clock (system time, shared by the processes of one
+machine), from the apex's *physical* time, when the hopper was at its apex in simulated real time,
+to the step being applied.  The first stage, ``sim_timer``, is how late the simulator published
+the apex; measuring from the physical time keeps a late timer in the latency instead of hiding it
+(no coordinated omission).  Histograms are HdrHistograms (constant cost per sample, fixed memory
+however long the run), in microseconds with three significant digits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from hdrh.histogram import HdrHistogram
+
+#: The stamps of one step, in path order (StepOutcome.msg has a Time field for each).
+STAMPS = ("apex_time", "apex_published", "apex_received", "solve_started", "solve_done", "command_published",
+          "command_received", "applied")
+#: The stages between consecutive stamps.
+STAGES = ("sim_timer", "dds_in", "queue", "solve", "publish", "dds_out", "apply")
+#: apex (physical time) -> command received by the simulator: the latency the deadline is about.
+APEX_TO_COMMAND = "apex_to_command"
+
+_LOWEST_US, _HIGHEST_US, _DIGITS = 1, 600_000_000, 3
+
+
+@dataclass(frozen=True)
+class Stamps:
+    """The eight stamps of one step (node clock, s); NaN where a stage did not happen."""
+
+    apex_time: float = math.nan
+    apex_published: float = math.nan
+    apex_received: float = math.nan
+    solve_started: float = math.nan
+    solve_done: float = math.nan
+    command_published: float = math.nan
+    command_received: float = math.nan
+    applied: float = math.nan
+
+    def stages(self) -> dict[str, float]:
+        """Return each stage's duration (s) and apex_to_command; NaN where a stamp is missing."""
+        v = [getattr(self, f.name) for f in fields(self)]
+        out = {s: v[i + 1] - v[i] for i, s in enumerate(STAGES)}
+        out[APEX_TO_COMMAND] = self.command_received - self.apex_time
+        return out
+
+
+class LatencyHistogram:
+    """An HdrHistogram of durations given in seconds (kept in microseconds, 1 us .. 600 s, 3 digits)."""
+
+    def __init__(self) -> None:
+        self.h = HdrHistogram(_LOWEST_US, _HIGHEST_US, _DIGITS)
+
+    def add(self, seconds: float) -> None:
+        """Record one duration (s); non-finite values are ignored, negative ones count as 0."""
+        if math.isfinite(seconds):
+            self.h.record_value(min(_HIGHEST_US, max(_LOWEST_US, round(seconds * 1e6))))
+
+    @property
+    def count(self) -> int:
+        """Return the number of recorded durations."""
+        return int(self.h.get_total_count())
+
+    def percentile(self, q: float) -> float:
+        """Return the q-th percentile (s), NaN when empty."""
+        return self.h.get_value_at_percentile(q) * 1e-6 if self.count else math.nan
+
+    @property
+    def max(self) -> float:
+        """Return the largest duration (s), NaN when empty."""
+        return self.h.get_max_value() * 1e-6 if self.count else math.nan
+
+    def summary_ms(self) -> dict:
+        """Return {p50, p99, max (ms), n}; None for the figures of an empty histogram."""
+        ms = lambda v: None if not math.isfinite(v) else round(v * 1e3, 4)  # noqa: E731
+        return {"p50": ms(self.percentile(50)), "p99": ms(self.percentile(99)), "max": ms(self.max), "n": self.count}
+
+
+class Breakdown:
+    """One histogram per stage and one for apex_to_command."""
+
+    def __init__(self) -> None:
+        self.hist = {s: LatencyHistogram() for s in (*STAGES, APEX_TO_COMMAND)}
+
+    def add(self, stamps: Stamps) -> dict[str, float]:
+        """Record a step's stages; return them (s)."""
+        st = stamps.stages()
+        for k, v in st.items():
+            self.hist[k].add(v)
+        return st
+
+    def summary_ms(self) -> dict:
+        """Return {stage: {p50, p99, max (ms), n}} for every stage and apex_to_command."""
+        return {k: h.summary_ms() for k, h in self.hist.items()}

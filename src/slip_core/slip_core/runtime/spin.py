@@ -1,0 +1,59 @@
+"""When a node should keep its core awake: busy-poll the executor around the events it expects.
+
+A blocking executor sleeps in the kernel until DDS wakes it, and after an idle gap (the gait spaces
+apexes ~0.3 s apart) that wake-up is what dominates the round trip on a VM.  ``BusyPoll`` keeps a
+window: from ``lead`` s before an expected event until the event has come (or ``until``), the node
+polls with a zero timeout; elsewhere it blocks.  The node passes times in, so it is tested with a
+fake clock.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+SPIN_MODES = ("blocking", "busy_poll")
+
+
+@dataclass
+class BusyPoll:
+    """A hot window on the node clock (s): poll inside it, block (at most ``idle`` s) outside."""
+
+    lead: float = 0.002  # s before an expected event to start polling
+    idle: float = 0.1  # s: the longest blocking wait (so shutdown and new windows are seen)
+    hot_from: float = field(default=math.inf, init=False)
+    hot_until: float = field(default=-math.inf, init=False)
+
+    def expect(self, at: float, until: float) -> None:
+        """Poll from ``lead`` s before ``at`` until the event is cleared, or ``until`` at the latest."""
+        self.hot_from, self.hot_until = at - self.lead, until
+
+    def clear(self) -> None:
+        """The expected event has come: block until the next window."""
+        self.hot_from, self.hot_until = math.inf, -math.inf
+
+    def timeout(self, now: float) -> float:
+        """Return the executor's wait timeout (s) for now: 0 inside the window, else up to its start."""
+        if self.hot_from <= now <= self.hot_until:
+            return 0.0
+        if now < self.hot_from:
+            return min(self.idle, self.hot_from - now)
+        return self.idle
+
+
+@dataclass
+class PeriodEstimate:
+    """The apex period, from consecutive apex stamps (s): an exponential average of plausible gaps."""
+
+    alpha: float = 0.2
+    max_gap: float = 2.0
+    period: float = math.nan
+    _last: float = field(default=math.nan, init=False)
+
+    def add(self, stamp: float) -> float:
+        """Record an apex stamp; return the period estimate (NaN until two plausible stamps)."""
+        gap = stamp - self._last
+        self._last = stamp
+        if 0.0 < gap < self.max_gap:
+            self.period = gap if math.isnan(self.period) else (1 - self.alpha) * self.period + self.alpha * gap
+        return self.period
