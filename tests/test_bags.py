@@ -150,6 +150,23 @@ def test_analyze_writes_plots(bag, tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 0
     assert (tmp_path / "run_report.png").stat().st_size > 10_000
+    assert (tmp_path / "latency_breakdown.png").stat().st_size > 10_000
+
+
+def test_every_step_carries_its_latency_breakdown_on_one_clock(bag):
+    """The stamps are ordered along the path and the stages add up to apex -> command received."""
+    from slip_core.runtime.latency import STAGES
+
+    c = read_bag(bag)
+    report = analyze(c)
+    bd = report["latency_breakdown"]
+    assert bd["steps"] == list(range(12))
+    s = bd["series_ms"]
+    for k in range(12):
+        path = [s[st][k] for st in STAGES if st != "apply"]
+        assert all(v >= -1e-3 for v in path), path  # ordered stamps (1 us of rounding)
+        assert sum(path) == pytest.approx(s["apex_to_command"][k], abs=1e-3)
+    assert bd["summary_ms"]["solve"]["n"] == 12 and bd["summary_ms"]["solve"]["p50"] > 0
 
 
 def test_rerun_controller_matches_recorded_commands(bag):

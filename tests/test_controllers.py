@@ -173,3 +173,23 @@ def test_deadbeat_keeps_the_narrow_window_condition_with_the_exact_search(ctls):
         assert r.success, (x, cmd.reason)
         x = r.apex_2d
     assert "nlqr-exact" in ctl.solve(np.array([1.0, 0.95]), 0.14).reason
+
+
+def test_presolve_answers_inside_the_trust_region_by_first_order_correction(models_dir):
+    """Inside the trust region the corrected pre-solve is the solve to first order; outside it solves again."""
+    from slip_core.control.presolve import PreSolving
+
+    inner = make_controller("nlqr-p2", models_dir, PAPER_2D)
+    ps = PreSolving(make_controller("nlqr-p2", models_dir, PAPER_2D), trust=0.01)
+    first = ps.solve([2.5, 1.075], 0.1)
+    ps.prepare(first)
+    x_hat = np.asarray(first.predicted_state)
+    near = x_hat + np.array([0.004, 0.0004])  # inside 0.01 m/s, 1 mm
+    c = ps.solve(near, 0.1)
+    assert c.reason.startswith("pre-solved") and ps.hits == 1
+    inner.reset()
+    exact = inner.solve(near, 0.1)
+    assert c.touchdown_angle == pytest.approx(exact.touchdown_angle, abs=math.radians(0.02))
+    ps.prepare(c)
+    far = np.asarray(c.predicted_state) + np.array([0.2, 0.0])
+    assert not ps.solve(far, 0.1).reason.startswith("pre-solved") and ps.misses == 2

@@ -35,6 +35,10 @@ from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin
 from slip_core.runtime.spin import SPIN_MODES, BusyPoll, PeriodEstimate
 from slip_msgs.msg import ApexState, TouchdownCommand
 
+#: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
+#: the worker) could delay the executor's watchdog or a message by that long.
+SWITCH_INTERVAL = 0.0005
+
 QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.RELIABLE,
                  history=HistoryPolicy.KEEP_LAST)
 
@@ -64,7 +68,9 @@ PARAMETERS = [
     ("lane_change", "", _desc("3D: scheduled reference-lane changes 'step:y[,step:y]' (also topic /slip/lane_change)")),
     ("answer", "auto", _desc("where the solve runs: 'auto' (in the apex callback for a controller whose solve is "
                              "bounded, else on a worker with a watchdog), 'inline' or 'worker'")),
-    ("spin", "blocking", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
+    ("presolve", False, _desc("2D: after each command, solve for the apex it predicts and answer that apex by a "
+                              "first-order correction inside a trust region (else solve again)")),
+    ("spin", "busy_poll", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before the next apex is due until it arrives)")),
     ("test_stall", 0.0, _desc("TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0)),
     ("test_solve_delay", 0.0, _desc("TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0)),
@@ -81,7 +87,8 @@ class SlipController(Node):
         self.model = g("model")
         params = SPRINTER_3D if self.model == "3d" else PAPER_2D
         name = g("controller")
-        self.ctl = make_controller(name, g("models_dir"), params, stall=g("test_solve_delay"), model=self.model)
+        self.ctl = make_controller(name, g("models_dir"), params, stall=g("test_solve_delay"), model=self.model,
+                                   presolve=bool(g("presolve")))
         self.fallback = fallback_for(self.model, params)
         self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
         self.name = name
@@ -203,6 +210,11 @@ class SlipController(Node):
         tm = self.runner.margin
         d["transport_margin_ms"] = f"{tm.margin * 1e3:.3f}"
         d["apex_delivery_p99_ms"] = f"{tm.delivery.percentile(99) * 1e3:.3f}"
+        d["answer"] = "inline" if self.runner.inline else "worker"
+        d["spin"] = self.spin_mode
+        pre = self.ctl if hasattr(self.ctl, "hits") else getattr(self.ctl, "inner", None)
+        if hasattr(pre, "hits"):
+            d["presolve_hits"], d["presolve_misses"] = str(pre.hits), str(pre.misses)
         return d
 
     def publish_diagnostics(self) -> None:
@@ -235,6 +247,7 @@ def main(args: list[str] | None = None) -> int:
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     freeze_heap()  # no 30 ms full-GC pauses at run time
+    sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     try:
         if node.spin_mode == "busy_poll":
             while rclpy.ok():

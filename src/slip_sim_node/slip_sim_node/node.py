@@ -36,6 +36,10 @@ from slip_core.runtime.simulation import SimConfig, Simulator
 from slip_core.runtime.spin import SPIN_MODES, BusyPoll
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
+#: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
+#: the worker) could delay the executor's watchdog or a message by that long.
+SWITCH_INTERVAL = 0.0005
+
 QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.RELIABLE,
                  history=HistoryPolicy.KEEP_LAST)
 
@@ -84,7 +88,7 @@ PARAMETERS = [
     ("summary_path", "", _desc("write a JSON summary here at exit")),
     ("progress_path", "", _desc("keep the number of completed steps in this file")),
     ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
-    ("spin", "blocking", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
+    ("spin", "busy_poll", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before an apex is due until its command arrives)")),
 ]
 
@@ -338,6 +342,7 @@ def main(args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 2
     freeze_heap()  # no 30 ms full-GC pauses at run time
+    sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     busy = node.spin_mode == "busy_poll"

@@ -24,7 +24,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
         raise CliError(f"unknown controller(s) {bad}; known: {', '.join(CONTROLLER_NAMES)}")
     models = args.models_dir or default_models_dir()
     try:
-        results = evaluate(names, models, PAPER_2D, progress=not args.json, enforce_touchdown=not args.bounds_only)
+        results = evaluate(names, models, PAPER_2D, progress=not args.json, enforce_touchdown=not args.bounds_only,
+                           presolve=args.presolve)
     except ModelFileError as e:
         raise CliError(str(e)) from None
     x_star = paper_regulator(PAPER_2D).x0
@@ -58,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controllers", default="dlqr,nlqr-p2,nlqr-gp,nlqr-nn,nlqr-exact,deadbeat")
     p.add_argument("--models-dir", help="models directory (default: $SLIP_MODELS or ./models)")
     p.add_argument("--plot", metavar="DIR", help="write Fig. 5 / Fig. 6 style PNGs into DIR")
+    p.add_argument("--presolve", action="store_true",
+                   help="pre-solve each next apex from the controller's own prediction (first-order correction "
+                        "inside a trust region); the table gains presolved_pct")
     p.add_argument("--bounds-only", action="store_true",
                    help="the paper's constraint set: theta in [5, 60] deg only, no touchdown limit")
     p.add_argument("--json", action="store_true")

@@ -128,9 +128,9 @@ def cmd_dataset(args: argparse.Namespace) -> None:
 
 def cmd_bench(args: argparse.Namespace) -> None:
     """Run benchmark sections and print percentiles and ratios."""
-    from ..reports.bench import SECTIONS, format_section
+    from ..reports.bench import ROS_SECTIONS, SECTIONS, format_section
 
-    names = args.only.split(",") if args.only else [n for n in SECTIONS if n not in ("ros", "recording", "startup")]
+    names = args.only.split(",") if args.only else [n for n in SECTIONS if n not in ROS_SECTIONS]
     if args.ros and "ros" not in names:
         names.append("ros")
     unknown = [n for n in names if n not in SECTIONS]
@@ -199,9 +199,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks with percentiles and baselines")
     p.add_argument("--only", help="comma-separated sections: step, surrogate, controller, deadbeat3d, machine, "
-                                  "recording, ros, startup (default: all but the ROS 2 ones: recording, ros, startup)")
+                                  "recording, ros, startup, soak (default: all but those four, which start ROS 2 "
+                                  "processes)")
     p.add_argument("--ros", action="store_true", help="also run the ROS 2 section (real-time runs, minutes)")
     p.add_argument("--ros-steps", type=int, help="steps per real-time run in the ros section (default 1000)")
+    p.add_argument("--soak-steps", type=int, help="soak section: lockstep steps (default 10000)")
     p.add_argument("--ros-runs", help="ros section: only the runs of these controllers (comma-separated)")
     p.add_argument("--ros-real-time-factor", type=float, help="real_time_factor of those runs (default 1.0)")
     p.add_argument("--startup-runs", type=int, help="startup section: node starts per controller (default 5)")

@@ -48,13 +48,18 @@ FALLBACKS = {"dlqr": None, "dlqr-dare": None, "deadbeat": "nlqr-nn-kd",
 
 
 def make_controller(name: str, models_dir: str, params: SlipParams, stall: float = 0.0,
-                    enforce_touchdown: bool = True, model: str = "2d") -> Controller:
+                    enforce_touchdown: bool = True, model: str = "2d", presolve: bool = False) -> Controller:
     """Return the named controller with its fallbacks, loading (and verifying) its models from models_dir.
 
     ``stall`` (s) is a test hook: the controller sleeps that long in every solve.
     ``enforce_touchdown=False`` gives the paper's box-only constraint set.
+    ``presolve=True`` wraps a 2D controller in :class:`~slip_core.control.presolve.PreSolving`.
     """
     ctl = _make_3d(name, models_dir) if model == "3d" else _make_2d(name, models_dir, params, enforce_touchdown)
+    if presolve and model == "2d":
+        from .presolve import PreSolving
+
+        ctl = PreSolving(ctl)
     return Stalling(ctl, stall) if stall > 0 else ctl
 
 

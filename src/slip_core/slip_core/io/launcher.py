@@ -8,10 +8,12 @@ launcher for machines without launch/ros2cli (ROS 2 from PyPI).  Executables are
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 
@@ -109,8 +111,11 @@ def read_json(path: str) -> dict:
         return {}
 
 
-def run_demo(opts: dict, progress: bool = True) -> dict:
-    """Run simulator + controller (+ recorder) for opts['steps'] steps; return the summary."""
+def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch], None] | None = None) -> dict:
+    """Run simulator + controller (+ recorder) for opts['steps'] steps; return the summary.
+
+    ``monitor(steps_done, launch)`` is called at every poll (5 Hz) while the simulator runs.
+    """
     run_id = opts["run_id"]
     run_dir = opts["run_dir"]
     launch = Launch(run_dir)
@@ -155,6 +160,8 @@ def run_demo(opts: dict, progress: bool = True) -> dict:
                 if time.monotonic() > t_end:
                     raise RuntimeError("demo timed out")
                 n = _read_progress(progress_path)
+                if monitor is not None:
+                    monitor(n, launch)
                 if n > last:
                     bar.update(n - max(last, 0))
                     last = n
@@ -185,6 +192,19 @@ def run_demo(opts: dict, progress: bool = True) -> dict:
         "stages": s.get("stages", {}),
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }
+
+
+def process_usage(pid: int) -> tuple[float, float]:
+    """Return (RSS MiB, CPU seconds user + system) of a live process, from /proc; NaN if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            f = fh.read().rsplit(")", 1)[1].split()
+        cpu = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            rss = next(int(ln.split()[1]) for ln in fh if ln.startswith("VmRSS:")) / 1024
+        return rss, cpu
+    except (OSError, StopIteration, ValueError, IndexError):
+        return math.nan, math.nan
 
 
 def _read_progress(path: str) -> int:

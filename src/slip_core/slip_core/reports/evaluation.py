@@ -8,7 +8,7 @@ regulator's fixed point after step 5.  Initial conditions are spread over the co
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -38,6 +38,7 @@ class Rollout:
     deadlines: list  # s, apex-to-touchdown time per step
     fallbacks: list
     failure: str  # Failure name, NONE when all steps succeeded
+    presolved: list = field(default_factory=list)  # per step: answered from a pre-solve
 
     @property
     def stabilized(self) -> bool:
@@ -67,6 +68,9 @@ def rollout(ctl, x0: tuple[float, float], params: SlipParams, n_steps: int = N_S
     r = Rollout(ctl.name, (float(x0[0]), float(x0[1])), [x.tolist()], [], [], [], [], [], Failure.NONE.name)
     for _ in range(n_steps):
         cmd = ctl.solve(x, budget)
+        r.presolved.append(cmd.reason.startswith("pre-solved"))
+        if hasattr(ctl, "prepare"):  # pre-solving: for the apex this command predicts, before it comes
+            ctl.prepare(cmd)
         r.commands.append(list(cmd.control()))
         r.costs.append(cmd.predicted_cost)
         r.solve_times.append(cmd.solve_time)
@@ -84,10 +88,11 @@ def rollout(ctl, x0: tuple[float, float], params: SlipParams, n_steps: int = N_S
 _WORKER: dict = {}
 
 
-def _init_worker(names, models_dir, params_dict, enforce_touchdown):
+def _init_worker(names, models_dir, params_dict, enforce_touchdown, presolve=False):
     params = SlipParams.from_dict(params_dict)
     _WORKER["params"] = params
-    _WORKER["ctl"] = {n: make_controller(n, models_dir, params, enforce_touchdown=enforce_touchdown) for n in names}
+    _WORKER["ctl"] = {n: make_controller(n, models_dir, params, enforce_touchdown=enforce_touchdown, presolve=presolve)
+                      for n in names}
 
 
 def _run_ic(args):
@@ -101,14 +106,15 @@ def initial_conditions() -> list[tuple[float, float]]:
 
 
 def evaluate(names: list[str], models_dir: str, params: SlipParams = PAPER_2D, progress: bool = True,
-             workers: int | None = None, enforce_touchdown: bool = True) -> dict[str, list[Rollout]]:
+             workers: int | None = None, enforce_touchdown: bool = True,
+             presolve: bool = False) -> dict[str, list[Rollout]]:
     """Return {controller: rollouts over the 90 initial conditions}, run in parallel."""
     for n in names:  # fail fast, in this process, on an unknown name or a bad model file
         make_controller(n, models_dir, params)
     ics = initial_conditions()
     jobs = [(n, x0) for n in names for x0 in ics]
     out: dict[str, list[Rollout]] = {n: [] for n in names}
-    init = (names, models_dir, params.to_dict(), enforce_touchdown)
+    init = (names, models_dir, params.to_dict(), enforce_touchdown, presolve)
     for r in parallel_map(_run_ic, jobs, desc="evaluating", unit="run", progress=progress, workers=workers,
                           initializer=_init_worker, initargs=init, chunksize=5):
         out[r.controller].append(r)
@@ -131,6 +137,7 @@ def summarise(results: dict[str, list[Rollout]], x_star: np.ndarray) -> dict:
             "deadline_p50_ms": float(np.percentile(dl, 50)) if dl.size else math.nan,
             "deadline_min_ms": float(dl.min()) if dl.size else math.nan,
             "fallback_pct": 100.0 * np.mean([f for r in rs for f in r.fallbacks]),
+            "presolved_pct": 100.0 * np.mean([p for r in rs for p in r.presolved]) if rs[0].presolved else 0.0,
             "paper_stabilized_pct": PAPER_STABILISED.get(name),
             "n": len(rs),
         }

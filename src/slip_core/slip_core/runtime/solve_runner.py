@@ -180,6 +180,12 @@ class SolveRunner:
         elapsed = self.perf() - job.t0
         late = elapsed > job.budget
         self._emit(job, cmd, cmd.fallback, late, "answered after its budget" if late else cmd.reason, elapsed)
+        prepare = getattr(self.controller, "prepare", None)
+        if prepare is not None:  # pre-solve the next apex now that the command is out (off the hot path)
+            try:
+                prepare(cmd)
+            except Exception:  # noqa: BLE001 - a failed pre-solve only means a full solve next time
+                pass
 
     def _answer_fallback(self, job: Job, reason: str) -> None:
         if not self._claim(job):
