@@ -70,6 +70,9 @@ PARAMETERS = [
                              "bounded, else on a worker with a watchdog), 'inline' or 'worker'")),
     ("presolve", False, _desc("2D: after each command, solve for the apex it predicts and answer that apex by a "
                               "first-order correction inside a trust region (else solve again)")),
+    ("warm_up", True, _desc("busy_poll, inline answers: solve the last apex once more as the poll window opens "
+                            "(keeps the solver's code and data in cache for the real apex; the answer is "
+                            "discarded)")),
     ("spin", "busy_poll", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before the next apex is due until it arrives)")),
     ("test_stall", 0.0, _desc("TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0)),
@@ -99,7 +102,8 @@ class SlipController(Node):
         self.spin_mode = g("spin")
         if self.spin_mode not in SPIN_MODES:
             raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
-        self.poll, self.period = BusyPoll(), PeriodEstimate()
+        self.poll, self.period = BusyPoll(lead=0.004 if g("warm_up") else 0.002), PeriodEstimate()
+        self._last_state: list[float] | None = None
         monitor = DeadlineMonitor(Thresholds(g("warn_miss_ratio"), g("error_miss_ratio"), g("warn_solve_p99"),
                                              g("error_solve_p99")))
         # warm up (numba compiles on a fresh checkout) before any endpoint exists: a matched
@@ -118,6 +122,7 @@ class SlipController(Node):
                                   TransportMargin(float(g("transport_margin"))), monitor, now=self._now,
                                   inline=None if answer == "auto" else answer == "inline")
         self.monitor = self.runner.monitor
+        self.warm_up = bool(g("warm_up")) and self.runner.inline and not hasattr(self.ctl, "prepare")
         self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS)
         self.create_subscription(Float64, topics.LANE_CHANGE, self.on_lane_change, QOS)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
@@ -150,6 +155,7 @@ class SlipController(Node):
         if step_k in self.lane_schedule:
             self.on_lane_change(Float64(data=self.lane_schedule.pop(step_k)))
         period = self.period.add(stamp)
+        self._last_state = state
         self.runner.on_apex(step_k, state, stamp, deadline, received)
         if math.isfinite(period):  # the next apex is due about one period after this one
             self.poll.expect(stamp + period, stamp + 1.5 * period)
@@ -250,8 +256,12 @@ def main(args: list[str] | None = None) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     try:
         if node.spin_mode == "busy_poll":
+            hot = False
             while rclpy.ok():
                 t = node.poll.timeout(time.time())
+                if t == 0.0 and not hot and node.warm_up and node._last_state is not None:
+                    node.ctl.solve(node._last_state)  # warm the caches; the real apex comes in ~lead s
+                hot = t == 0.0
                 ex.spin_once(timeout_sec=t)
                 if t == 0.0:
                     os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for

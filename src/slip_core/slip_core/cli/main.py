@@ -204,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ros", action="store_true", help="also run the ROS 2 section (real-time runs, minutes)")
     p.add_argument("--ros-steps", type=int, help="steps per real-time run in the ros section (default 1000)")
     p.add_argument("--soak-steps", type=int, help="soak section: lockstep steps (default 10000)")
-    p.add_argument("--ros-runs", help="ros section: only the runs of these controllers (comma-separated)")
+    p.add_argument("--ros-runs", help="ros section: only these runs (keys such as nlqr-p2/blocking/record, or "
+                                      "controller names; comma-separated)")
     p.add_argument("--ros-real-time-factor", type=float, help="real_time_factor of those runs (default 1.0)")
     p.add_argument("--startup-runs", type=int, help="startup section: node starts per controller (default 5)")
     p.add_argument("--startup-baseline", metavar="TREE",

@@ -356,8 +356,9 @@ def bench_ros(args=None) -> dict:
             pong.kill()  # the EventsExecutor pong does not react to SIGTERM
             pong.wait()
     out["machine"] = _floor_verdict(out)
-    runs = ROS_RUNS if not getattr(args, "ros_runs", None) else tuple(
-        r for r in ROS_RUNS if r[0] in args.ros_runs.split(","))
+    wanted = getattr(args, "ros_runs", None)
+    runs = ROS_RUNS if not wanted else tuple(r for r in ROS_RUNS if r[0] in wanted.split(",")
+                                             or r[1] in wanted.split(","))
     for key, ctl, model, ctl_params, rec in runs:
         opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": ctl, "model": model, "steps": steps,
                 "initial_vx": 2.5 if model == "2d" else 8.2215, "initial_z": 1.075 if model == "2d" else 0.886,
@@ -383,9 +384,9 @@ def bench_ros(args=None) -> dict:
             row["in_node_over_bench_solve_p50"] = row["in_node_solve_p50_ms"] / b
         if rtt_idle and row.get("latency_p99_ms"):
             row["latency_p99_over_idle_round_trip_p99"] = row["latency_p99_ms"] / rtt_idle
-    if "nlqr-p2/blocking/record" in out and "nlqr-p2/blocking/no-record" in out:
-        out["recording_latency_p99_delta_ms"] = (out["nlqr-p2/blocking/record"]["latency_p99_ms"]
-                                                 - out["nlqr-p2/blocking/no-record"]["latency_p99_ms"])
+    if "nlqr-p2/busy_poll/record" in out and "nlqr-p2/busy_poll/no-record" in out:
+        out["recording_latency_p99_delta_ms"] = (out["nlqr-p2/busy_poll/record"]["latency_p99_ms"]
+                                                 - out["nlqr-p2/busy_poll/no-record"]["latency_p99_ms"])
     out["targets"] = {"latency_p99_ms": {"nlqr-p2": 2.0, "nlqr-nn": 2.0, "deadbeat": 2.0, "nlqr-exact": 15.0},
                       "in_node_over_bench_solve_p50": 1.5, "nlqr-p2 latency_p99_over_idle_round_trip_p99": 3.0,
                       "controller_misses": 0}
@@ -393,17 +394,18 @@ def bench_ros(args=None) -> dict:
 
 
 #: The real-time runs of the ros section: key, controller, model, controller parameters, record.
-#: The first three are the A/B of the answer path (inline vs worker) and of the spin (blocking vs busy poll).
+#: The first five are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
+#: vs worker), the warm-up solve, and recording.
 ROS_RUNS = (
-    ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
-    ("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "blocking", "answer": "worker"}, True),
     ("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, True),
-    ("nlqr-p2/blocking/no-record", "nlqr-p2", "2d", {"spin": "blocking"}, False),
-    ("nlqr-nn/blocking/record", "nlqr-nn", "2d", {"spin": "blocking"}, True),
-    ("deadbeat/blocking/record", "deadbeat", "2d", {"spin": "blocking"}, True),
-    ("nlqr-exact/blocking/record", "nlqr-exact", "2d", {"spin": "blocking"}, True),
-    ("deadbeat-3d/blocking/record", "deadbeat", "3d", {"spin": "blocking"}, True),
-)
+    ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
+    ("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "busy_poll", "answer": "worker"}, True),
+    ("nlqr-p2/no-warm-up/record", "nlqr-p2", "2d", {"spin": "busy_poll", "warm_up": False}, True),
+    ("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, False),
+    ("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}, True),
+    ("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}, True),
+    ("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}, True))
 
 
 def _floor_verdict(out: dict) -> dict:
