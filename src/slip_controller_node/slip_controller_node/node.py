@@ -70,7 +70,7 @@ PARAMETERS = [
                              "bounded, else on a worker with a watchdog), 'inline' or 'worker'")),
     ("presolve", False, _desc("2D: after each command, solve for the apex it predicts and answer that apex by a "
                               "first-order correction inside a trust region (else solve again)")),
-    ("warm_up", True, _desc("busy_poll, inline answers: solve the last apex once more as the poll window opens "
+    ("warm_up", False, _desc("busy_poll, inline answers: solve the last apex once more as the poll window opens "
                             "(keeps the solver's code and data in cache for the real apex; the answer is "
                             "discarded)")),
     ("spin", "busy_poll", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "

@@ -28,7 +28,7 @@ LAW_BOX = np.array([[-0.3, 0.3], [-0.04, 0.04], [-0.3, 0.3], [-0.003, 0.02]])  #
 LAW_DEGREE = 3
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _bilinear(gx, gz, table, x, z):
     out = np.full(table.shape[2], np.nan)
     nx, nz = gx.shape[0], gz.shape[0]

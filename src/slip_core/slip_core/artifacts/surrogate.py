@@ -28,7 +28,7 @@ FORMAT = "slip-surrogate/1"
 KINDS = ("p2", "gp", "nn")
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _gp_mean(z, xt, alpha, inv_ls, amp, const):
     """Posterior mean of one GP output at standardised inputs z (N, d)."""
     n, d = z.shape
@@ -46,7 +46,7 @@ def _gp_mean(z, xt, alpha, inv_ls, amp, const):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _standardise(state, controls, x_mean, x_scale):
     n, nu = controls.shape
     ns = state.shape[0]
@@ -59,7 +59,7 @@ def _standardise(state, controls, x_mean, x_scale):
     return z
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _p2_kernel(z, coef, intercept, y_mean, y_scale):
     n, d = z.shape
     n_out = coef.shape[0]
@@ -78,7 +78,7 @@ def _p2_kernel(z, coef, intercept, y_mean, y_scale):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _nn_kernel(z, w1, b1, w2, b2, y_mean, y_scale):
     n, d = z.shape
     n_out, _, h = w1.shape

@@ -14,7 +14,9 @@ rtol = atol = 1e-13) the next apex agrees to better than 1e-9 relative on the pa
 (``tests/test_dynamics.py``), and energy is conserved to ~1e-12 when k_c = k_d.
 
 Everything here is plain-float numba code so that one step takes tens of microseconds and a
-batch runs on all cores (``step_batch``).  ``slip_core.physics.maps`` is the typed Python API.
+batch runs on all cores (``step_batch``).  The kernels release the GIL (``nogil``): a solve on the
+controller's worker thread never holds up its executor (the watchdog) for the length of a batch.
+``slip_core.physics.maps`` is the typed Python API.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ def _acc(rx, ry, rz, w2, l0, g):
     return s * rx, s * ry, s * rz - g
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _rk4(rx, ry, rz, vx, vy, vz, h, w2, l0, g):
     a1x, a1y, a1z = _acc(rx, ry, rz, w2, l0, g)
     hh = 0.5 * h
@@ -84,7 +86,7 @@ def _event(kind, rx, ry, rz, vx, vy, vz, l0):
     return math.sqrt(rx * rx + ry * ry + rz * rz) - l0  # lift-off: |r| - l0 crosses zero upward
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _locate(kind, rx, ry, rz, vx, vy, vz, h, g0, g1, w2, l0, g):
     """Return the sub-step tau in (0, h] where the event crosses zero (Illinois method)."""
     a, fa, b, fb = 0.0, g0, h, g1
@@ -111,7 +113,7 @@ def _locate(kind, rx, ry, rz, vx, vy, vz, h, g0, g1, w2, l0, g):
     return tau
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
     """Integrate stance from touchdown; return (failure code, n recorded rows).
 
@@ -186,7 +188,7 @@ def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
     return code, nrec
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def step_kernel(x0, vx0, y0, vy0, z0, theta, phi, kc, kd, m, l0, g, min_apex, collapse, out, rec):
     """One apex-to-apex step; fills ``out`` (N_OUT,) and returns the failure code (0 = ok)."""
     for i in range(N_OUT):
@@ -234,7 +236,7 @@ def step_kernel(x0, vx0, y0, vy0, z0, theta, phi, kc, kd, m, l0, g, min_apex, co
     return _NONE
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def step_batch(states, controls, m, l0, g, min_apex, collapse, out, codes):
     """Run ``step_kernel`` over rows of states (N, 5) and controls (N, 4) in parallel."""
     n = states.shape[0]
@@ -247,7 +249,7 @@ def step_batch(states, controls, m, l0, g, min_apex, collapse, out, codes):
         )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def step_serial(states, controls, m, l0, g, min_apex, collapse, out, codes):
     """Run ``step_kernel`` over rows in one thread (for small batches inside a solve)."""
     n = states.shape[0]
