@@ -41,7 +41,7 @@ def test_late_command_is_not_applied_and_the_step_misses():
     v = loop.on_command(p.deadline + 0.001, 0, NOMINAL)
     assert not v.accepted and v.late and "after its deadline" in v.reason
     r = loop.on_deadline(p.deadline + 0.002)
-    assert r.outcome.deadline_missed and r.outcome.controller == "fallback:hold_last"
+    assert r.outcome.deadline_missed and r.outcome.controller == "fallback:lqr"
     assert not r.machine_stall  # the timer fired 2 ms late: the machine was awake
     assert loop.summary()["late_commands"] == 1
 
@@ -356,3 +356,28 @@ def test_busy_poll_window_and_period_estimate():
     assert pe.add(1.3) == pytest.approx(0.3)
     pe.add(10.0)  # a pause, not a period
     assert pe.period == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("fallback", ["lqr", "nominal", "hold_last"])
+def test_simulator_fallback_after_the_controller_is_gone(fallback):
+    """100 steps, the controller answers the first 10 only. The one-step LQR fallback keeps the hopper
+    up from the reset state (2.5, 1.075) under perturbations; a constant 20 deg falls again and again."""
+    cfg = SimConfig(fallback=fallback, perturb_every=5, perturb_std=(0.0, 0.05, 0.0, 0.0, 0.005))
+    loop = SimLoop(Simulator(cfg), LoopConfig())
+    t = 0.0
+    for k in range(100):
+        p = loop.publish_apex(t)
+        if k < 10:
+            from slip_core.control.factory import fallback_for
+            from slip_core.physics.params import PAPER_2D
+
+            c = fallback_for("2d", PAPER_2D).solve(p.apex.state[[1, 4]])
+            loop.on_command(t + 0.001, k, c.control(), "dlqr")
+        r = loop.on_deadline(p.deadline)
+        t = p.deadline + r.next_delay
+    falls = loop.sim.counts["falls"]
+    assert loop.sim.counts["deadline_misses"] == 90
+    if fallback == "lqr":
+        assert falls == 0
+    else:
+        assert falls > 10  # the constant angle falls from the reset state at once, again and again

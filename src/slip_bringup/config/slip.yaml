@@ -9,7 +9,7 @@ slip_sim:
     initial_z: 1.075            # m
     actuation_margin: 0.010     # s subtracted from the fall time for placing the leg
     min_budget: 0.020           # s, the controller always gets at least this
-    fallback: hold_last         # hold_last | nominal, applied when no valid command arrived in time
+    fallback: lqr               # lqr (one-step LQR for the apex) | hold_last | nominal, applied on a miss
     on_fall: reset              # reset | stop
     perturb_every: 0            # random apex perturbation every N steps (0 = none)
     perturb_std_vx: 0.1         # m/s

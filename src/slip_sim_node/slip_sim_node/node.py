@@ -70,7 +70,8 @@ PARAMETERS = [
                                         -1.0, 1.5)),
     ("actuation_margin", 0.010, _desc("leg placement time subtracted from the fall time, s", 0.0, 0.5)),
     ("min_budget", 0.020, _desc("the controller always gets at least this long, s", 0.0, 1.0)),
-    ("fallback", "hold_last", _desc("command applied on a miss: 'hold_last' or 'nominal'")),
+    ("fallback", "lqr", _desc("command applied on a miss: 'hold_last', 'nominal', or 'lqr' (2D: the "
+                                    "one-step LQR for the current apex; 3D: the reference gait's control)")),
     ("on_fall", "reset", _desc("after a fall: 'reset' to the initial state or 'stop'")),
     ("perturb_every", 0, _desc("random apex perturbation every N steps (0 = none)", 0, 1_000_000, True)),
     ("perturb_std_vx", 0.1, _desc("std of random vx perturbations, m/s", 0.0, 5.0)),

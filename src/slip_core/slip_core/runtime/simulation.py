@@ -16,7 +16,7 @@ from ..physics.failures import Failure
 from ..physics.maps import step
 from ..physics.params import PAPER_2D, PAPER_THETA0, ControlBounds, SlipParams
 
-FALLBACKS = ("hold_last", "nominal")
+FALLBACKS = ("hold_last", "nominal", "lqr")
 ON_FALL = ("stop", "reset")
 
 
@@ -28,7 +28,7 @@ class SimConfig:
     model: str = "2d"
     initial_state: tuple[float, float, float, float, float] = (0.0, 2.5, 0.0, 0.0, 1.075)  # x, vx, y, vy, z
     nominal_control: tuple[float, float, float, float] = (PAPER_THETA0, 0.0, 10_000.0, 10_000.0)
-    fallback: str = "hold_last"
+    fallback: str = "lqr"  # a miss gets the one-step LQR for the apex (2D): it keeps the hopper up
     on_fall: str = "reset"
     actuation_margin: float = 0.010  # s, leg placement time subtracted from the fall time
     min_budget: float = 0.020  # s, the controller always gets at least this long
@@ -97,6 +97,7 @@ class Simulator:
         self.rng = np.random.default_rng(config.perturb_seed)
         self.pending = np.zeros(5)
         self.stopped = False
+        self._lqr = None  # built on first use by the 'lqr' fallback
         self.counts = {"steps": 0, "falls": 0, "deadline_misses": 0, "rejected": 0, "fallbacks": 0, "resets": 0,
                        "perturbations": 0}
 
@@ -131,8 +132,17 @@ class Simulator:
         return ""
 
     def fallback_control(self) -> tuple[float, float, float, float]:
-        """Return the configured fallback command (last applied, or nominal)."""
+        """Return the configured fallback command: last applied, nominal, or (2D) the one-step LQR's for this apex."""
         if self.cfg.fallback == "nominal":
+            return tuple(float(v) for v in self.cfg.nominal_control)
+        if self.cfg.fallback == "lqr" and self.cfg.model == "2d":
+            if self._lqr is None:
+                from ..control.lqr import OneStepLQR
+                from ..control.regulator import paper_regulator
+
+                self._lqr = OneStepLQR(paper_regulator(self.cfg.params))
+            return self._lqr.solve(self.state[[1, 4]]).control()
+        if self.cfg.fallback == "lqr":  # 3D: the reference gait's control
             return tuple(float(v) for v in self.cfg.nominal_control)
         return self.last_control
 
