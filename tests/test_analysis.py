@@ -45,3 +45,19 @@ def test_cli_main_runs_twice_in_one_process(capsys):
     assert main(["train", "--models", "bogus"]) == 2  # the extra verbs are there, and a bad name is one line
     err = capsys.readouterr().err
     assert "unknown model(s) ['bogus']" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["demo", "--steps", "-5"], "--steps -5: expected a number in [0, 1e+07]"),
+    (["demo", "--initial-vx", "nan"], "--initial-vx nan"),
+    (["demo", "--initial-z", "-1"], "--initial-z -1.0: expected a number in [0.001, 5]"),
+    (["demo", "--real-time-factor", "0"], "--real-time-factor 0.0"),
+    (["deadbeat", "--perturb", "vy=1e308"], "|vy| must be at most 3"),
+])
+def test_cli_refuses_meaningless_values_before_starting_anything(argv, needle, capsys):
+    """One line naming the option and its bound, exit 2, no process started, no traceback."""
+    from slip_core.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -250,11 +250,14 @@ def main(args: list[str] | None = None) -> int:
         print(f"slip_controller: refusing to start: {e}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1
+    except (KeyboardInterrupt, ExternalShutdownException):  # a signal during start-up: no traceback
+        rclpy.try_shutdown()
+        return 130
     ex = SingleThreadedExecutor()
     ex.add_node(node)
-    freeze_heap()  # no 30 ms full-GC pauses at run time
     sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     try:
+        freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)
         if node.spin_mode == "busy_poll":
             hot = False
             while rclpy.ok():

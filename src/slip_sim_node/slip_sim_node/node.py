@@ -342,12 +342,15 @@ def main(args: list[str] | None = None) -> int:
         print(f"slip_sim: error: {e}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    freeze_heap()  # no 30 ms full-GC pauses at run time
+    except (KeyboardInterrupt, ExternalShutdownException):  # a signal during start-up: no traceback
+        rclpy.try_shutdown()
+        return 130
     sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     busy = node.spin_mode == "busy_poll"
     try:
+        freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)
         while rclpy.ok() and not node.done:
             t = node.poll.timeout(time.time()) if busy else 0.1
             ex.spin_once(timeout_sec=t)

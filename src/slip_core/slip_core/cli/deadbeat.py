@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 
 import numpy as np
@@ -12,17 +13,26 @@ from .common import CliError, emit
 NAMES = ("x", "vx", "y", "vy", "z")
 
 
+#: The largest perturbation accepted per component (m for x, y, z; m/s for vx, vy): beyond it the
+#: sprinter's apex is no longer a running gait and the Newton continuation would only search in vain.
+PERTURBATION_BOUND = {"x": 1.0, "vx": 3.0, "y": 1.0, "vy": 3.0, "z": 0.5}
+
+
 def parse_perturbations(items: list[str] | None) -> np.ndarray:
-    """Return the 5-vector of 'name=value' perturbations (names x, vx, y, vy, z)."""
+    """Return the 5-vector of 'name=value' perturbations (names x, vx, y, vy, z; m and m/s), each bounded."""
     d = np.zeros(5)
     for it in items or []:
         name, _, value = it.partition("=")
         if name not in NAMES or not value:
             raise CliError(f"perturbation {it!r}: expected NAME=VALUE with NAME one of {', '.join(NAMES)}")
         try:
-            d[NAMES.index(name)] += float(value)
+            v = float(value)
         except ValueError:
             raise CliError(f"perturbation {it!r}: {value!r} is not a number") from None
+        bound = PERTURBATION_BOUND[name]
+        if not (math.isfinite(v) and abs(v) <= bound):
+            raise CliError(f"perturbation {it!r}: |{name}| must be at most {bound:g} (a finite number)")
+        d[NAMES.index(name)] += v
     return d
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 
@@ -16,6 +17,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     from ..artifacts.files import default_models_dir
     from ..io.launcher import run_demo
 
+    _check_demo_args(args)
     root = os.environ.get("SLIP_ROOT", os.getcwd())
     run_id = args.run_id or time.strftime(f"{args.controller}-%Y%m%d-%H%M%S")
     z = args.initial_z if args.initial_z is not None else (1.075 if args.model == "2d" else 0.886)
@@ -52,6 +54,24 @@ def cmd_demo(args: argparse.Namespace) -> None:
         f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
         f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))
+
+
+#: Bounds of the demo's own options, checked before any process starts (the node parameters' ranges).
+DEMO_BOUNDS = {"steps": (0, 10_000_000), "initial_vx": (0.0, 20.0), "initial_z": (1e-3, 5.0),
+               "real_time_factor": (0.01, 100.0)}
+
+
+def _check_demo_args(args: argparse.Namespace) -> None:
+    """Raise CliError naming every out-of-range or non-finite demo option (one line each), before launching."""
+    bad = []
+    for name, (lo, hi) in DEMO_BOUNDS.items():
+        v = getattr(args, name)
+        if v is None:
+            continue
+        if not (math.isfinite(v) and lo <= v <= hi):
+            bad.append(f"--{name.replace('_', '-')} {v!r}: expected a number in [{lo:g}, {hi:g}]")
+    if bad:
+        raise CliError("; ".join(bad))
 
 
 def _kv(items: list[str] | None) -> dict:
