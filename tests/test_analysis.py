@@ -53,6 +53,10 @@ def test_cli_main_runs_twice_in_one_process(capsys):
     (["demo", "--initial-z", "-1"], "--initial-z -1.0: expected a number in [0.001, 5]"),
     (["demo", "--real-time-factor", "0"], "--real-time-factor 0.0"),
     (["deadbeat", "--perturb", "vy=1e308"], "|vy| must be at most 3"),
+    (["demo", "--sim-param", "min_budget=abc"], "slip_sim: min_budget='abc': expected a finite number"),
+    (["demo", "--sim-param", "on_fall=explode"], "expected one of stop, reset"),
+    (["demo", "--controller-param", "controller=bogus"], "slip_controller: controller='bogus': expected one of"),
+    (["demo", "--sim-param", "no_such=1"], "slip_sim: unknown parameter 'no_such'"),
 ])
 def test_cli_refuses_meaningless_values_before_starting_anything(argv, needle, capsys):
     """One line naming the option and its bound, exit 2, no process started, no traceback."""

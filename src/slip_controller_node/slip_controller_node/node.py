@@ -19,17 +19,17 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
-from slip_core.artifacts.files import default_models_dir
-from slip_core.control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D, fallback_for, make_controller
+from slip_core.control.factory import fallback_for, make_controller
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap
+from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, Param
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin
 from slip_core.runtime.spin import SPIN_MODES, BusyPoll, PeriodEstimate
@@ -43,41 +43,19 @@ QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.REL
                  history=HistoryPolicy.KEEP_LAST)
 
 
-def _desc(text: str, lo: float | None = None, hi: float | None = None) -> ParameterDescriptor:
+def _descriptor(p: Param) -> ParameterDescriptor:
+    """Return the ROS descriptor of a slip_core parameter definition (description, range, choices)."""
+    text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
     d = ParameterDescriptor(description=text)
-    if lo is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    if p.lo is not None:
+        if p.integer:
+            d.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
     return d
 
 
-PARAMETERS = [
-    ("controller", "nlqr-p2", _desc(f"2D: {', '.join(CONTROLLER_NAMES)}; 3D: {', '.join(CONTROLLER_NAMES_3D)}")),
-    ("model", "2d", _desc("'2d' or '3d'")),
-    ("models_dir", default_models_dir(), _desc("directory with manifest.json and the models "
-                                               "(default: $SLIP_MODELS, else $SLIP_ROOT/models, else ./models)")),
-    ("transport_margin", 0.005, _desc("least time reserved for the answer to reach the simulator, s; the node "
-                                      "reserves the p99 of the measured apex delivery delay when that is larger",
-                                      0.0, 0.5)),
-    ("warn_miss_ratio", 0.001, _desc("WARN when the share of missed budgets reaches this", 0.0, 1.0)),
-    ("error_miss_ratio", 0.05, _desc("ERROR when the share of missed budgets reaches this", 0.0, 1.0)),
-    ("warn_solve_p99", 0.050, _desc("WARN when the solve time p99 reaches this, s", 0.0, 10.0)),
-    ("error_solve_p99", 0.100, _desc("ERROR when the solve time p99 reaches this, s", 0.0, 10.0)),
-    ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
-    ("summary_path", "", _desc("write a JSON summary here at exit")),
-    ("slow_answer_log", 0.005, _desc("log answers slower than this, with where the time went, s", 0.0, 10.0)),
-    ("lane_change", "", _desc("3D: scheduled reference-lane changes 'step:y[,step:y]' (also topic /slip/lane_change)")),
-    ("answer", "auto", _desc("where the solve runs: 'auto' (in the apex callback for a controller whose solve is "
-                             "bounded, else on a worker with a watchdog), 'inline' or 'worker'")),
-    ("presolve", False, _desc("2D: after each command, solve for the apex it predicts and answer that apex by a "
-                              "first-order correction inside a trust region (else solve again)")),
-    ("warm_up", False, _desc("busy_poll, inline answers: solve the last apex once more as the poll window opens "
-                            "(keeps the solver's code and data in cache for the real apex; the answer is "
-                            "discarded)")),
-    ("spin", "busy_poll", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
-                               "the core awake from just before the next apex is due until it arrives)")),
-    ("test_stall", 0.0, _desc("TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0)),
-    ("test_solve_delay", 0.0, _desc("TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0)),
-]
+PARAMETERS = [(p.name, p.default, _descriptor(p)) for p in CONTROLLER_PARAMETERS]
 
 
 class SlipController(Node):

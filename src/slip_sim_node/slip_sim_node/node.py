@@ -30,6 +30,7 @@ from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import STAMPS
 from slip_core.runtime.monitoring import freeze_heap
+from slip_core.runtime.parameters import SIM_PARAMETERS, Param
 from slip_core.runtime.schedules import parse_perturb_schedule
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
@@ -44,54 +45,19 @@ QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.REL
                  history=HistoryPolicy.KEEP_LAST)
 
 
-def _desc(text: str, lo: float | None = None, hi: float | None = None, integer: bool = False) -> ParameterDescriptor:
+def _descriptor(p: Param) -> ParameterDescriptor:
+    """Return the ROS descriptor of a slip_core parameter definition (description, range, choices)."""
+    text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
     d = ParameterDescriptor(description=text)
-    if lo is not None:
-        if integer:
-            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    if p.lo is not None:
+        if p.integer:
+            d.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
         else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+            d.floating_point_range = [FloatingPointRange(from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
     return d
 
 
-PARAMETERS = [
-    ("model", "2d", _desc("'2d' (Bhounsule et al.) or '3d' (Carver et al. sprinter)")),
-    ("run_id", "", _desc("run identifier stamped on every message (default: time-based)")),
-    ("real_time_factor", 1.0, _desc("sim seconds per wall second (1.0 = real time)", 0.01, 100.0)),
-    ("lockstep", False, _desc("run as fast as the controller answers (the deadline still applies)")),
-    ("steps", 0, _desc("stop after this many steps (0 = run until shut down)", 0, 10_000_000, True)),
-    ("initial_vx", -1.0, _desc("initial apex forward speed, m/s (<0: 2.5 in 2D, the reference gait in 3D)",
-                               -1.0, 20.0)),
-    ("initial_z", -1.0, _desc("initial apex height, m (<0: 1.075 in 2D, the reference gait in 3D)", -1.0, 5.0)),
-    ("initial_y", 0.0, _desc("initial lateral position, m (3D)", -10.0, 10.0)),
-    ("initial_vy", 0.0, _desc("initial lateral speed, m/s (3D)", -5.0, 5.0)),
-    ("min_touchdown_angle", -1.0, _desc("smallest admissible touchdown angle, rad: sets the deadline (earliest "
-                                        "touchdown) and rejects smaller commands; <0: 5 deg (2D), 25 deg (3D)",
-                                        -1.0, 1.5)),
-    ("actuation_margin", 0.010, _desc("leg placement time subtracted from the fall time, s", 0.0, 0.5)),
-    ("min_budget", 0.020, _desc("the controller always gets at least this long, s", 0.0, 1.0)),
-    ("fallback", "lqr", _desc("command applied on a miss: 'hold_last', 'nominal', or 'lqr' (2D: the "
-                                    "one-step LQR for the current apex; 3D: the reference gait's control)")),
-    ("on_fall", "reset", _desc("after a fall: 'reset' to the initial state or 'stop'")),
-    ("perturb_every", 0, _desc("random apex perturbation every N steps (0 = none)", 0, 1_000_000, True)),
-    ("perturb_std_vx", 0.1, _desc("std of random vx perturbations, m/s", 0.0, 5.0)),
-    ("perturb_std_z", 0.01, _desc("std of random z perturbations, m", 0.0, 1.0)),
-    ("perturb_std_vy", 0.0, _desc("std of random vy perturbations, m/s (3D)", 0.0, 5.0)),
-    ("perturb_seed", 0, _desc("seed of the random perturbations", 0, 2**31 - 1, True)),
-    ("perturb_schedule", "", _desc("scheduled perturbations 'step:dvx:dz[,step:dvx:dz]' (2D) or "
-                                   "'step:dx:dvx:dy:dvy:dz' (3D)")),
-    ("wait_for_controller", 10.0, _desc("wait this long for a controller before the first apex, s", 0.0, 600.0)),
-    ("expected_subscribers", 1, _desc("wait until this many apex subscribers are matched (2 with a recorder)",
-                                      1, 100, True)),
-    ("startup_settle", 0.5, _desc("wait this long after the controller is discovered, s", 0.0, 60.0)),
-    ("stall_threshold", 0.020, _desc("a miss whose deadline timer itself fired this late is counted as a machine "
-                                     "stall (the simulator was not scheduled either), s", 0.001, 10.0)),
-    ("summary_path", "", _desc("write a JSON summary here at exit")),
-    ("progress_path", "", _desc("keep the number of completed steps in this file")),
-    ("diagnostics_period", 1.0, _desc("period of /diagnostics, s", 0.05, 60.0)),
-    ("spin", "busy_poll", _desc("executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
-                               "the core awake from just before an apex is due until its command arrives)")),
-]
+PARAMETERS = [(p.name, p.default, _descriptor(p)) for p in SIM_PARAMETERS]
 
 
 def _secs(t) -> float:

@@ -9,6 +9,7 @@ import time
 
 import yaml
 
+from ..runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, check_overrides
 from .common import CliError, emit
 
 
@@ -18,6 +19,11 @@ def cmd_demo(args: argparse.Namespace) -> None:
     from ..io.launcher import run_demo
 
     _check_demo_args(args)
+    sim_params, ctl_params = _kv(args.sim_param), _kv(args.controller_param)
+    bad = (check_overrides(SIM_PARAMETERS, sim_params, "slip_sim")
+           + check_overrides(CONTROLLER_PARAMETERS, ctl_params, "slip_controller"))
+    if bad:
+        raise CliError("; ".join(bad))
     root = os.environ.get("SLIP_ROOT", os.getcwd())
     run_id = args.run_id or time.strftime(f"{args.controller}-%Y%m%d-%H%M%S")
     z = args.initial_z if args.initial_z is not None else (1.075 if args.model == "2d" else 0.886)
@@ -27,7 +33,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
             "record": not args.no_record, "bags_dir": args.bags_dir or os.path.join(root, "bags"),
             "run_dir": os.path.join(args.logs_dir or os.path.join(root, "out", "runs"), run_id),
             "real_time_factor": args.real_time_factor, "lockstep": args.lockstep,
-            "sim_params": _kv(args.sim_param), "controller_params": _kv(args.controller_param)}
+            "sim_params": sim_params, "controller_params": ctl_params}
     if args.push:
         opts["sim_params"]["perturb_schedule"] = ",".join(
             f"{p.split(':')[0]}:0:0:0:{p.split(':')[1]}:0" if args.model == "3d" else p for p in args.push)

@@ -1,0 +1,145 @@
+"""The nodes' parameters as data: name, default, description, range or choices, and the check of a value.
+
+The nodes declare them (with ROS descriptors built from this data) and the CLI checks ``--sim-param``
+and ``--controller-param`` values against the same definitions before it starts any process.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..artifacts.files import default_models_dir
+from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
+from .simulation import FALLBACKS, ON_FALL
+from .spin import SPIN_MODES
+
+
+@dataclass(frozen=True)
+class Param:
+    """One declared parameter: its default fixes the type; ``lo``/``hi`` bound numbers, ``choices`` strings."""
+
+    name: str
+    default: bool | int | float | str
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    integer: bool = False
+    choices: tuple[str, ...] | None = None
+
+    def check(self, value) -> str:
+        """Return '' when value is admissible, else the reason (naming the expected type, range or choices)."""
+        d = self.default
+        if isinstance(d, bool):
+            ok = isinstance(value, bool)
+            want = "true or false"
+        elif isinstance(d, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+            want = "an integer"
+        elif isinstance(d, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            want = "a finite number"
+        else:
+            ok = isinstance(value, str)
+            want = "a string"
+        if not ok:
+            return f"{self.name}={value!r}: expected {want}"
+        if self.lo is not None and not (self.lo <= value <= self.hi):
+            return f"{self.name}={value!r}: expected a value in [{self.lo:g}, {self.hi:g}]"
+        if self.choices is not None and value not in self.choices:
+            return f"{self.name}={value!r}: expected one of {', '.join(self.choices)}"
+        return ""
+
+
+def P(name: str, default, description: str, lo: float | None = None, hi: float | None = None,  # noqa: N802
+      integer: bool = False, choices: tuple[str, ...] | None = None) -> Param:
+    """Return a Param (the short spelling of the tables below)."""
+    return Param(name, default, description, lo, hi, integer, choices)
+
+
+def check_overrides(params: tuple[Param, ...], values: dict, node: str) -> list[str]:
+    """Return one line per value that the node would refuse (unknown name, wrong type, out of range)."""
+    known = {p.name: p for p in params}
+    out = []
+    for k, v in values.items():
+        p = known.get(k)
+        if p is None:
+            out.append(f"{node}: unknown parameter {k!r}")
+        elif why := p.check(v):
+            out.append(f"{node}: {why}")
+    return out
+
+
+SIM_PARAMETERS = (
+    P("model", "2d", "'2d' (Bhounsule et al.) or '3d' (Carver et al. sprinter)", choices=("2d", "3d")),
+    P("run_id", "", "run identifier stamped on every message (default: time-based)"),
+    P("real_time_factor", 1.0, "sim seconds per wall second (1.0 = real time)", 0.01, 100.0),
+    P("lockstep", False, "run as fast as the controller answers (the deadline still applies)"),
+    P("steps", 0, "stop after this many steps (0 = run until shut down)", 0, 10_000_000, True),
+    P("initial_vx", -1.0, "initial apex forward speed, m/s (<0: 2.5 in 2D, the reference gait in 3D)",
+                               -1.0, 20.0),
+    P("initial_z", -1.0, "initial apex height, m (<0: 1.075 in 2D, the reference gait in 3D)", -1.0, 5.0),
+    P("initial_y", 0.0, "initial lateral position, m (3D)", -10.0, 10.0),
+    P("initial_vy", 0.0, "initial lateral speed, m/s (3D)", -5.0, 5.0),
+    P("min_touchdown_angle", -1.0, "smallest admissible touchdown angle, rad: sets the deadline (earliest "
+                                        "touchdown) and rejects smaller commands; <0: 5 deg (2D), 25 deg (3D)",
+                                        -1.0, 1.5),
+    P("actuation_margin", 0.010, "leg placement time subtracted from the fall time, s", 0.0, 0.5),
+    P("min_budget", 0.020, "the controller always gets at least this long, s", 0.0, 1.0),
+    P("fallback", "lqr", "command applied on a miss: 'hold_last', 'nominal', or 'lqr' (2D: the "
+                                    "one-step LQR for the current apex; 3D: the reference gait's control)",
+      choices=FALLBACKS),
+    P("on_fall", "reset", "after a fall: 'reset' to the initial state or 'stop'", choices=ON_FALL),
+    P("perturb_every", 0, "random apex perturbation every N steps (0 = none)", 0, 1_000_000, True),
+    P("perturb_std_vx", 0.1, "std of random vx perturbations, m/s", 0.0, 5.0),
+    P("perturb_std_z", 0.01, "std of random z perturbations, m", 0.0, 1.0),
+    P("perturb_std_vy", 0.0, "std of random vy perturbations, m/s (3D)", 0.0, 5.0),
+    P("perturb_seed", 0, "seed of the random perturbations", 0, 2**31 - 1, True),
+    P("perturb_schedule", "", "scheduled perturbations 'step:dvx:dz[,step:dvx:dz]' (2D) or "
+                                   "'step:dx:dvx:dy:dvy:dz' (3D)"),
+    P("wait_for_controller", 10.0, "wait this long for a controller before the first apex, s", 0.0, 600.0),
+    P("expected_subscribers", 1, "wait until this many apex subscribers are matched (2 with a recorder)",
+                                      1, 100, True),
+    P("startup_settle", 0.5, "wait this long after the controller is discovered, s", 0.0, 60.0),
+    P("stall_threshold", 0.020, "a miss whose deadline timer itself fired this late is counted as a machine "
+                                     "stall (the simulator was not scheduled either), s", 0.001, 10.0),
+    P("summary_path", "", "write a JSON summary here at exit"),
+    P("progress_path", "", "keep the number of completed steps in this file"),
+    P("diagnostics_period", 1.0, "period of /diagnostics, s", 0.05, 60.0),
+    P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
+                               "the core awake from just before an apex is due until its command arrives)",
+      choices=SPIN_MODES),
+)
+
+
+CONTROLLER_PARAMETERS = (
+    P("controller", "nlqr-p2", f"2D: {', '.join(CONTROLLER_NAMES)}; 3D: {', '.join(CONTROLLER_NAMES_3D)}",
+      choices=tuple(dict.fromkeys(CONTROLLER_NAMES + CONTROLLER_NAMES_3D))),
+    P("model", "2d", "'2d' or '3d'", choices=("2d", "3d")),
+    P("models_dir", default_models_dir(), "directory with manifest.json and the models "
+                                               "(default: $SLIP_MODELS, else $SLIP_ROOT/models, else ./models)"),
+    P("transport_margin", 0.005, "least time reserved for the answer to reach the simulator, s; the node "
+                                      "reserves the p99 of the measured apex delivery delay when that is larger",
+                                      0.0, 0.5),
+    P("warn_miss_ratio", 0.001, "WARN when the share of missed budgets reaches this", 0.0, 1.0),
+    P("error_miss_ratio", 0.05, "ERROR when the share of missed budgets reaches this", 0.0, 1.0),
+    P("warn_solve_p99", 0.050, "WARN when the solve time p99 reaches this, s", 0.0, 10.0),
+    P("error_solve_p99", 0.100, "ERROR when the solve time p99 reaches this, s", 0.0, 10.0),
+    P("diagnostics_period", 1.0, "period of /diagnostics, s", 0.05, 60.0),
+    P("summary_path", "", "write a JSON summary here at exit"),
+    P("slow_answer_log", 0.005, "log answers slower than this, with where the time went, s", 0.0, 10.0),
+    P("lane_change", "", "3D: scheduled reference-lane changes 'step:y[,step:y]' (also topic /slip/lane_change)"),
+    P("answer", "auto", "where the solve runs: 'auto' (in the apex callback for a controller whose solve is "
+                             "bounded, else on a worker with a watchdog), 'inline' or 'worker'",
+      choices=("auto", "inline", "worker")),
+    P("presolve", False, "2D: after each command, solve for the apex it predicts and answer that apex by a "
+                              "first-order correction inside a trust region (else solve again)"),
+    P("warm_up", False, "busy_poll, inline answers: solve the last apex once more as the poll window opens "
+                            "(keeps the solver's code and data in cache for the real apex; the answer is "
+                            "discarded)"),
+    P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
+                               "the core awake from just before the next apex is due until it arrives)",
+      choices=SPIN_MODES),
+    P("test_stall", 0.0, "TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0),
+    P("test_solve_delay", 0.0, "TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0),
+)
