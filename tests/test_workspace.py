@@ -150,3 +150,23 @@ def test_bootstrap_repairs_broken_venv_marker(tmp_path):
     assert "is broken" in r.stdout
     assert r.returncode == 1  # and then it cannot reinstall without an index, and says so
     assert not (ws / ".venv.partial").exists()
+
+
+def test_scipy_stats_is_imported_only_in_learning():
+    """import-linter can forbid only top-level external packages, so scipy.stats is checked here, on the source."""
+    import ast
+
+    pkg = os.path.join(ROOT, "src", "slip_core", "slip_core")
+    offenders = []
+    for d, _, files in os.walk(pkg):
+        for f in files:
+            path = os.path.join(d, f)
+            if not f.endswith(".py") or os.path.relpath(path, pkg).startswith("learning"):
+                continue
+            for node in ast.walk(ast.parse(open(path, encoding="utf-8").read())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                         [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+                         if isinstance(node, ast.ImportFrom) else [])
+                if any(n == "scipy.stats" or n.startswith("scipy.stats.") for n in names):
+                    offenders.append(os.path.relpath(path, pkg))
+    assert offenders == []

@@ -28,6 +28,7 @@ from std_msgs.msg import Float64
 from slip_core.control.factory import fallback_for, make_controller
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
+from slip_core.runtime.latency import set_time
 from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap
 from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, Param
 from slip_core.runtime.schedules import parse_lane_schedule
@@ -171,10 +172,9 @@ class SlipController(Node):
         m.solve_time = a.elapsed
         m.predicted_cost = float(cmd.predicted_cost) if math.isfinite(cmd.predicted_cost) else math.nan
         m.fallback = bool(a.fallback)
-        for field, t in (("apex_received", job.received), ("solve_started", job.solve_started),
-                         ("solve_done", job.solve_done)):
-            if math.isfinite(t):
-                getattr(m, field).sec, getattr(m, field).nanosec = divmod(int(round(t * 1e9)), 1_000_000_000)
+        set_time(m.apex_received, job.received)
+        set_time(m.solve_started, job.solve_started)
+        set_time(m.solve_done, job.solve_done)
         self.pub_cmd.publish(m)
         log = self.get_logger()
         if a.fallback and a.missed and a.reason != "answered after its budget":

@@ -4,13 +4,13 @@ Layers, each importing only from those below it (checked by import-linter, see p
 
     cli        the ``slip`` command line
     reports    evaluation, benchmarks, run reports, plots (matplotlib)
-    learning   datasets, estimators, the trainer, law tabulation (scikit-learn, tqdm, scipy.stats)
     io         MCAP bags, process launching
+    learning   datasets, estimators, the trainer, law tabulation, progress bars (scikit-learn, tqdm, scipy.stats)
     runtime    simulator loop, solve runner, monitoring, topics (logic with a clock, no ROS)
     control    Command and Controller, one algorithm per module, the factory
     artifacts  model files, the manifest and its checked load
     physics    parameters, failure codes, the step map, gaits
-    numerics   finite differences, Newton with continuation, the parallel map
+    numerics   finite differences, Newton with continuation
 """
 
 __version__ = "0.1.0"

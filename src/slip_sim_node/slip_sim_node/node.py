@@ -28,7 +28,7 @@ from std_msgs.msg import Float64MultiArray
 from slip_core.physics.maps import step
 from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.runtime import topics
-from slip_core.runtime.latency import STAMPS
+from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap
 from slip_core.runtime.parameters import SIM_PARAMETERS, Param
 from slip_core.runtime.schedules import parse_perturb_schedule
@@ -58,17 +58,6 @@ def _descriptor(p: Param) -> ParameterDescriptor:
 
 
 PARAMETERS = [(p.name, p.default, _descriptor(p)) for p in SIM_PARAMETERS]
-
-
-def _secs(t) -> float:
-    """Return a builtin_interfaces/Time as s (NaN for the zero time: not stamped)."""
-    return t.sec + t.nanosec * 1e-9 if (t.sec or t.nanosec) else math.nan
-
-
-def _set_time(t, seconds: float) -> None:
-    """Set a builtin_interfaces/Time from s (left zero when NaN)."""
-    if math.isfinite(seconds):
-        t.sec, t.nanosec = divmod(int(round(seconds * 1e9)), 1_000_000_000)
 
 
 class SlipSim(Node):
@@ -184,7 +173,7 @@ class SlipSim(Node):
         msg.run_id = self.run_id
         msg.x, msg.vx, msg.y, msg.vy, msg.z = (float(v) for v in a.state)
         msg.deadline.sec, msg.deadline.nanosec = divmod(deadline_ns, 1_000_000_000)
-        _set_time(msg.apex_time, p.apex_time)
+        set_time(msg.apex_time, p.apex_time)
         msg.time_to_touchdown = a.time_to_touchdown
         self.pub_apex.publish(msg)
         self.poll.expect(p.stamp, p.deadline)  # the command is due: stay awake until it comes
@@ -197,8 +186,10 @@ class SlipSim(Node):
             control = (float(msg.touchdown_angle), float(msg.azimuth), float(msg.stiffness_compression),
                        float(msg.stiffness_decompression))
             step_k = int(msg.step)
-            stamps = {"apex_received": _secs(msg.apex_received), "solve_started": _secs(msg.solve_started),
-                      "solve_done": _secs(msg.solve_done), "command_published": _secs(msg.header.stamp)}
+            stamps = {"apex_received": time_to_seconds(msg.apex_received),
+                      "solve_started": time_to_seconds(msg.solve_started),
+                      "solve_done": time_to_seconds(msg.solve_done),
+                      "command_published": time_to_seconds(msg.header.stamp)}
         except (TypeError, ValueError, AttributeError):
             self.loop.on_malformed_command()
             return
@@ -255,7 +246,7 @@ class SlipSim(Node):
         m.next_x, m.next_vx, m.next_y, m.next_vy, m.next_z = (float(v) for v in ns)
         if stamps is not None:
             for name in STAMPS:
-                _set_time(getattr(m, name), getattr(stamps, name))
+                set_time(getattr(m, name), getattr(stamps, name))
         self.pub_outcome.publish(m)
 
     def on_perturb(self, msg: Float64MultiArray) -> None:

@@ -62,9 +62,12 @@ def cmd_demo(args: argparse.Namespace) -> None:
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))
 
 
-#: Bounds of the demo's own options, checked before any process starts (the node parameters' ranges).
-DEMO_BOUNDS = {"steps": (0, 10_000_000), "initial_vx": (0.0, 20.0), "initial_z": (1e-3, 5.0),
-               "real_time_factor": (0.01, 100.0)}
+_SIM = {p.name: p for p in SIM_PARAMETERS}
+#: Bounds of the demo's own options, checked before any process starts: the simulator's declared ranges,
+#: except that an explicit initial apex must be physical (the node reads a negative value as "default").
+DEMO_BOUNDS = {"steps": (_SIM["steps"].lo, _SIM["steps"].hi),
+               "initial_vx": (0.0, _SIM["initial_vx"].hi), "initial_z": (1e-3, _SIM["initial_z"].hi),
+               "real_time_factor": (_SIM["real_time_factor"].lo, _SIM["real_time_factor"].hi)}
 
 
 def _check_demo_args(args: argparse.Namespace) -> None:

@@ -30,7 +30,6 @@ class ExactChecked:
         self.primary, self.backup, self.params, self.trusted = primary, backup, params, trusted
         self.name = primary.name
         self.bounded = bool(getattr(primary, "bounded", False))  # the backup only runs within the budget left
-        self.backups = 0  # how often the exact check sent the answer to the backup
 
     def reset(self) -> None:
         """Reset both controllers' warm starts."""
@@ -48,7 +47,6 @@ class ExactChecked:
             return c
         if r.success and self.trusted(r.apex_2d):
             return c
-        self.backups += 1
         b = self.backup.solve(s, budget - (time.perf_counter() - t0))
         why = (f"{self.primary.name}'s command " + ("lands outside its model's domain" if r.success else
                                                      "fails on the exact map") + f": {self.backup.name}")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..artifacts.laws import LAW_NAME_2D, DeadbeatLaw, load_law
+from ..artifacts.laws import DeadbeatLaw
 from ..numerics.differences import FD_STEP, fd_points, fd_residual_jac
 from ..numerics.newton import newton_continuation
 from ..physics.gaits import fixed_point_2d
@@ -147,11 +147,6 @@ class DeadbeatController:
         self.law, self.fallback, self.params = law, fallback, params
         self.bounded = bool(getattr(fallback, "bounded", False))  # the law read itself is microseconds
         self.x_star = np.asarray(law.header["x_star"])
-
-    @classmethod
-    def from_dir(cls, models_dir: str, params: SlipParams, fallback: Controller) -> DeadbeatController:
-        """Return the controller with its law loaded from models_dir and the given fallback."""
-        return cls(load_law(LAW_NAME_2D, models_dir, params), fallback, params)
 
     def reset(self) -> None:
         """Reset the fallback's warm start."""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -74,12 +75,19 @@ def paper_regulator(params: SlipParams, control_names: tuple[str, ...] = ("touch
                     bounds: ControlBounds | None = None, theta0: float = PAPER_THETA0,
                     enforce_touchdown: bool = True) -> Regulator:
     """Return the paper's regulator: fixed point at theta0 (z held at 1.038 l0), Q = diag(1, 100), R = 0.1."""
-    fp = fixed_point_2d(params, theta0, z=1.038 * params.leg_length)
+    x0 = np.array(_paper_fixed_point(params, float(theta0)))
     b = bounds or ControlBounds()
     u0 = np.array([theta0 if n == "touchdown_angle" else (0.0 if n == "azimuth" else params.stiffness)
                    for n in control_names])
-    return Regulator(params, fp.state, tuple(control_names), u0, b.for_names(tuple(control_names)),
+    return Regulator(params, x0, tuple(control_names), u0, b.for_names(tuple(control_names)),
                      enforce_touchdown=enforce_touchdown)
+
+
+@lru_cache(maxsize=16)
+def _paper_fixed_point(params: SlipParams, theta0: float) -> tuple[float, float]:
+    """Return the fixed point (vx m/s, z m) at theta0 with z held at 1.038 l0, solved once per parameters."""
+    fp = fixed_point_2d(params, theta0, z=1.038 * params.leg_length)
+    return float(fp.state[0]), float(fp.state[1])
 
 
 def valid_state(state, size: int = 2) -> np.ndarray | None:

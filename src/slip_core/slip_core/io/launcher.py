@@ -149,9 +149,10 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
         # the controller must come up (or refuse) before the simulator gives up waiting for it
         t_end = time.monotonic() + opts.get("timeout", 600.0)
         last = -1
-        from tqdm import tqdm  # a progress bar for the interactive demo only: not on the nodes' path
+        from ..learning.progress import progress as progress_bar  # the demo's bar: not on the nodes' path
 
-        with tqdm(total=opts["steps"], desc=f"demo {opts['controller']}", unit="step", disable=not progress) as bar:
+        with progress_bar(total=opts["steps"], desc=f"demo {opts['controller']}", unit="step",
+                          enabled=progress) as bar:
             while sim.popen.poll() is None:
                 for p in launch.procs:
                     if p.name != "sim" and p.popen.poll() not in (None, 0) and not opts.get("allow_exit"):

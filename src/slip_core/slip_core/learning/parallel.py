@@ -7,6 +7,8 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
+from .progress import progress as progress_bar
+
 
 def default_workers() -> int:
     """Return the number of worker processes to use by default: one per core, at most 2 (this machine's size)."""
@@ -21,11 +23,9 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence, *, desc: str, unit: 
     A progress bar (tqdm, on stderr) counts finished items unless ``progress`` is False.
     ``initializer(*initargs)`` runs once in each worker (e.g. to load models there).
     """
-    from tqdm import tqdm  # the run-time path never imports tqdm: only this offline helper does
-
     out = []
     with ProcessPoolExecutor(workers or default_workers(), initializer=initializer, initargs=tuple(initargs)) as ex:
-        for r in tqdm(ex.map(fn, items, chunksize=chunksize), total=len(items), desc=desc, unit=unit,
-                      disable=not progress):
+        for r in progress_bar(ex.map(fn, items, chunksize=chunksize), total=len(items), desc=desc, unit=unit,
+                              enabled=progress):
             out.append(r)
     return out

@@ -113,38 +113,6 @@ def bench_surrogate(repeat: int = 2000) -> dict:
     return out
 
 
-def _sklearn_p2_baseline(models: str):
-    """Return a grid + Brent P2 NLQR that uses scikit-learn's pipeline predict and scipy (the baseline)."""
-    from scipy.optimize import minimize_scalar
-    from sklearn.linear_model import LinearRegression
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import PolynomialFeatures, StandardScaler
-
-    from ..control.regulator import paper_regulator
-    from ..learning.datasets import paper_dataset
-    from ..learning.training import split
-
-    ds = paper_dataset(PAPER_2D, progress=False)
-    ok = ds.success
-    x = np.hstack([ds.states[ok], ds.controls[ok]])
-    y = ds.next_states[ok]
-    tr, _ = split(len(x), 0)
-    pipe = make_pipeline(StandardScaler(), PolynomialFeatures(2), LinearRegression()).fit(x[tr], y[tr])
-    reg = paper_regulator(PAPER_2D)
-    lo, hi = reg.bounds[0]
-
-    def solve(state):
-        grid = np.linspace(lo, hi, 12)
-        xs = np.column_stack([np.tile(state, (grid.size, 1)), grid])
-        j = reg.cost(pipe.predict(xs), grid[:, None])
-        k = int(np.argmin(j))
-        a, b = grid[max(0, k - 1)], grid[min(grid.size - 1, k + 1)]
-        f = lambda th: float(reg.cost(pipe.predict(np.array([[state[0], state[1], th]])), np.array([[th]]))[0])  # noqa: E731
-        return minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-6}).x
-
-    return solve
-
-
 def _scipy_exact_baseline():
     """Return an exact-map NLQR using solve_ivp steps and scipy's bounded scalar minimiser (the baseline)."""
     from scipy.optimize import minimize_scalar
@@ -180,18 +148,20 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
     ics = initial_conditions()
     rng = np.random.default_rng(0)
     out: dict = {}
+    built = {}
     for name in CONTROLLER_NAMES:
-        ctl = make_controller(name, models, PAPER_2D)
-        n = exact_repeat if name in ("nlqr-exact", "nlqr-gp-kd") else repeat
+        ctl = built[name] = make_controller(name, models, PAPER_2D)
+        n = exact_repeat if name.startswith("nlqr-exact") or name == "nlqr-gp-kd" else repeat
         states = [np.array(ics[i]) for i in rng.integers(0, len(ics), n)]
         it = iter(states * 2)
         ctl.solve(states[0])
         t = timings(lambda ctl=ctl, it=it: ctl.solve(next(it), 0.14), n - 3)
         out[name] = summary(t, 1e3, "ms")
-    if hasattr(make_controller("deadbeat", models, PAPER_2D), "law"):
-        law = make_controller("deadbeat", models, PAPER_2D).law
-        out["deadbeat_law_read"] = summary(timings(lambda: law([2.5, 1.075]), 2000), 1e3, "ms")
-    p2_base = _sklearn_p2_baseline(models)
+    law = built["deadbeat"].law
+    out["deadbeat_law_read"] = summary(timings(lambda: law([2.5, 1.075]), 2000), 1e3, "ms")
+    from ..learning.baselines import sklearn_p2_nlqr
+
+    p2_base = sklearn_p2_nlqr()
     ex_base = _scipy_exact_baseline()
     out["baseline_p2_sklearn_grid_brent"] = summary(timings(lambda: p2_base(np.array([2.5, 1.075])), 200), 1e3, "ms")
     out["baseline_exact_solve_ivp_brent"] = summary(
@@ -225,7 +195,7 @@ def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> 
     import multiprocessing
     import socket
 
-    from tqdm import tqdm
+    from ..learning.progress import progress as tqdm
 
     gaps = []
     t0 = last = time.perf_counter()

@@ -11,18 +11,11 @@ from ..control.command import Controller
 from ..io.bags import BagContents
 from ..physics.maps import step
 from ..physics.params import PAPER_2D, SPRINTER_3D
-from ..runtime.latency import APEX_TO_COMMAND, STAGES, STAMPS, Stamps
+from ..runtime.latency import APEX_TO_COMMAND, STAGES, STAMPS, Stamps, time_to_seconds
 from ..runtime.topics import TOPICS
 
 
 # ------------------------------------------------------------------------------ analysis
-def _secs(t) -> float:
-    """Return a builtin_interfaces/Time as s; NaN when absent or zero (not stamped)."""
-    if t is None or not (t.sec or t.nanosec):
-        return math.nan
-    return t.sec + t.nanosec * 1e-9
-
-
 def latency_breakdown(outs: list) -> dict:
     """Return per-step stage durations (ms) from the StepOutcome stamps, and their p50/p99/max.
 
@@ -31,7 +24,7 @@ def latency_breakdown(outs: list) -> dict:
     steps: list[int] = []
     series: dict[str, list[float]] = {k: [] for k in (*STAGES, APEX_TO_COMMAND)}
     for o in outs:
-        st = Stamps(**{k: _secs(getattr(o, k, None)) for k in STAMPS})
+        st = Stamps(**{k: time_to_seconds(getattr(o, k, None)) for k in STAMPS})
         if not (math.isfinite(st.apex_time) and math.isfinite(st.command_received)):
             continue
         steps.append(int(o.step))

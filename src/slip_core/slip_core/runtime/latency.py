@@ -47,6 +47,19 @@ class Stamps:
         return out
 
 
+def time_to_seconds(t) -> float:
+    """Return a builtin_interfaces/Time (anything with sec, nanosec) as s; NaN when absent or zero (not stamped)."""
+    if t is None or not (t.sec or t.nanosec):
+        return math.nan
+    return t.sec + t.nanosec * 1e-9
+
+
+def set_time(t, seconds: float) -> None:
+    """Set a builtin_interfaces/Time (sec, nanosec) from s; leave it zero (not stamped) when NaN."""
+    if math.isfinite(seconds):
+        t.sec, t.nanosec = divmod(int(round(seconds * 1e9)), 1_000_000_000)
+
+
 class LatencyHistogram:
     """An HdrHistogram of durations given in seconds (kept in microseconds, 1 us .. 600 s, 3 digits)."""
 
