@@ -226,5 +226,5 @@ def test_manifest_file_outside_the_models_directory_is_refused(models_dir, tmp_p
     m = json.loads((d / "manifest.json").read_text())
     m["models"]["p2"]["file"] = "../outside.npz"
     (d / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(ModelFileError, match="outside the models directory"):
+    with pytest.raises(ModelFileError, match="inside its directory|outside the models directory"):
         load_model("p2", str(d), paper)

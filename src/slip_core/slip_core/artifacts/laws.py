@@ -13,12 +13,14 @@ from numba import njit
 
 from ..physics.params import SlipParams
 from .manifest import ModelFileError, checked_npz
+from .schemas import LAW_FORMAT_2D
+from .schemas import LAW_FORMAT_3D as _LAW_FORMAT_3D
 
-LAW_FORMAT = "slip-deadbeat-law/1"
+LAW_FORMAT = LAW_FORMAT_2D
 LAW_NAME_2D = "deadbeat-2d"
 LAW_KIND_2D = "deadbeat-table"
 LAW_NAME_3D = "deadbeat-3d"
-LAW_FORMAT_3D = "slip-deadbeat-poly/1"
+LAW_FORMAT_3D = _LAW_FORMAT_3D
 LAW_KIND_3D = "deadbeat-poly"
 #: Inputs of the 3D run-time law: deviation from the reference apex, in-line position dropped (path criteria).
 LAW_INPUTS = ("vx", "y", "vy", "z")

@@ -9,16 +9,27 @@ lies inside the directory, exists and matches the manifest's sha256, the npz is 
 
 from __future__ import annotations
 
-import json
 import os
+import zipfile
 from importlib import metadata
 
 import numpy as np
 
+from ..physics.params import SlipParams
 from .files import file_sha256, write_json_atomic
+from .schemas import (
+    HEADER_SCHEMAS,
+    MANIFEST_FORMAT,
+    MANIFEST_SCHEMA,
+    MAX_HEADER_BYTES,
+    MAX_MANIFEST_BYTES,
+    MAX_NPZ_BYTES,
+    DocumentError,
+    load_json_file,
+    parse_json,
+)
 
 MANIFEST = "manifest.json"
-MANIFEST_FORMAT = "slip-models/1"
 #: Libraries whose versions are recorded with every fit (they produce and evaluate the models).
 RECORDED_LIBRARIES = ("numpy", "scipy", "scikit-learn", "numba", "threadpoolctl")
 
@@ -28,21 +39,14 @@ class ModelFileError(ValueError):
 
 
 def read_manifest(models_dir: str) -> dict:
-    """Return the manifest of a models directory (ModelFileError if missing or unreadable)."""
+    """Return the manifest of a models directory, checked against MANIFEST_SCHEMA (ModelFileError otherwise)."""
     path = os.path.join(models_dir, MANIFEST)
     if not os.path.isfile(path):
         raise ModelFileError(f"no {MANIFEST} in {models_dir} (run `slip train`)")
     try:
-        with open(path, encoding="utf-8") as fh:
-            m = json.load(fh)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
-        raise ModelFileError(f"{path}: unreadable manifest ({type(e).__name__}: {e})") from None
-    if not isinstance(m, dict) or m.get("format") != MANIFEST_FORMAT:
-        fmt = m.get("format") if isinstance(m, dict) else type(m).__name__
-        raise ModelFileError(f"{path}: format {fmt!r}, expected {MANIFEST_FORMAT!r}")
-    if not isinstance(m.get("models"), dict) or not all(isinstance(e, dict) for e in m["models"].values()):
-        raise ModelFileError(f"{path}: 'models' must be an object of model entries")
-    return m
+        return load_json_file(path, MANIFEST_SCHEMA, MAX_MANIFEST_BYTES)
+    except DocumentError as e:
+        raise ModelFileError(str(e)) from None
 
 
 def library_versions() -> dict:
@@ -86,17 +90,16 @@ def checked_entry(models_dir: str, name: str, kinds: tuple[str, ...], hint: str 
     """Return (manifest entry, file path) for a model of one of ``kinds`` whose file matches its sha256."""
     m = read_manifest(models_dir)
     e = m["models"].get(name)
-    if e is None:
+    if e is None:  # every entry below has passed MANIFEST_SCHEMA: file, sha256, kind and params are typed
         raise ModelFileError(f"model {name!r} is not in {os.path.join(models_dir, MANIFEST)}; "
                              f"known: {sorted(m['models'])}{' ' + hint if hint else ''}")
     if e.get("kind") not in kinds:
         raise ModelFileError(f"model {name!r} is a {e.get('kind')!r}, expected one of {list(kinds)}")
     path = entry_path(models_dir, e, name)
+    entry_params(e, name)
     if not os.path.isfile(path):
         raise ModelFileError(f"model file {path} is missing")
-    want = e.get("sha256")
-    if not isinstance(want, str):
-        raise ModelFileError(f"{MANIFEST}: model {name!r}: 'sha256' must be a hex string, got {want!r}")
+    want = e["sha256"]
     got = file_sha256(path)
     if got != want:
         raise ModelFileError(f"model file {e['file']}: sha256 {got[:12]}... does not match the manifest's "
@@ -104,24 +107,53 @@ def checked_entry(models_dir: str, name: str, kinds: tuple[str, ...], hint: str 
     return e, path
 
 
+def entry_params(entry: dict, name: str) -> SlipParams:
+    """Return the physical parameters a manifest entry records (ModelFileError if they are not SlipParams)."""
+    try:
+        return SlipParams.from_dict(entry["params"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ModelFileError(f"{MANIFEST}: model {name!r}: bad params ({e})") from None
+
+
 def read_npz(path: str, fmt: str, what: str) -> tuple[dict, dict[str, np.ndarray]]:
-    """Return (header, arrays) of a model npz without unpickling; ModelFileError unless its format is ``fmt``."""
+    """Return (header, arrays) of a model npz without unpickling, its header checked against HEADER_SCHEMAS[fmt].
+
+    The uncompressed size of the members is limited before anything is inflated (MAX_NPZ_BYTES).
+    """
     name = os.path.basename(path)
     try:
+        with zipfile.ZipFile(path) as zf:
+            inflated = sum(i.file_size for i in zf.infolist())
+        if inflated > MAX_NPZ_BYTES:
+            raise ModelFileError(f"model file {name}: {inflated} bytes uncompressed, more than the limit "
+                                 f"of {MAX_NPZ_BYTES}")
         with np.load(path, allow_pickle=False) as z:
-            header = json.loads(str(z["header"]))
+            text = str(z["header"])
             arrays = {k: np.array(z[k]) for k in z.files if k != "header"}
+    except ModelFileError:
+        raise
     except Exception as err:  # noqa: BLE001 - any parse failure is a format error
         raise ModelFileError(f"model file {name}: not {what} ({type(err).__name__}: {err})") from None
-    if not isinstance(header, dict) or header.get("format") != fmt:
-        got = header.get("format") if isinstance(header, dict) else type(header).__name__
-        raise ModelFileError(f"model file {name}: format {got!r}, expected {fmt!r}")
+    try:
+        header = parse_json(text, HEADER_SCHEMAS[fmt], f"model file {name} header", MAX_HEADER_BYTES)
+    except DocumentError as e:
+        raise ModelFileError(str(e)) from None
     return header, arrays
 
 
 def checked_npz(models_dir: str, name: str, kinds: tuple[str, ...], fmt: str, what: str,
                 hint: str = "") -> tuple[dict, dict, dict[str, np.ndarray]]:
-    """Return (manifest entry, header, arrays) of a model, every check of this module applied."""
+    """Return (manifest entry, header, arrays) of a model, every check of this module applied.
+
+    The physical parameters in the file's header must be the manifest entry's.
+    """
     e, path = checked_entry(models_dir, name, kinds, hint)
     header, arrays = read_npz(path, fmt, what)
+    try:
+        file_params = SlipParams.from_dict(header["params"])
+    except (TypeError, ValueError) as err:
+        raise ModelFileError(f"model file {e['file']}: bad physical parameters ({err})") from None
+    if not file_params.matches(entry_params(e, name)):
+        raise ModelFileError(f"model file {e['file']}: trained for {file_params.to_dict()}, the manifest says "
+                             f"{e['params']}")
     return e, header, arrays

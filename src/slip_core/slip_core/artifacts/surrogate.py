@@ -22,9 +22,10 @@ from numba import njit
 
 from ..physics.params import SlipParams
 from .files import atomic_write, file_sha256
-from .manifest import ModelFileError, checked_entry, read_npz
+from .manifest import ModelFileError, checked_npz, read_npz
+from .schemas import SURROGATE_FORMAT
 
-FORMAT = "slip-surrogate/1"
+FORMAT = SURROGATE_FORMAT
 KINDS = ("p2", "gp", "nn")
 
 
@@ -213,8 +214,8 @@ def load_surrogate(path: str, expected_sha256: str | None = None, params: SlipPa
 
 def load_model(name: str, models_dir: str, params: SlipParams | None = None) -> Surrogate:
     """Return the named surrogate from models_dir, verified against the manifest (see manifest.checked_npz)."""
-    entry, path = checked_entry(models_dir, name, KINDS)
-    s = _surrogate(entry["file"], *read_npz(path, FORMAT, "a slip model file"), params)
+    entry, header, raw = checked_npz(models_dir, name, KINDS, FORMAT, "a slip model file")
+    s = _surrogate(entry["file"], header, raw, params)
     if s.kind != entry["kind"]:
         raise ModelFileError(f"model file {entry['file']}: kind {s.kind!r}, manifest says {entry['kind']!r}")
     return s

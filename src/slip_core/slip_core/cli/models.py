@@ -71,7 +71,8 @@ def cmd_models(args: argparse.Namespace) -> None:
         lines = [f"{len(res['models'])} artefacts in {res['dir']}"]
         for r in res["models"]:
             status = "ok" if r["ok"] else f"REFUSED: {r['problem']}"
-            acc = " ".join(f"{o}:{m['within_90pct_accuracy']:.1f}%" for o, m in r.get("metrics_test", {}).items())
+            acc = " ".join(f"{o}:{m['within_90pct_accuracy']:.1f}%" for o, m in r.get("metrics_test", {}).items()
+                           if isinstance(m.get("within_90pct_accuracy"), (int, float)))
             lines.append(f"  {r['name']:10s} {str(r['kind']):9s} {str(r['bytes']):>7s} B  {acc:24s} {status}")
         return "\n".join(lines)
 
