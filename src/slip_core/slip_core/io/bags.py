@@ -14,11 +14,16 @@ recorder node hands over serialized (CDR) messages.
 
 from __future__ import annotations
 
+import mmap
 import os
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import yaml
+
+from ..artifacts.schemas import MAX_METADATA_YAML_BYTES, METADATA_YAML_SCHEMA, DocumentError, load_yaml_file
 
 PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
               "int64", "uint64", "string", "wstring"}
@@ -215,10 +220,10 @@ def _mcap_path(bag: str) -> tuple[str, dict | None, list[str]]:
         info = None
         if os.path.isfile(meta):
             try:
-                with open(meta, encoding="utf-8") as fh:
-                    info = yaml.safe_load(fh)["rosbag2_bagfile_information"]
-            except (yaml.YAMLError, KeyError, TypeError) as e:
-                problems.append(f"metadata.yaml unreadable ({e}); reading the .mcap directly")
+                doc = load_yaml_file(meta, METADATA_YAML_SCHEMA, MAX_METADATA_YAML_BYTES)
+                info = doc["rosbag2_bagfile_information"]
+            except DocumentError as e:
+                problems.append(f"damaged: {e}; reading the .mcap on its own")
         else:
             problems.append("no metadata.yaml (recording interrupted?); reading the .mcap directly")
         files = sorted(f for f in os.listdir(bag) if f.endswith(".mcap"))
@@ -232,84 +237,115 @@ def _mcap_path(bag: str) -> tuple[str, dict | None, list[str]]:
     return bag, None, problems
 
 
+@contextmanager
+def _records(path: str, problems: list[str]) -> Iterator[Iterator]:
+    """Yield the intact records of an MCAP file (see io.recovery); damage is appended to problems at exit."""
+    from .recovery import RecordError, RecoveringReader
+
+    try:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            data = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else b""
+    except OSError as e:
+        raise BagError(f"{path}: unreadable ({e.strerror or e})") from None
+    try:
+        try:
+            reader = RecoveringReader(data)
+        except RecordError as e:
+            raise BagError(f"{path}: {e}") from None
+        yield reader
+        problems.extend(reader.problems)
+        problems.extend(f"damaged: {d.describe()}" for d in reader.damage)
+    finally:
+        if isinstance(data, mmap.mmap):
+            data.close()
+
+
 def read_bag(bag: str, topics: list[str] | None = None) -> BagContents:
-    """Return the decoded messages of a bag; a truncated file is read up to its last whole record."""
-    from mcap.exceptions import McapError
+    """Return the decoded messages of a bag; damaged chunks are skipped and counted, a cut-off file read to its end."""
     from mcap.records import Channel, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
     from mcap_ros2.decoder import DecoderFactory
 
     path, info, problems = _mcap_path(bag)
     out = BagContents(bag, path, info_yaml=info, problems=problems)
-    with open(path, "rb") as fh:
-        head = fh.read(8)
-        if head != b"\x89MCAP0\r\n":
-            raise BagError(f"{path}: not an MCAP file (starts with {head!r})")
-        fh.seek(0)
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        decoders: dict[int, object] = {}
-        factory = DecoderFactory()
-        unknown: set[str] = set()
-        try:
-            for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Metadata):
-                    out.metadata[rec.name] = dict(rec.metadata)
-                elif isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None or (topics and ch.topic not in topics):
-                        continue
-                    if rec.channel_id not in decoders:
-                        sc = schemas.get(ch.schema_id)
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    decoders: dict[int, object] = {}
+    factory = DecoderFactory()
+    unknown: set[str] = set()
+    undecodable = orphans = 0
+    with _records(path, out.problems) as reader:
+        for rec in reader.records():
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Metadata):
+                out.metadata[rec.name] = dict(rec.metadata)
+            elif isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                if ch is None:
+                    orphans += 1
+                    continue
+                if topics and ch.topic not in topics:
+                    continue
+                if rec.channel_id not in decoders:
+                    sc = schemas.get(ch.schema_id)
+                    try:
                         dec = factory.decoder_for(ch.message_encoding, sc) if sc else None
-                        if dec is None:
-                            unknown.add(f"{ch.topic} ({sc.name if sc else 'no schema'})")
-                        decoders[rec.channel_id] = dec
-                        out.types[ch.topic] = sc.name if sc else ""
-                    dec = decoders[rec.channel_id]
+                    except Exception:  # noqa: BLE001 - a schema text that does not parse: the topic is skipped
+                        dec = None
                     if dec is None:
-                        continue
-                    out.messages.setdefault(ch.topic, []).append(dec(rec.data))
-                    out.log_times.setdefault(ch.topic, []).append(rec.log_time)
-        except (McapError, EOFError, ValueError, OSError, Exception) as e:  # noqa: BLE001 - any cut-off
-            out.truncated = True
-            out.problems.append(f"file ends early or is damaged ({type(e).__name__}: {e}); "
-                                "read up to the last complete chunk")
-        for u in sorted(unknown):
-            out.problems.append(f"unknown message type on {u}: skipped")
+                        unknown.add(f"{ch.topic} ({sc.name if sc else 'no schema'})")
+                    decoders[rec.channel_id] = dec
+                    out.types[ch.topic] = sc.name if sc else ""
+                dec = decoders[rec.channel_id]
+                if dec is None:
+                    continue
+                try:
+                    msg = dec(rec.data)
+                except Exception:  # noqa: BLE001 - a message whose bytes do not decode is counted, not fatal
+                    undecodable += 1
+                    continue
+                out.messages.setdefault(ch.topic, []).append(msg)
+                out.log_times.setdefault(ch.topic, []).append(rec.log_time)
+        cut = reader.truncated_at
+        expected = reader.expected_messages()
+    if cut is not None:
+        out.truncated = True
+        out.problems.append(f"file ends early at byte {cut} of {os.path.getsize(path)}; read up to the last "
+                            "complete chunk")
+    if orphans:
+        out.problems.append(f"damaged: {orphans} messages on channels whose definition was lost: skipped")
+    if undecodable:
+        out.problems.append(f"damaged: {undecodable} messages do not decode: skipped")
+    if expected is not None and (reader.damage or undecodable or orphans) and not topics:
+        read = sum(len(v) for v in out.messages.values())
+        out.problems.append(f"damaged: read {read} of the {expected} messages the summary lists")
+    for u in sorted(unknown):
+        out.problems.append(f"unknown message type on {u}: skipped")
     if not channels and not out.truncated:
         out.problems.append("the bag holds no channels")
     return out
 
 
 def read_raw(bag: str, topics: list[str] | None = None):
-    """Yield (topic, type name, log_time ns, serialized bytes) in file order; stops at a cut-off."""
+    """Yield (topic, type name, log_time ns, serialized bytes) in file order; damage is skipped."""
     from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
 
     path, _, _ = _mcap_path(bag)
-    with open(path, "rb") as fh:
-        if fh.read(8) != b"\x89MCAP0\r\n":
-            raise BagError(f"{path}: not an MCAP file")
-        fh.seek(0)
-        schemas: dict[int, str] = {}
-        channels: dict[int, tuple[str, str]] = {}
-        try:
-            for rec in StreamReader(fh, skip_magic=False, emit_chunks=False).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
-                elif isinstance(rec, Message) and rec.channel_id in channels:
-                    topic, type_name = channels[rec.channel_id]
-                    if not topics or topic in topics:
-                        yield topic, type_name, rec.log_time, rec.data
-        except Exception:  # noqa: BLE001 - a truncated file ends the stream
-            return
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    with _records(path, []) as reader:
+        for rec in reader.records():
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec.name
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+            elif isinstance(rec, Message) and rec.channel_id in channels:
+                topic, type_name = channels[rec.channel_id]
+                if not topics or topic in topics:
+                    yield topic, type_name, rec.log_time, rec.data
 
 
 def bag_info(bag: str) -> dict:
