@@ -60,6 +60,13 @@ def params_from(args: argparse.Namespace) -> SlipParams:
 
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr (exit 2), pointing at --help."""
+
+    def error(self, message: str):  # noqa: D102 - argparse's hook
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def add_params(p: argparse.ArgumentParser) -> None:
     """Add the physical-parameter options to a verb's parser."""
     p.add_argument("--mass", type=float, help="body mass, kg (default: the model's)")

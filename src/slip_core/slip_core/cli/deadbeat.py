@@ -18,6 +18,12 @@ NAMES = ("x", "vx", "y", "vy", "z")
 PERTURBATION_BOUND = {"x": 1.0, "vx": 3.0, "y": 1.0, "vy": 3.0, "z": 0.5}
 
 
+#: Grid points per axis of ``slip deadbeat-domain`` (each point is a Newton continuation of ~30 ms).
+MAX_DOMAIN_POINTS = 201
+#: Default wall-time bound of one ``slip deadbeat`` solve (s).
+DEFAULT_TIME_LIMIT = 30.0
+
+
 def parse_perturbations(items: list[str] | None) -> np.ndarray:
     """Return the 5-vector of 'name=value' perturbations (names x, vx, y, vy, z; m and m/s), each bounded."""
     d = np.zeros(5)
@@ -42,12 +48,14 @@ def cmd_deadbeat(args: argparse.Namespace) -> None:
 
     if args.model != "3d":
         raise CliError("the two-step deadbeat framework is for --model 3d (the 2D law is `slip train --deadbeat`)")
+    if not (math.isfinite(args.time_limit) and args.time_limit > 0):
+        raise CliError(f"--time-limit {args.time_limit}: expected a positive number of seconds")
     d = parse_perturbations(args.perturb)
     db = Deadbeat3D(lane_y=args.lane_y)
     x0 = db.x_star.copy()
     x0[2] = 0.0
     x0 = x0 + d
-    s = db.solve(x0, args.synergy, args.criteria)
+    s = db.solve(x0, args.synergy, args.criteria, budget=args.time_limit)
     out = s.to_dict()
     out.update(synergy=args.synergy, criteria=args.criteria, initial_apex=dict(zip(NAMES, x0.tolist())),
                reference_apex=dict(zip(NAMES, db.x_star.tolist())), step_length=db.step_length)
@@ -79,6 +87,12 @@ def cmd_domain(args: argparse.Namespace) -> None:
     from ..reports.domain import domain_map
     from ..reports.plots import plot_domain
 
+    if not 2 <= args.n <= MAX_DOMAIN_POINTS:
+        raise CliError(f"--n {args.n}: expected 2 to {MAX_DOMAIN_POINTS} grid points per axis")
+    for name, (lo, hi) in (("x", args.x_range), ("y", args.y_range)):
+        bound = PERTURBATION_BOUND[name]
+        if not (math.isfinite(lo) and math.isfinite(hi) and -bound <= lo < hi <= bound):
+            raise CliError(f"--{name}-range {lo:g} {hi:g}: expected LO < HI within [-{bound:g}, {bound:g}] m")
     res = domain_map(args.synergy, args.criteria, args.x_range, args.y_range, args.n, progress=not args.json)
     os.makedirs(args.out, exist_ok=True)
     npz = os.path.join(args.out, f"deadbeat_domain_{args.synergy}.npz")
@@ -100,6 +114,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--perturb", action="append", metavar="NAME=VALUE", help="apex perturbation, e.g. vy=0.05")
     p.add_argument("--lane-y", type=float, default=0.0, help="reference lane y* (a lane change), m")
     p.add_argument("--rank", action="store_true", help="also report the rank argument (Appendix B)")
+    p.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, metavar="S",
+                   help=f"wall-time bound of the Newton continuation, s (default {DEFAULT_TIME_LIMIT:g})")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_deadbeat)
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..physics.params import PAPER_THETA0
 from . import bag, deadbeat, eval, models, run
-from .common import CliError, add_params, emit, params_from
+from .common import CliError, OneLineParser, add_params, emit, params_from
 
 
 # ---------------------------------------------------------------------------------------------
@@ -153,7 +153,7 @@ def _takes_args(fn) -> bool:
 # ---------------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     """Return the argparse parser of all verbs."""
-    ap = argparse.ArgumentParser(prog="slip", description="slip-stack: SLIP hopper physics, models, control, bags.")
+    ap = OneLineParser(prog="slip", description="slip-stack: SLIP hopper physics, models, control, bags.")
     sub = ap.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     p = sub.add_parser("fixed-point", help="fixed point (2D) or reference gait (3D)")

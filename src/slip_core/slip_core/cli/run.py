@@ -24,6 +24,10 @@ def cmd_demo(args: argparse.Namespace) -> None:
            + check_overrides(CONTROLLER_PARAMETERS, ctl_params, "slip_controller"))
     if bad:
         raise CliError("; ".join(bad))
+    if args.check:
+        emit(args, {"ok": True, "sim_params": sim_params, "controller_params": ctl_params},
+             lambda d: "slip demo: every option is within the nodes' declared ranges (nothing started)")
+        return
     root = os.environ.get("SLIP_ROOT", os.getcwd())
     run_id = args.run_id or time.strftime(f"{args.controller}-%Y%m%d-%H%M%S")
     z = args.initial_z if args.initial_z is not None else (1.075 if args.model == "2d" else 0.886)
@@ -72,7 +76,12 @@ DEMO_BOUNDS = {"steps": (_SIM["steps"].lo, _SIM["steps"].hi),
 
 def _check_demo_args(args: argparse.Namespace) -> None:
     """Raise CliError naming every out-of-range or non-finite demo option (one line each), before launching."""
+    from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
+
     bad = []
+    names = CONTROLLER_NAMES if args.model == "2d" else CONTROLLER_NAMES_3D
+    if args.controller not in names:
+        bad.append(f"--controller {args.controller!r}: expected one of {', '.join(names)} for --model {args.model}")
     for name, (lo, hi) in DEMO_BOUNDS.items():
         v = getattr(args, name)
         if v is None:
@@ -112,5 +121,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lane-change", action="append", metavar="STEP:Y", help="3D: move the reference lane to Y (m)")
     p.add_argument("--sim-param", action="append", metavar="NAME=VALUE", help="extra simulator parameter")
     p.add_argument("--controller-param", action="append", metavar="NAME=VALUE", help="extra controller parameter")
+    p.add_argument("--check", action="store_true", help="validate every option against the nodes' declared "
+                                                         "parameters and exit, starting nothing")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_demo)

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 from .progress import progress as progress_bar
@@ -22,10 +23,20 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence, *, desc: str, unit: 
 
     A progress bar (tqdm, on stderr) counts finished items unless ``progress`` is False.
     ``initializer(*initargs)`` runs once in each worker (e.g. to load models there).
+    A Ctrl-C stops the workers at once (the pool is terminated, not drained), so an interrupted
+    sweep returns within a second however long its items take.
     """
     out = []
-    with ProcessPoolExecutor(workers or default_workers(), initializer=initializer, initargs=tuple(initargs)) as ex:
-        for r in progress_bar(ex.map(fn, items, chunksize=chunksize), total=len(items), desc=desc, unit=unit,
+    with multiprocessing.Pool(workers or default_workers(), initializer=_worker_init,
+                              initargs=(initializer, tuple(initargs))) as pool:
+        for r in progress_bar(pool.imap(fn, items, chunksize=chunksize), total=len(items), desc=desc, unit=unit,
                               enabled=progress):
             out.append(r)
-    return out
+    return out  # leaving the block terminates the workers, also on KeyboardInterrupt
+
+
+def _worker_init(initializer: Callable | None, initargs: tuple) -> None:
+    """Ignore SIGINT in a worker (the parent handles Ctrl-C and terminates the pool), then run initializer."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if initializer is not None:
+        initializer(*initargs)

@@ -14,7 +14,7 @@ import numpy as np
 
 from . import dynamics as dyn
 from .failures import Failure
-from .params import Control, SlipParams
+from .params import MAX_APEX_HEIGHT_RATIO, MAX_APEX_SPEED, Control, SlipParams
 
 STATE_2D = ("vx", "z")
 STATE_3D = ("x", "vx", "y", "vy", "z")
@@ -82,7 +82,13 @@ def validate_inputs(state: np.ndarray, control: tuple[float, float, float, float
     if kc <= 0 or kd <= 0:
         raise ValueError(f"stiffness must be positive, got k_c={kc!r}, k_d={kd!r} N/m")
     if s[-1] <= 0:
-        raise ValueError(f"apex height z must be positive, got {s[-1]!r} m")
+        raise ValueError(f"apex height z must be positive, got {float(s[-1])!r} m")
+    z_max = MAX_APEX_HEIGHT_RATIO * params.leg_length
+    if s[-1] > z_max:
+        raise ValueError(f"apex height z must be at most {z_max:g} m ({MAX_APEX_HEIGHT_RATIO:g} leg lengths), "
+                         f"got {float(s[-1])!r} m")
+    if max(abs(float(s[1])), abs(float(s[3]))) > MAX_APEX_SPEED:
+        raise ValueError(f"apex speed must be at most {MAX_APEX_SPEED:g} m/s per component, got {s.tolist()}")
 
 
 def _as_state3d(state) -> np.ndarray:
@@ -195,8 +201,10 @@ def step_batch(states, controls, params: SlipParams, parallel: bool | None = Non
         c = expand_controls(c, ("touchdown_angle",), params)
     if c.shape != (s.shape[0], 4):
         raise ValueError(f"controls must be (N,), (N, 1) or (N, 4) for N={s.shape[0]}, got {c.shape}")
-    s = np.ascontiguousarray(s)
+    s = np.array(s, dtype=float, order="C")  # a copy: rows beyond the stated bounds become NaN (NON_FINITE)
     c = np.ascontiguousarray(c)
+    s[(np.abs(s[:, 1]) > MAX_APEX_SPEED) | (np.abs(s[:, 3]) > MAX_APEX_SPEED)
+      | (s[:, 4] > MAX_APEX_HEIGHT_RATIO * params.leg_length)] = np.nan
     n = s.shape[0]
     out = np.empty((n, dyn.N_OUT))
     codes = np.empty(n, dtype=np.int64)

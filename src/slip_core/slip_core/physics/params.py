@@ -104,3 +104,10 @@ PAPER_THETA0 = math.radians(20.0)
 #: of the training data and of the 90 initial conditions of the evaluation.
 PAPER_VX = np.round(np.arange(0.5, 5.0001, 0.5), 10)
 PAPER_Z = np.round(np.arange(0.95, 1.15001, 0.025), 10)
+
+#: Largest apex speed component |vx|, |vy| a step accepts (m/s): 20x the 2D gait's and 6x the sprinter's.
+#: Beyond it a step is physically meaningless and numerically unbounded (the stance integration runs for
+#: minutes), so it is refused with this bound named instead of being attempted.
+MAX_APEX_SPEED = 50.0
+#: Highest apex a step accepts, in leg lengths (z <= MAX_APEX_HEIGHT_RATIO * l0).
+MAX_APEX_HEIGHT_RATIO = 50.0
