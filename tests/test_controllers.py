@@ -69,7 +69,7 @@ def test_nlqr_stabilises_paper_rollout(ctls, name):
     ctl = ctls[name]
     ctl.reset()
     for _ in range(5):
-        cmd = ctl.solve(x, 1.0)  # budgets in real time: slip bench; this test is about the answers
+        cmd = ctl.solve(x, math.inf)  # no wall-clock budget: real-time budgets are slip bench's; this is about answers
         assert 5.0 <= math.degrees(cmd.touchdown_angle) <= 60.0 and not cmd.fallback and cmd.reason == ""
         r = step(x, cmd.control(), PAPER_2D)
         assert r.success, r.failure
@@ -82,7 +82,7 @@ def test_exact_nlqr_finds_the_narrow_window(ctls):
     ok = step_batch(np.tile([1.0, 0.95], (th.size, 1)), th, PAPER_2D).codes == 0
     width = math.degrees(th[ok].max() - th[ok].min())
     assert 0.3 < width < 1.0
-    cmd = ctls["nlqr-exact"].solve([1.0, 0.95], 0.14)
+    cmd = ctls["nlqr-exact"].solve([1.0, 0.95], math.inf)
     assert step([1.0, 0.95], cmd.control(), PAPER_2D).success
 
 
@@ -168,11 +168,11 @@ def test_deadbeat_keeps_the_narrow_window_condition_with_the_exact_search(ctls):
     ctl.reset()
     x = np.array([1.0, 0.95])
     for _ in range(5):
-        cmd = ctl.solve(x, 0.14)
+        cmd = ctl.solve(x, math.inf)
         r = step(x, cmd.control(), PAPER_2D)
         assert r.success, (x, cmd.reason)
         x = r.apex_2d
-    assert "nlqr-exact" in ctl.solve(np.array([1.0, 0.95]), 0.14).reason
+    assert "nlqr-exact" in ctl.solve(np.array([1.0, 0.95]), math.inf).reason
 
 
 def test_presolve_answers_inside_the_trust_region_by_first_order_correction(models_dir):
@@ -181,15 +181,15 @@ def test_presolve_answers_inside_the_trust_region_by_first_order_correction(mode
 
     inner = make_controller("nlqr-p2", models_dir, PAPER_2D)
     ps = PreSolving(make_controller("nlqr-p2", models_dir, PAPER_2D), trust=0.01)
-    first = ps.solve([2.5, 1.075], 0.1)
+    first = ps.solve([2.5, 1.075], math.inf)
     ps.prepare(first)
     x_hat = np.asarray(first.predicted_state)
     near = x_hat + np.array([0.004, 0.0004])  # inside 0.01 m/s, 1 mm
-    c = ps.solve(near, 0.1)
+    c = ps.solve(near, math.inf)
     assert c.reason.startswith("pre-solved") and ps.hits == 1
     inner.reset()
-    exact = inner.solve(near, 0.1)
+    exact = inner.solve(near, math.inf)
     assert c.touchdown_angle == pytest.approx(exact.touchdown_angle, abs=math.radians(0.02))
     ps.prepare(c)
     far = np.asarray(c.predicted_state) + np.array([0.2, 0.0])
-    assert not ps.solve(far, 0.1).reason.startswith("pre-solved") and ps.misses == 2
+    assert not ps.solve(far, math.inf).reason.startswith("pre-solved") and ps.misses == 2

@@ -1,6 +1,7 @@
 """Issue 8: Carver et al.'s two-step deadbeat control on the 3D SLIP."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -110,7 +111,7 @@ def test_runtime_law_is_exact_after_polish(models_dir):
         x[[1, 2, 3, 4]] += rng.uniform(LAW_BOX[:, 0] * 0.6, LAW_BOX[:, 1] * 0.6)
         ctl.reset()
         for _ in range(2):
-            c = ctl.solve(x, 1.0)  # its speed (p50 2 ms): slip bench --only deadbeat3d
+            c = ctl.solve(x, math.inf)  # its speed (p50 2 ms): slip bench --only deadbeat3d
             assert not c.fallback
             x = step(x, c.control(), ctl.db.params).apex
         assert np.linalg.norm((x - ctl.db.x_star)[1:]) <= 1e-6
@@ -181,7 +182,7 @@ def test_3d_nlqr_on_a_surrogate_stabilises_a_lateral_push(models_dir, name):
     ctl = make_controller(name, models_dir, SPRINTER_3D, model="3d")
     x = np.array([0.0, 8.2215, 0.0, 0.2, 0.886])
     for _ in range(6):
-        c = ctl.solve(x, 1.0)  # budgets in real time: slip bench; this test is about the answers
+        c = ctl.solve(x, math.inf)  # budgets in real time: slip bench; this test is about the answers
         assert not c.fallback and c.reason == ""
         r = step(x, c.control(), SPRINTER_3D)
         assert r.success
