@@ -96,6 +96,29 @@ def test_killing_and_restarting_the_controller_loses_no_step(tmp_path):
     assert sum(o.controller == "nlqr-p2" for o in tail) >= 5
 
 
+def test_controller_killed_at_step_10_the_simulators_lqr_fallback_keeps_the_hopper_up(tmp_path):
+    # issue 16: 100 real steps from the reset state (2.5, 1.075); the controller dies at step 10 and never
+    # comes back. The simulator's default fallback is the one-step LQR of slip_core for the current apex.
+    launch, p = start_stack(tmp_path, steps=100, sim_params={"real_time_factor": 4.0})
+    try:
+        wait_progress(p["progress"], 10)
+        ctl = next(x for x in launch.procs if x.name == "controller")
+        os.killpg(ctl.popen.pid, signal.SIGKILL)
+        ctl.popen.wait()
+        killed_at = wait_progress(p["progress"], 10)
+        sim = next(x for x in launch.procs if x.name == "sim")
+        sim.popen.wait(300)
+    finally:
+        launch.stop()
+    outs = sorted(read_bag(p["bag"]).messages["/slip/step_outcome"], key=lambda o: o.step)
+    assert [o.step for o in outs] == list(range(100))
+    after = [o for o in outs if o.step > killed_at]
+    assert len(after) >= 80 and all(o.fallback_applied and o.controller == "fallback:lqr" for o in after)
+    assert sum(not o.success for o in outs) == 0  # no fall, with or without the controller
+    final = after[-1]
+    assert abs(final.next_vx - 2.5) < 0.3 and abs(final.next_z - 1.075) < 0.05  # held near its gait
+
+
 def test_nan_and_wrong_step_commands_are_rejected_and_counted(tmp_path):
     launch = Launch(str(tmp_path / "run"))
     summary = tmp_path / "sim.json"
