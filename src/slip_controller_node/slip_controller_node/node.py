@@ -16,10 +16,11 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -30,10 +31,11 @@ from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import set_time
 from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap
-from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, Param
+from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, Param, ParameterChanges, controller_choices
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin
 from slip_core.runtime.spin import SPIN_MODES, BusyPoll, PeriodEstimate
+from slip_core.runtime.switching import ControllerSwitch
 from slip_msgs.msg import ApexState, TouchdownCommand
 
 #: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
@@ -47,7 +49,7 @@ QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.REL
 def _descriptor(p: Param) -> ParameterDescriptor:
     """Return the ROS descriptor of a slip_core parameter definition (description, range, choices)."""
     text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
-    d = ParameterDescriptor(description=text)
+    d = ParameterDescriptor(description=text, read_only=not p.dynamic)
     if p.lo is not None:
         if p.integer:
             d.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
@@ -69,8 +71,15 @@ class SlipController(Node):
         self.model = g("model")
         params = SPRINTER_3D if self.model == "3d" else PAPER_2D
         name = g("controller")
-        self.ctl = make_controller(name, g("models_dir"), params, stall=g("test_solve_delay"), model=self.model,
+        if name not in controller_choices(self.model):
+            raise ValueError(f"controller {name!r} is not a {self.model} controller; one of "
+                             f"{', '.join(controller_choices(self.model))}")
+
+        def build(n: str):
+            return make_controller(n, g("models_dir"), params, stall=g("test_solve_delay"), model=self.model,
                                    presolve=bool(g("presolve")))
+
+        self.ctl = build(name)
         self.fallback = fallback_for(self.model, params)
         self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
         self.name = name
@@ -101,6 +110,10 @@ class SlipController(Node):
                                   TransportMargin(float(g("transport_margin"))), monitor, now=self._now,
                                   inline=None if answer == "auto" else answer == "inline")
         self.monitor = self.runner.monitor
+        self.answer_mode = answer
+        self.switch = ControllerSwitch(build, warm_state=warm)
+        self.changes = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": self._check_controller})
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.warm_up = bool(g("warm_up")) and self.runner.inline and not hasattr(self.ctl, "prepare")
         self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS)
         self.create_subscription(Float64, topics.LANE_CHANGE, self.on_lane_change, QOS)
@@ -108,6 +121,46 @@ class SlipController(Node):
         mode = "inline" if self.runner.inline else "worker + watchdog"
         self.get_logger().info(f"slip_controller ready: {name} ({self.model}, {mode}, spin {self.spin_mode}), "
                                f"models {g('models_dir')}")
+
+    # ------------------------------------------------------------------ parameters
+    def _check_controller(self, name: str) -> str:
+        if name not in controller_choices(self.model):
+            names = ", ".join(controller_choices(self.model))
+            return f"controller={name!r}: expected one of {names} (model {self.model})"
+        return ""
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """Validate every change (reason on refusal); accepted ones apply at the next apex."""
+        for p in params:
+            why = self.changes.propose(p.name, p.value)
+            if why:
+                return SetParametersResult(successful=False, reason=why)
+        for p in params:
+            if p.name == "controller" and p.value != self.name:
+                self.switch.request(p.value)  # load, verify and warm off the hot path
+                self.get_logger().info(f"switching to {p.value}: building it; the swap comes at an apex")
+        return SetParametersResult(successful=True)
+
+    def _apply_changes(self) -> None:
+        """At an apex (a step boundary): swap in a built controller and apply the other accepted changes."""
+        sw = self.switch.take()
+        if sw is not None:
+            if sw.controller is None:
+                self.get_logger().error(f"switch to {sw.name} failed, keeping {self.name}: {sw.error}")
+            else:
+                inline = None if self.answer_mode == "auto" else self.answer_mode == "inline"
+                self.runner.set_controller(sw.controller, inline)
+                self.ctl, self.name = sw.controller, sw.name
+                self.monitor.counts["switches"] = self.monitor.counts.get("switches", 0) + 1
+                self.get_logger().info(f"now answering with {sw.name} (built in {sw.build_seconds * 1e3:.0f} ms, "
+                                       f"{'inline' if self.runner.inline else 'worker + watchdog'})")
+        for k, v in self.changes.take().items():
+            if k == "transport_margin":
+                self.runner.margin.floor = float(v)
+            elif k == "slow_answer_log":
+                self.slow_answer = float(v)
+            elif k in ("warn_miss_ratio", "error_miss_ratio", "warn_solve_p99", "error_solve_p99"):
+                self.monitor.thresholds = replace(self.monitor.thresholds, **{k: float(v)})
 
     def _now(self) -> float:
         return time.time()  # the node clock: system time, as the ROS clock without use_sim_time
@@ -117,6 +170,8 @@ class SlipController(Node):
         """Hand the apex to the solve runner (a malformed message is counted and dropped)."""
         received = self._now()
         self.poll.clear()
+        if self.switch.requested is not None or self.changes.pending():
+            self._apply_changes()
         if self.stall > 0:
             time.sleep(self.stall)  # test hook: a hung controller
         try:

@@ -19,7 +19,7 @@ from dataclasses import replace
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -30,7 +30,7 @@ from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap
-from slip_core.runtime.parameters import SIM_PARAMETERS, Param
+from slip_core.runtime.parameters import SIM_PARAMETERS, Param, ParameterChanges
 from slip_core.runtime.schedules import parse_perturb_schedule
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
@@ -48,7 +48,7 @@ QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.REL
 def _descriptor(p: Param) -> ParameterDescriptor:
     """Return the ROS descriptor of a slip_core parameter definition (description, range, choices)."""
     text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
-    d = ParameterDescriptor(description=text)
+    d = ParameterDescriptor(description=text, read_only=not p.dynamic)
     if p.lo is not None:
         if p.integer:
             d.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
@@ -122,6 +122,8 @@ class SlipSim(Node):
         if self.spin_mode not in SPIN_MODES:
             raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
         self.poll = BusyPoll()
+        self.changes = ParameterChanges(SIM_PARAMETERS)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         c = self.loop.cfg
         self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor "
                                f"{c.real_time_factor}, lockstep {c.lockstep}, steps {c.max_steps or 'unlimited'}")
@@ -160,8 +162,20 @@ class SlipSim(Node):
             self._start_timer.cancel()
             self.publish_apex()
 
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """Validate every change (reason on refusal); accepted ones apply before the next apex."""
+        for p in params:
+            why = self.changes.propose(p.name, p.value)
+            if why:
+                return SetParametersResult(successful=False, reason=why)
+        return SetParametersResult(successful=True)
+
     def publish_apex(self) -> None:
-        """Publish the current apex and arm its deadline."""
+        """Publish the current apex and arm its deadline (run-time parameter changes apply first)."""
+        if self.changes.pending():
+            changes = self.changes.take()
+            self.loop.reconfigure(changes)
+            self.get_logger().info(f"from step {self.sim.step_index}: {changes}")
         now_ns = self.get_clock().now().nanoseconds
         p = self.loop.publish_apex(now_ns * 1e-9)
         a = p.apex

@@ -26,6 +26,7 @@ class Param:
     hi: float | None = None
     integer: bool = False
     choices: tuple[str, ...] | None = None
+    dynamic: bool = False  # may change while the node runs (applied at the next step boundary); else read-only
 
     def check(self, value) -> str:
         """Return '' when value is admissible, else the reason (naming the expected type, range or choices)."""
@@ -52,9 +53,9 @@ class Param:
 
 
 def P(name: str, default, description: str, lo: float | None = None, hi: float | None = None,  # noqa: N802
-      integer: bool = False, choices: tuple[str, ...] | None = None) -> Param:
+      integer: bool = False, choices: tuple[str, ...] | None = None, dynamic: bool = False) -> Param:
     """Return a Param (the short spelling of the tables below)."""
-    return Param(name, default, description, lo, hi, integer, choices)
+    return Param(name, default, description, lo, hi, integer, choices, dynamic)
 
 
 def check_overrides(params: tuple[Param, ...], values: dict, node: str) -> list[str]:
@@ -73,7 +74,7 @@ def check_overrides(params: tuple[Param, ...], values: dict, node: str) -> list[
 SIM_PARAMETERS = (
     P("model", "2d", "'2d' (Bhounsule et al.) or '3d' (Carver et al. sprinter)", choices=("2d", "3d")),
     P("run_id", "", "run identifier stamped on every message (default: time-based)"),
-    P("real_time_factor", 1.0, "sim seconds per wall second (1.0 = real time)", 0.01, 100.0),
+    P("real_time_factor", 1.0, "sim seconds per wall second (1.0 = real time)", 0.01, 100.0, dynamic=True),
     P("lockstep", False, "run as fast as the controller answers (the deadline still applies)"),
     P("steps", 0, "stop after this many steps (0 = run until shut down)", 0, 10_000_000, True),
     P("initial_vx", -1.0, "initial apex forward speed, m/s (<0: 2.5 in 2D, the reference gait in 3D)",
@@ -85,15 +86,15 @@ SIM_PARAMETERS = (
                                         "touchdown) and rejects smaller commands; <0: 5 deg (2D), 25 deg (3D)",
                                         -1.0, 1.5),
     P("actuation_margin", 0.010, "leg placement time subtracted from the fall time, s", 0.0, 0.5),
-    P("min_budget", 0.020, "the controller always gets at least this long, s", 0.0, 1.0),
+    P("min_budget", 0.020, "the controller always gets at least this long, s", 0.0, 1.0, dynamic=True),
     P("fallback", "lqr", "command applied on a miss: 'hold_last', 'nominal', or 'lqr' (2D: the "
                                     "one-step LQR for the current apex; 3D: the reference gait's control)",
-      choices=FALLBACKS),
-    P("on_fall", "reset", "after a fall: 'reset' to the initial state or 'stop'", choices=ON_FALL),
-    P("perturb_every", 0, "random apex perturbation every N steps (0 = none)", 0, 1_000_000, True),
-    P("perturb_std_vx", 0.1, "std of random vx perturbations, m/s", 0.0, 5.0),
-    P("perturb_std_z", 0.01, "std of random z perturbations, m", 0.0, 1.0),
-    P("perturb_std_vy", 0.0, "std of random vy perturbations, m/s (3D)", 0.0, 5.0),
+      choices=FALLBACKS, dynamic=True),
+    P("on_fall", "reset", "after a fall: 'reset' to the initial state or 'stop'", choices=ON_FALL, dynamic=True),
+    P("perturb_every", 0, "random apex perturbation every N steps (0 = none)", 0, 1_000_000, True, dynamic=True),
+    P("perturb_std_vx", 0.1, "std of random vx perturbations, m/s", 0.0, 5.0, dynamic=True),
+    P("perturb_std_z", 0.01, "std of random z perturbations, m", 0.0, 1.0, dynamic=True),
+    P("perturb_std_vy", 0.0, "std of random vy perturbations, m/s (3D)", 0.0, 5.0, dynamic=True),
     P("perturb_seed", 0, "seed of the random perturbations", 0, 2**31 - 1, True),
     P("perturb_schedule", "", "scheduled perturbations 'step:dvx:dz[,step:dvx:dz]' (2D) or "
                                    "'step:dx:dvx:dy:dvy:dz' (3D)"),
@@ -102,7 +103,7 @@ SIM_PARAMETERS = (
                                       1, 100, True),
     P("startup_settle", 0.5, "wait this long after the controller is discovered, s", 0.0, 60.0),
     P("stall_threshold", 0.020, "a miss whose deadline timer itself fired this late is counted as a machine "
-                                     "stall (the simulator was not scheduled either), s", 0.001, 10.0),
+                                     "stall (the simulator was not scheduled either), s", 0.001, 10.0, dynamic=True),
     P("summary_path", "", "write a JSON summary here at exit"),
     P("progress_path", "", "keep the number of completed steps in this file"),
     P("diagnostics_period", 1.0, "period of /diagnostics, s", 0.05, 60.0),
@@ -114,20 +115,20 @@ SIM_PARAMETERS = (
 
 CONTROLLER_PARAMETERS = (
     P("controller", "nlqr-p2", f"2D: {', '.join(CONTROLLER_NAMES)}; 3D: {', '.join(CONTROLLER_NAMES_3D)}",
-      choices=tuple(dict.fromkeys(CONTROLLER_NAMES + CONTROLLER_NAMES_3D))),
+      choices=tuple(dict.fromkeys(CONTROLLER_NAMES + CONTROLLER_NAMES_3D)), dynamic=True),
     P("model", "2d", "'2d' or '3d'", choices=("2d", "3d")),
     P("models_dir", default_models_dir(), "directory with manifest.json and the models "
                                                "(default: $SLIP_MODELS, else $SLIP_ROOT/models, else ./models)"),
     P("transport_margin", 0.005, "least time reserved for the answer to reach the simulator, s; the node "
                                       "reserves the p99 of the measured apex delivery delay when that is larger",
-                                      0.0, 0.5),
-    P("warn_miss_ratio", 0.001, "WARN when the share of missed budgets reaches this", 0.0, 1.0),
-    P("error_miss_ratio", 0.05, "ERROR when the share of missed budgets reaches this", 0.0, 1.0),
-    P("warn_solve_p99", 0.050, "WARN when the solve time p99 reaches this, s", 0.0, 10.0),
-    P("error_solve_p99", 0.100, "ERROR when the solve time p99 reaches this, s", 0.0, 10.0),
+                                      0.0, 0.5, dynamic=True),
+    P("warn_miss_ratio", 0.001, "WARN when the share of missed budgets reaches this", 0.0, 1.0, dynamic=True),
+    P("error_miss_ratio", 0.05, "ERROR when the share of missed budgets reaches this", 0.0, 1.0, dynamic=True),
+    P("warn_solve_p99", 0.050, "WARN when the solve time p99 reaches this, s", 0.0, 10.0, dynamic=True),
+    P("error_solve_p99", 0.100, "ERROR when the solve time p99 reaches this, s", 0.0, 10.0, dynamic=True),
     P("diagnostics_period", 1.0, "period of /diagnostics, s", 0.05, 60.0),
     P("summary_path", "", "write a JSON summary here at exit"),
-    P("slow_answer_log", 0.005, "log answers slower than this, with where the time went, s", 0.0, 10.0),
+    P("slow_answer_log", 0.005, "log answers slower than this, with where the time went, s", 0.0, 10.0, dynamic=True),
     P("lane_change", "", "3D: scheduled reference-lane changes 'step:y[,step:y]' (also topic /slip/lane_change)"),
     P("answer", "auto", "where the solve runs: 'auto' (in the apex callback for a controller whose solve is "
                              "bounded, else on a worker with a watchdog), 'inline' or 'worker'",
@@ -143,3 +144,52 @@ CONTROLLER_PARAMETERS = (
     P("test_stall", 0.0, "TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0),
     P("test_solve_delay", 0.0, "TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0),
 )
+
+
+def controller_choices(model: str) -> tuple[str, ...]:
+    """Return the controller names the given model ('2d' or '3d') accepts."""
+    return CONTROLLER_NAMES_3D if model == "3d" else CONTROLLER_NAMES
+
+
+@dataclass
+class ParameterChanges:
+    """Run-time parameter changes of one node: validated when proposed, applied at the next step boundary.
+
+    ``propose`` is the node's on-set-parameters check: a reason when the change is refused (unknown,
+    read-only, wrong type, out of range, not one of the choices, or refused by ``extra``), else ''
+    and the value waits in ``pending`` until the node ``take``s it at a step boundary.
+    """
+
+    params: tuple[Param, ...]
+    extra: dict | None = None  # name -> callable(value) -> reason ('' when admissible)
+
+    def __post_init__(self) -> None:
+        import threading
+
+        self._known = {p.name: p for p in self.params}
+        self._pending: dict = {}
+        self._lock = threading.Lock()
+
+    def propose(self, name: str, value) -> str:
+        """Return '' and queue the change when admissible, else the reason it is refused."""
+        p = self._known.get(name)
+        if p is None:
+            return f"unknown parameter {name!r}"
+        if not p.dynamic:
+            return f"{name} is read-only while the node runs (set it at start-up)"
+        why = p.check(value) or (self.extra or {}).get(name, lambda v: "")(value)
+        if why:
+            return why
+        with self._lock:
+            self._pending[name] = value
+        return ""
+
+    def pending(self) -> bool:
+        """Return True when accepted changes wait for the next step boundary."""
+        return bool(self._pending)
+
+    def take(self) -> dict:
+        """Return the changes proposed since the last call (applied now, at a step boundary)."""
+        with self._lock:
+            out, self._pending = self._pending, {}
+        return out

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -104,6 +104,29 @@ class SimLoop:
     def timer_fired(self, now: float, due: float) -> None:
         """Record how late one of the node's timers fired (s)."""
         self.timer_lateness.add(max(0.0, now - due))
+
+    # ------------------------------------------------------------------ run-time changes
+    #: Run-time parameters (SIM_PARAMETERS marked dynamic) and where each lives: the loop's timing,
+    #: the simulator's rules, or one component of the perturbation std (x, vx, y, vy, z).
+    LOOP_FIELDS = ("real_time_factor", "stall_threshold")
+    SIM_FIELDS = ("fallback", "on_fall", "min_budget", "perturb_every")
+    PERTURB_STD = {"perturb_std_vx": 1, "perturb_std_vy": 3, "perturb_std_z": 4}
+
+    def reconfigure(self, changes: dict) -> None:
+        """Apply run-time parameter changes; call between steps (the node does so before publishing an apex)."""
+        loop = {k: v for k, v in changes.items() if k in self.LOOP_FIELDS}
+        sim = {k: v for k, v in changes.items() if k in self.SIM_FIELDS}
+        std = list(self.sim.cfg.perturb_std)
+        for k, i in self.PERTURB_STD.items():
+            if k in changes:
+                std[i] = float(changes[k])
+        unknown = set(changes) - set(loop) - set(sim) - set(self.PERTURB_STD)
+        if unknown:
+            raise ValueError(f"not run-time parameters of the simulator loop: {sorted(unknown)}")
+        if loop:
+            self.cfg = replace(self.cfg, **loop)
+        if sim or tuple(std) != tuple(self.sim.cfg.perturb_std):
+            self.sim.cfg = replace(self.sim.cfg, **sim, perturb_std=tuple(std))
 
     # ------------------------------------------------------------------ apex
     def publish_apex(self, now: float) -> PublishedApex:

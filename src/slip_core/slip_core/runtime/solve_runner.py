@@ -124,6 +124,14 @@ class SolveRunner:
         if self.submit is None and not self.inline:
             self.submit = WorkerThread()
 
+    def set_controller(self, controller: Controller, inline: bool | None = None) -> None:
+        """Answer from the next apex on with controller (inline by default when its solve is ``bounded``)."""
+        with self._lock:
+            self.controller = controller
+            self.inline = bool(getattr(controller, "bounded", False)) if inline is None else inline
+            if self.submit is None and not self.inline:
+                self.submit = WorkerThread()
+
     # ------------------------------------------------------------------ events
     def on_apex(self, step: int, state: list[float], stamp: float, deadline: float,
                 received: float | None = None) -> Job:

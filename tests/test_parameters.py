@@ -1,0 +1,113 @@
+"""Issue 15: parameters that mean what they say, validated on every change and applied at a step boundary."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from ros_tools import start_stack, wait_progress
+
+from conftest import HELPERS
+from slip_core.io.bags import read_bag
+from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, ParameterChanges
+from slip_core.runtime.sim_loop import LoopConfig, SimLoop
+from slip_core.runtime.simulation import SimConfig, Simulator
+from slip_core.runtime.switching import ControllerSwitch
+
+
+# ---------------------------------------------------------------------------------------- without ROS
+def test_changes_are_refused_with_a_reason_or_held_for_the_step_boundary():
+    ch = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": lambda v: "" if v != "nlqr-p2-3d" else "3d"})
+    assert ch.propose("controller", "bogus").startswith("controller='bogus': expected one of dlqr,")
+    assert ch.propose("controller", "nlqr-p2-3d") == "3d"  # the node's model-specific check
+    assert ch.propose("models_dir", "/tmp") == "models_dir is read-only while the node runs (set it at start-up)"
+    assert ch.propose("transport_margin", 2.0) == "transport_margin=2.0: expected a value in [0, 0.5]"
+    assert ch.propose("nope", 1) == "unknown parameter 'nope'"
+    assert not ch.pending()
+    assert ch.propose("transport_margin", 0.01) == "" and ch.pending()
+    assert ch.take() == {"transport_margin": 0.01} and not ch.pending() and ch.take() == {}
+
+
+def test_the_simulator_applies_run_time_changes_between_steps():
+    loop = SimLoop(Simulator(SimConfig()), LoopConfig())
+    sim = ParameterChanges(SIM_PARAMETERS)
+    assert sim.propose("on_fall", "explode") == "on_fall='explode': expected one of stop, reset"
+    assert sim.propose("model", "3d").endswith("read-only while the node runs (set it at start-up)")
+    for k, v in {"real_time_factor": 2.0, "fallback": "nominal", "perturb_std_vx": 0.3}.items():
+        assert sim.propose(k, v) == ""
+    loop.reconfigure(sim.take())
+    assert loop.cfg.real_time_factor == 2.0 and loop.sim.cfg.fallback == "nominal"
+    assert loop.sim.cfg.perturb_std[1] == 0.3
+    p = loop.publish_apex(0.0)
+    assert p.deadline == pytest.approx(p.apex.budget / 2.0)  # the new real-time factor sets this step's deadline
+    assert loop.on_deadline(p.deadline).outcome.controller == "fallback:nominal"
+
+
+def test_a_switch_is_built_off_the_hot_path_and_taken_once_at_a_boundary():
+    import threading
+
+    from slip_core.control.lqr import OneStepLQR
+    from slip_core.control.regulator import paper_regulator
+    from slip_core.physics.params import PAPER_2D
+
+    gate = threading.Event()
+
+    def build(name):
+        if name == "broken":
+            raise ValueError("no such model")
+        gate.wait(10)
+        return OneStepLQR(paper_regulator(PAPER_2D))
+
+    sw = ControllerSwitch(build)
+    sw.request("dlqr")
+    assert sw.take() is None and sw.requested == "dlqr"  # still building: the current controller answers
+    gate.set()
+    for _ in range(200):
+        got = sw.take()
+        if got is not None:
+            break
+        threading.Event().wait(0.01)
+    assert got.name == "dlqr" and got.controller is not None and got.error == ""
+    assert sw.take() is None and sw.requested is None  # exactly once
+    sw.request("broken", background=False)
+    bad = sw.take()
+    assert bad.controller is None and "no such model" in bad.error
+
+
+# ---------------------------------------------------------------------------------------- real processes
+def _set(node, **values):
+    r = subprocess.run([sys.executable, f"{HELPERS}/set_params.py", node] + [f"{k}={v}" for k, v in values.items()],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return [json.loads(line) for line in r.stdout.splitlines()]
+
+
+@pytest.mark.ros
+def test_switching_the_controller_three_times_in_a_real_time_run_misses_no_step(tmp_path):
+    launch, p = start_stack(tmp_path, steps=60)
+    try:
+        wait_progress(p["progress"], 8)
+        # refusals come with the reason and change nothing
+        assert _set("/slip_controller", controller="bogus")[0]["reason"].startswith("controller='bogus': expected")
+        assert "read-only" in _set("/slip_controller", models_dir="/tmp")[0]["reason"]
+        assert "expected one of stop, reset" in _set("/slip_sim", on_fall="explode")[0]["reason"]
+        switched = {}
+        for at, name in ((10, "nlqr-exact"), (25, "nlqr-gp"), (40, "deadbeat")):
+            switched[name] = wait_progress(p["progress"], at)
+            assert _set("/slip_controller", controller=name) == [{"name": "controller", "successful": True,
+                                                                  "reason": ""}]
+        launch.procs[-1].popen.wait(300)  # the simulator
+    finally:
+        launch.stop()
+    sim = json.load(open(p["sim"]))
+    outs = sorted(read_bag(p["bag"]).messages["/slip/step_outcome"], key=lambda o: o.step)
+    assert [o.step for o in outs] == list(range(60))
+    used = [o.controller for o in outs]
+    # every switch took effect a few steps after the request (build + warm-up off the hot path), in order
+    order = list(dict.fromkeys(used))
+    assert order == ["nlqr-p2", "nlqr-exact", "nlqr-gp", "deadbeat"], order
+    for name, at in switched.items():
+        first = used.index(name)
+        assert at <= first <= at + 8, (name, at, first)
+    # no miss is the controller's: at most the machine's own freezes (docs/reproduction.md)
+    assert sim["deadline_misses"] == sim["machine_stall_misses"] <= 1 and sim["falls"] == 0
