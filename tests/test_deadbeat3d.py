@@ -152,6 +152,14 @@ def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
         assert abs(apex[k].y) < 1e-6 and abs(apex[k].vy) < 1e-6 and abs(apex[k].vx - ref[1]) < 1e-6
     for k in (11, 15):  # on the new lane two steps after the request
         assert abs(apex[k].y - 0.03) < 1e-6 and abs(apex[k].vy) < 1e-6
+    # the run report measures against the run's own reference: the 3D gait on the current lane
+    from slip_core.reports.run_report import analyze
+
+    rep = analyze(read_bag(s["bag"]))
+    dist = dict(zip(rep["series"]["step"], rep["series"]["distance_to_fixed_point"]))
+    assert rep["reference"]["model"] == "3d" and rep["reference"]["lane_changes"] == {"9": 0.03}
+    assert max(dist[k] for k in (0, 1, 2, 3, 6, 7, 8, 11, 15)) < 1e-6  # on its gait: about 0
+    assert dist[4] > 0.01 and dist[9] > 0.01  # the push, and the lane moved under it
 
 
 def test_3d_surrogates_are_accurate(models_dir):

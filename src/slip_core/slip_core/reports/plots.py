@@ -26,7 +26,9 @@ def plot_report(report: dict, out_dir: str) -> list[str]:
     ax[0, 1].plot(s["step"], s["z"], ".-")
     ax[0, 1].set_title("apex height z (m)")
     ax[0, 2].semilogy(s["step"], np.maximum(s["distance_to_fixed_point"], 1e-12), ".-")
-    ax[0, 2].set_title("relative distance to the fixed point")
+    ref = report.get("reference", {"model": "2d"})
+    ax[0, 2].set_title("relative distance to the " + ("reference gait (3D, current lane)" if ref["model"] == "3d"
+                                                      else "fixed point (2D)"))
     ax[1, 0].plot(np.degrees(s["touchdown_angle"]), ".-")
     ax[1, 0].set_title("touchdown angle applied (deg)")
     for m in report["missed_steps"]:

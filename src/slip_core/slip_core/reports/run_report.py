@@ -39,19 +39,56 @@ def latency_breakdown(outs: list) -> dict:
 
 
 
-def analyze(contents: BagContents, x_star: np.ndarray | None = None) -> dict:
+def run_parameters(contents: BagContents) -> dict:
+    """Return the run parameters recorded in the bag's slip_run metadata ({} when absent or unreadable)."""
+    try:
+        d = json.loads(contents.metadata.get("slip_run", {}).get("parameters", "{}"))
+    except json.JSONDecodeError:
+        return {}
+    return d if isinstance(d, dict) else {}
+
+
+#: The 2D stack's target: the fixed point at theta* = 20 deg, z* = 1.038 m (Bhounsule et al.; slip fixed-point).
+X_STAR_2D = (2.040249, 1.038)
+
+
+def reference_distance(contents: BagContents, apexes: list) -> tuple[dict, list[float]]:
+    """Return (the run's reference, the relative distance of every apex to it) for the run's own model.
+
+    2D: the fixed point (vx*, z*), distance hypot(dvx/vx*, dz/z*). 3D: the sprinter's reference gait on the
+    current lane y* (the run's lane schedule), distance hypot(dvx/vx*, dz/z*, vy/vx*, (y - y*)/l0).
+    """
+    params = run_parameters(contents)
+    if params.get("model") != "3d":
+        vx0, z0 = X_STAR_2D
+        ref = {"model": "2d", "vx": vx0, "z": z0}
+        return ref, [float(np.hypot((a.vx - vx0) / vx0, (a.z - z0) / z0)) for a in apexes]
+    from ..physics.gaits import fit_sprinter_gait
+    from ..runtime.schedules import parse_lane_schedule
+
+    gait = fit_sprinter_gait()
+    vx0, z0, l0 = gait.apex_speed, gait.apex_height, SPRINTER_3D.leg_length
+    try:
+        lanes = parse_lane_schedule(str(params.get("controller_params", {}).get("lane_change", "")))
+    except (ValueError, AttributeError):
+        lanes = {}
+    ref = {"model": "3d", "vx": vx0, "z": z0, "lane_changes": {str(k): v for k, v in sorted(lanes.items())}}
+    dist, lane = [], 0.0
+    for a in apexes:
+        lane = lanes.get(int(a.step), lane)
+        dist.append(float(np.linalg.norm([(a.vx - vx0) / vx0, (a.z - z0) / z0, a.vy / vx0, (a.y - lane) / l0])))
+    return ref, dist
+
+
+def analyze(contents: BagContents) -> dict:
     """Return the per-run report: counts, misses by step, percentiles, per-step series."""
     outs = sorted(contents.messages.get("/slip/step_outcome", []), key=lambda m: m.step)
     cmds = contents.messages.get("/slip/touchdown_command", [])
     apexes = sorted(contents.messages.get("/slip/apex_state", []), key=lambda m: m.step)
-    if x_star is None:
-        x_star = np.array([2.040249, 1.038])
     solve = np.array([c.solve_time for c in cmds if math.isfinite(c.solve_time)]) * 1e3
     lat = np.array([o.command_latency for o in outs if math.isfinite(o.command_latency)]) * 1e3
     pct = lambda a, q: float(np.percentile(a, q)) if a.size else None  # noqa: E731
-    dist = []
-    for a in apexes:
-        dist.append(float(np.hypot((a.vx - x_star[0]) / x_star[0], (a.z - x_star[1]) / x_star[1])))
+    reference, dist = reference_distance(contents, apexes)
     run_ids = sorted({o.run_id for o in outs} | {a.run_id for a in apexes})
     feet = _foot_placements(contents, apexes, outs)
     controllers = sorted({c.controller for c in cmds})
@@ -67,6 +104,7 @@ def analyze(contents: BagContents, x_star: np.ndarray | None = None) -> dict:
         "solve_max_ms": float(solve.max()) if solve.size else None,
         "latency_p50_ms": pct(lat, 50), "latency_p99_ms": pct(lat, 99),
         "latency_max_ms": float(lat.max()) if lat.size else None,
+        "reference": reference,
         "final_distance_to_fixed_point": dist[-1] if dist else None,
         "series": {
             "step": [int(a.step) for a in apexes], "vx": [a.vx for a in apexes], "z": [a.z for a in apexes],
@@ -88,11 +126,7 @@ def _foot_placements(contents: BagContents, apexes: list, outs: list) -> list[tu
     """Return the foot placement of each step, recomputed from its apex and the applied command."""
 
 
-    try:
-        model = json.loads(contents.metadata.get("slip_run", {}).get("parameters", "{}")).get("model", "2d")
-    except json.JSONDecodeError:
-        model = "2d"
-    params = SPRINTER_3D if model == "3d" else PAPER_2D
+    params = SPRINTER_3D if run_parameters(contents).get("model") == "3d" else PAPER_2D
     by_step = {a.step: a for a in apexes}
     feet = []
     for o in outs:
