@@ -11,6 +11,7 @@
   <exec_depend>slip_msgs</exec_depend>
   <exec_depend>slip_core</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <test_depend>python3-pytest</test_depend>
 

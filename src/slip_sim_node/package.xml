@@ -10,7 +10,9 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>slip_msgs</exec_depend>
   <exec_depend>slip_core</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <test_depend>python3-pytest</test_depend>
