@@ -6,6 +6,7 @@ import time
 
 from conftest import MODELS, ROOT
 from slip_core.io.launcher import Launch, read_json, run_demo, wait_for_file
+from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
 
 def demo(tmp_path, steps=10, controller="nlqr-p2", record=False, **kw):
@@ -40,7 +41,8 @@ def start_stack(tmp_path, steps, sim_params=None, ctl_params=None, record=True):
     ready = str(run / "recorder_ready")
     if record:
         launch.start("recorder", "slip_bringup", "slip_recorder", {"bag_dir": paths["bag"], "run_id": "t",
-                                                                   "ready_path": ready})
+                                                                   "ready_path": ready,
+                                                                   "topic_regex": DEMO_TOPIC_REGEX})
     launch.start("controller", "slip_controller_node", "slip_controller",
                  {"controller": "nlqr-p2", "models_dir": MODELS, **(ctl_params or {})})
     if record:

@@ -52,8 +52,14 @@ def test_metadata_yaml_has_what_ros2_bag_info_needs(bag):
     topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
     assert topics["/slip/apex_state"]["message_count"] == 12
     assert info["message_count"] == sum(t["message_count"] for t in topics.values())
+    # the QoS the publishers offer, read from the graph as rosbag2 does (DDS does not carry the history
+    # kind, so the graph says "unknown" for it, as in bags that ros2 bag record writes)
     qos = topics["/slip/apex_state"]["topic_metadata"]["offered_qos_profiles"][0]
-    assert qos["reliability"] == "reliable" and qos["history"] == "keep_last"
+    assert qos["reliability"] == "reliable" and qos["durability"] == "volatile"
+    rosout = topics["/rosout"]["topic_metadata"]["offered_qos_profiles"]
+    assert rosout and all(q["durability"] == "transient_local" for q in rosout)  # every node's /rosout publisher
+    for t in topics.values():  # the live graph's type hashes
+        assert t["topic_metadata"]["type_description_hash"].startswith("RIHS01_"), t
     assert info["relative_file_paths"] == [os.path.basename(bag) + "_0.mcap"]
 
 
@@ -69,6 +75,9 @@ def test_mcap_file_layout(bag):
     assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
     assert all("offered_qos_profiles" in c.metadata for c in summary.channels.values())
+    assert all(c.metadata["topic_type_hash"].startswith("RIHS01_") for c in summary.channels.values())
+    assert {c.topic for c in summary.channels.values()} == {"/slip/apex_state", "/slip/touchdown_command",
+                                                            "/slip/step_outcome", "/diagnostics", "/rosout"}
     apex_schema = next(s for s in summary.schemas.values() if s.name == "slip_msgs/msg/ApexState")
     assert b"MSG: std_msgs/Header" in apex_schema.data and b"MSG: builtin_interfaces/Time" in apex_schema.data
     assert summary.statistics.message_count > 36
@@ -185,3 +194,23 @@ def test_replay_republishes_over_ros(bag):
     assert r.returncode == 0, r.stderr
     out = json.loads(lis.communicate(timeout=30)[0].strip().splitlines()[-1])
     assert out["steps"] == list(range(12))
+
+
+def test_the_recorder_takes_topics_by_list_or_records_them_all(tmp_path):
+    from slip_core.io.launcher import Launch
+
+    launch = Launch(str(tmp_path / "run"))
+    bags = {"list": str(tmp_path / "list"), "all": str(tmp_path / "all"), "regex": str(tmp_path / "regex")}
+    launch.start("rec-list", "slip_bringup", "slip_recorder", {"bag_dir": bags["list"], "topics": ["/chatter_a"]})
+    launch.start("rec-all", "slip_bringup", "slip_recorder", {"bag_dir": bags["all"]})
+    launch.start("rec-regex", "slip_bringup", "slip_recorder", {"bag_dir": bags["regex"], "topic_regex": "_b$"})
+    try:
+        subprocess.run([sys.executable, f"{HELPERS}/talker.py", "4", "/chatter_a", "/chatter_b"], timeout=60,
+                       check=True)
+    finally:
+        launch.stop()
+    got = {k: read_bag(v) for k, v in bags.items()}
+    assert set(got["list"].messages) == {"/chatter_a"} and got["list"].count("/chatter_a") > 20
+    assert set(got["regex"].messages) == {"/chatter_b"}
+    assert {"/chatter_a", "/chatter_b", "/rosout"} <= set(got["all"].messages)  # ros2 bag record -a
+    assert got["all"].messages["/chatter_a"][-1].data.isdigit()

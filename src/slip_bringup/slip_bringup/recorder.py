@@ -1,34 +1,34 @@
-"""slip_recorder: records the run's topics into a rosbag2 MCAP bag (slip_core.bags).
+"""slip_recorder: records topics into a rosbag2 MCAP bag (slip_core.io.bags), as ``ros2 bag record`` does.
 
-Subscribes to the slip topics, /diagnostics and /rosout with raw (serialized) callbacks, so
-recording never deserializes and never blocks the control loop; a timer flushes the open
-chunk every ``flush_period`` seconds, so a crash or ``kill -9`` loses at most that much.
+Topics are chosen by list (``topics``) or regular expression (``topic_regex``, ``exclude_regex``); with
+neither, every topic is recorded (``ros2 bag record -a``).  The recorder discovers them on the graph: for
+each new topic it reads the QoS its publishers offer and the type hash (RIHS01) from the graph, writes them
+to the channel and metadata.yaml, and subscribes with a QoS that matches every publisher (reliable and
+transient-local only when all of them are).  Callbacks are raw (serialized), so recording never
+deserializes and never blocks the control loop; a timer flushes the open chunk every ``flush_period``
+seconds, so a crash or ``kill -9`` loses at most that much.
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
+import re
 import sys
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, Log, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from slip_core.artifacts.files import default_models_dir
-from slip_core.io.bags import BagWriter, qos_profiles
+from slip_core.io.bags import BagWriter
 from slip_core.runtime import topics
 from slip_core.runtime.monitoring import freeze_heap
-from slip_core.runtime.topics import TOPICS
-from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
-
-QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
-TYPES = {topics.APEX_STATE: ApexState, topics.TOUCHDOWN_COMMAND: TouchdownCommand,
-         topics.STEP_OUTCOME: StepOutcome, topics.DIAGNOSTICS: DiagnosticArray, topics.ROSOUT: Log}
-
+from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
 PARAMETERS = [
     ("bag_dir", "", ParameterDescriptor(description="bag directory to create (must not exist)")),
@@ -36,8 +36,17 @@ PARAMETERS = [
     ("run_parameters", "{}", ParameterDescriptor(description="JSON of the run's parameters, stored")),
     ("models_dir", default_models_dir(),
      ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
+    ("topics", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
+        description="record exactly these topics (default: all, or those matching topic_regex)")),
+    ("topic_regex", "", ParameterDescriptor(
+        description=f"record the topics matching this regular expression (the demo: {DEMO_TOPIC_REGEX})")),
+    ("exclude_regex", "", ParameterDescriptor(description="never record topics matching this expression")),
     ("ready_path", "", ParameterDescriptor(
-        description="write this file once every slip topic has a matched publisher (launch ordering)")),
+        description="write this file once /slip/touchdown_command is subscribed with a matched publisher "
+                    "(launch ordering)")),
+    ("discovery_period", 0.05, ParameterDescriptor(
+        description="look for new topics on the graph this often, s",
+        floating_point_range=[FloatingPointRange(from_value=0.01, to_value=10.0, step=0.0)])),
     ("nice", 10, ParameterDescriptor(
         description="lower this process's CPU priority by this much (os.nice): the control loop "
                     "comes first when the cores are busy",
@@ -48,8 +57,38 @@ PARAMETERS = [
 ]
 
 
+def _duration(d) -> dict:
+    sec, nsec = divmod(int(d.nanoseconds), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def offered_qos(q: QoSProfile) -> dict:
+    """Return a publisher's QoS in rosbag2's version-9 metadata layout."""
+    return {"history": q.history.name.lower(), "depth": int(q.depth), "reliability": q.reliability.name.lower(),
+            "durability": q.durability.name.lower(), "deadline": _duration(q.deadline),
+            "lifespan": _duration(q.lifespan), "liveliness": q.liveliness.name.lower(),
+            "liveliness_lease_duration": _duration(q.liveliness_lease_duration),
+            "avoid_ros_namespace_conventions": bool(q.avoid_ros_namespace_conventions)}
+
+
+def matching_qos(offered: list[QoSProfile]) -> QoSProfile:
+    """Return a subscription QoS compatible with every offered profile (rosbag2's adaptation)."""
+    reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
+    latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
+    depth = max([100] + [int(q.depth) for q in offered])
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def message_class(type_name: str):
+    """Return the Python class of 'pkg/msg/Type'."""
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
 class Recorder(Node):
-    """Writes every message of the run's topics to one bag."""
+    """Writes every message of the selected topics to one bag."""
 
     def __init__(self) -> None:
         super().__init__("slip_recorder")
@@ -61,21 +100,53 @@ class Recorder(Node):
         if os.path.isfile(manifest):
             with open(manifest, encoding="utf-8") as fh:
                 meta["slip_models"] = {"manifest": fh.read()}
+        topic_list = self.get_parameter_or("topics", Parameter("topics", Parameter.Type.STRING_ARRAY, [])).value
+        self.only = set(topic_list or [])
+        self.include = re.compile(g("topic_regex")) if g("topic_regex") else None
+        self.exclude = re.compile(g("exclude_regex")) if g("exclude_regex") else None
         self.bag = BagWriter(bag_dir, meta)
         self.subs = {}
-        for topic, type_name in TOPICS.items():
-            depth = 1000 if topic == "/rosout" else 10
-            self.bag.add_topic(topic, type_name, qos_profiles(depth))
-            self.subs[topic] = self.create_subscription(TYPES[topic], topic, self._cb(topic), QOS, raw=True)
+        self.skipped: dict[str, str] = {}
+        self._discover()
+        self.create_timer(g("discovery_period"), self._discover)
         self.create_timer(g("flush_period"), self.bag.flush)
         self.ready_path = g("ready_path")
         if self.ready_path:
             self._ready_timer = self.create_timer(0.05, self._check_ready)
-        self.get_logger().info(f"recording {len(TOPICS)} topics to {bag_dir}")
+        what = sorted(self.only) if self.only else (self.include.pattern if self.include else "all topics")
+        self.get_logger().info(f"recording {what} to {bag_dir}")
+
+    def wanted(self, topic: str) -> bool:
+        """Return True when the topic is selected for recording."""
+        if self.exclude is not None and self.exclude.search(topic):
+            return False
+        if self.only:
+            return topic in self.only
+        return self.include is None or bool(self.include.search(topic))
+
+    def _discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.subs or topic in self.skipped or not self.wanted(topic):
+                continue
+            pubs = self.get_publishers_info_by_topic(topic)
+            if not pubs:
+                continue  # the QoS to match is known once a publisher exists
+            type_name = types[0]
+            try:
+                cls = message_class(type_name)
+                self.bag.add_topic(topic, type_name, [offered_qos(p.qos_profile) for p in pubs],
+                                   type_hash=str(pubs[0].topic_type_hash))
+            except Exception as e:  # noqa: BLE001 - an unknown type is skipped, named once, never fatal
+                self.skipped[topic] = str(e)
+                self.get_logger().warn(f"not recording {topic} ({type_name}): {e}")
+                continue
+            qos = matching_qos([p.qos_profile for p in pubs])
+            self.subs[topic] = self.create_subscription(cls, topic, self._cb(topic), qos, raw=True)
 
     def _check_ready(self) -> None:
         # the controller's commands are what a too-early start would lose: wait for its publisher
-        if self.subs["/slip/touchdown_command"].get_publisher_count() > 0:
+        sub = self.subs.get(topics.TOUCHDOWN_COMMAND)
+        if sub is not None and sub.get_publisher_count() > 0:
             with open(self.ready_path, "w", encoding="ascii") as fh:
                 fh.write("ready\n")
             self._ready_timer.cancel()

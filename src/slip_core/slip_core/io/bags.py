@@ -108,6 +108,7 @@ class _Topic:
     channel: int
     qos: list[dict]
     count: int = 0
+    type_hash: str = ""
 
 
 class BagWriter:
@@ -133,12 +134,15 @@ class BagWriter:
         self.closed = False
 
     def add_topic(self, topic: str, type_name: str, qos: list[dict] | None = None,
-                  definition: str | None = None) -> None:
-        """Register a topic with its type and offered QoS."""
+                  definition: str | None = None, type_hash: str = "") -> None:
+        """Register a topic with its type, the QoS its publishers offer and its type hash (RIHS01_...)."""
         qos = qos or qos_profiles()
         schema = self._w.register_schema(type_name, "ros2msg", (definition or full_definition(type_name)).encode())
-        ch = self._w.register_channel(topic, "cdr", schema, {"offered_qos_profiles": yaml.safe_dump(qos)})
-        self.topics[topic] = _Topic(topic, type_name, ch, qos)
+        meta = {"offered_qos_profiles": yaml.safe_dump(qos)}
+        if type_hash:
+            meta["topic_type_hash"] = type_hash  # as rosbag2's MCAP storage writes it
+        ch = self._w.register_channel(topic, "cdr", schema, meta)
+        self.topics[topic] = _Topic(topic, type_name, ch, qos, type_hash=type_hash)
 
     def write(self, topic: str, data: bytes, log_time: int, publish_time: int | None = None) -> None:
         """Write one serialized message (receive time log_time, ns since epoch)."""
@@ -159,7 +163,7 @@ class BagWriter:
             "message_count": count,
             "topics_with_message_count": [
                 {"topic_metadata": {"name": t.name, "type": t.type, "serialization_format": "cdr",
-                                    "offered_qos_profiles": t.qos, "type_description_hash": ""},
+                                    "offered_qos_profiles": t.qos, "type_description_hash": t.type_hash},
                  "message_count": t.count} for t in self.topics.values()],
             "compression_format": "", "compression_mode": "",
             "files": [{"path": self.file, "starting_time": {"nanoseconds_since_epoch": start},

@@ -16,6 +16,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ..runtime.topics import DEMO_TOPIC_REGEX
+
 
 def find_executable(package: str, executable: str) -> str:
     """Return the path of an installed node executable (FileNotFoundError with a hint if absent)."""
@@ -131,7 +133,8 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
             bag = unique_bag_dir(opts["bags_dir"], run_id)
             launch.start("recorder", "slip_bringup", "slip_recorder",
                          {"bag_dir": bag, "run_id": run_id, "run_parameters": json.dumps(opts, sort_keys=True),
-                          "models_dir": opts["models_dir"], "ready_path": os.path.join(run_dir, "recorder_ready")})
+                          "models_dir": opts["models_dir"], "ready_path": os.path.join(run_dir, "recorder_ready"),
+                          "topic_regex": DEMO_TOPIC_REGEX})
         launch.start("controller", "slip_controller_node", "slip_controller",
                      {"controller": opts["controller"], "model": opts["model"], "models_dir": opts["models_dir"],
                       "summary_path": ctl_summary,

@@ -21,6 +21,9 @@ TOPICS = {
     ROSOUT: "rcl_interfaces/msg/Log",
 }
 
+#: The demo's recording selection (slip_recorder's topic_regex): the stack's topics, /diagnostics, /rosout.
+DEMO_TOPIC_REGEX = r"^/(slip/.*|diagnostics|rosout)$"
+
 
 @dataclass(frozen=True)
 class QosSpec:
