@@ -2,7 +2,7 @@
 
 Python modules inside ament_python packages are symlinked by --symlink-install, so editing
 them needs no rebuild; everything else (package.xml, CMakeLists, msg, setup.*, launch,
-config, resource) does.
+config, resource) does; so do the committed models, which slip_bringup installs into its share.
 """
 
 import hashlib
@@ -27,4 +27,5 @@ def main(src: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    for d in sys.argv[1:]:  # src, and models/ (installed into slip_bringup's share)
+        main(d)

@@ -12,7 +12,9 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/launch", glob("launch/*.launch.py")),
-        ("share/" + package_name + "/config", glob("config/*.yaml")),
+        ("share/" + package_name + "/config", glob("config/*.yaml") + glob("config/*.json")),
+        # the committed models, so that `ros2 launch` finds them from any directory (ament_index share)
+        ("share/" + package_name + "/models", glob("../../models/*.npz") + glob("../../models/manifest.json")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -25,6 +27,7 @@ setup(
             "slip_recorder = slip_bringup.recorder:main",
             "slip_replay = slip_bringup.replay:main",
             "slip_ping = slip_bringup.ping:main",
+            "slip_lifecycle = slip_bringup.lifecycle:main",
         ]
     },
 )

@@ -10,6 +10,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ApexState.msg"
   "msg/TouchdownCommand.msg"
   "msg/StepOutcome.msg"
+  "srv/Perturb.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

@@ -1,35 +1,92 @@
-"""Launch simulator, controller and recorder (full ROS 2 installs: `ros2 launch slip_bringup demo.launch.py`).
+"""Launch the stack on a full ROS 2 install: ``ros2 launch slip_bringup demo.launch.py [steps:=200] ...``.
 
-Arguments: controller:=nlqr-p2 models_dir:=/path/to/models bag_dir:=bags/run record:=true steps:=0.
-On machines without ros2launch (ROS 2 from PyPI) `slip demo` starts the same executables.
+The controller is a managed node: the launch configures it (load, verify, warm up), activates it, and
+only then starts the simulator. A controller that refuses to configure shuts the launch down, and so
+does the simulator's exit (``steps:=N``) or the controller's. Each run records into a bag directory of
+its own (``bags/<run_id>``), with the run id and the launch arguments stored in the bag. The models come
+from slip_bringup's share, so the launch works from any directory. Without ros2launch (ROS 2 from
+PyPI), ``slip demo`` starts the same executables in the same order.
 """
 
+import json
 import os
+import time
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
-from launch.conditions import IfCondition
+from launch.actions import DeclareLaunchArgument, EmitEvent, LogInfo, OpaqueFunction, RegisterEventHandler, Shutdown
+from launch.event_handlers import OnProcessExit
+from launch.events import matches_action
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
+from launch_ros.event_handlers import OnStateTransition
+from launch_ros.events.lifecycle import ChangeState
+from lifecycle_msgs.msg import Transition
 
 from slip_core.artifacts.files import default_models_dir
+from slip_core.io.bags import unique_bag_dir
+from slip_core.runtime.topics import DEMO_TOPIC_REGEX
+
+#: (name, default, description) of every launch argument.
+ARGUMENTS = (
+    ("controller", "nlqr-p2", "controller name (slip eval lists them; 3D: deadbeat, nlqr-p2-3d, nlqr-nn-3d)"),
+    ("model", "2d", "2d (Bhounsule et al.) or 3d (Carver et al. sprinter)"),
+    ("models_dir", "", "models directory (default: $SLIP_MODELS, else the models installed with slip_bringup)"),
+    ("steps", "0", "stop after this many steps and shut the launch down (0 = run until Ctrl-C)"),
+    ("record", "true", "record the run into a bag (true or false)"),
+    ("bags_dir", "bags", "directory that receives one bag directory per run"),
+    ("run_id", "", "run identifier stamped on every message and the bag's name (default: launch-<time>)"),
+    ("real_time_factor", "1.0", "simulated seconds per wall second"),
+)
+
+
+def _setup(context):
+    """Return the nodes and event handlers for the resolved arguments."""
+    a = {name: LaunchConfiguration(name).perform(context) for name, _, _ in ARGUMENTS}
+    params = os.path.join(get_package_share_directory("slip_bringup"), "config", "slip.yaml")
+    models = a["models_dir"] or default_models_dir()
+    record = a["record"].lower() in ("true", "1", "yes")
+    run_id = a["run_id"] or time.strftime("launch-%Y%m%d-%H%M%S")
+    controller = LifecycleNode(
+        package="slip_controller_node", executable="slip_controller", name="slip_controller", namespace="",
+        parameters=[params, {"controller": a["controller"], "model": a["model"], "models_dir": models,
+                             "autostart": False}], output="screen")
+    sim = Node(
+        package="slip_sim_node", executable="slip_sim", name="slip_sim", output="screen",
+        parameters=[params, {"steps": int(a["steps"]), "model": a["model"], "run_id": run_id,
+                             "real_time_factor": float(a["real_time_factor"]),
+                             "expected_subscribers": 2 if record else 1}])
+    actions = [controller]
+    if record:
+        actions.append(Node(
+            package="slip_bringup", executable="slip_recorder", name="slip_recorder", output="screen",
+            parameters=[params, {"bag_dir": unique_bag_dir(a["bags_dir"], run_id), "run_id": run_id,
+                                 "run_parameters": json.dumps({**a, "models_dir": models}, sort_keys=True),
+                                 "models_dir": models, "topic_regex": DEMO_TOPIC_REGEX}]))
+
+    def transition(tid):
+        return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(controller), transition_id=tid))
+
+    actions += [
+        # configured -> activate; active -> start the simulator; a failed configure -> shut down
+        RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="configuring",
+                                               goal_state="inactive",
+                                               entities=[transition(Transition.TRANSITION_ACTIVATE)])),
+        RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="activating",
+                                               goal_state="active", entities=[LogInfo(msg="controller active"),
+                                                                              sim])),
+        RegisterEventHandler(OnStateTransition(
+            target_lifecycle_node=controller, start_state="configuring", goal_state="unconfigured",
+            entities=[Shutdown(reason="the controller refused to configure (see its log)")])),
+        RegisterEventHandler(OnProcessExit(target_action=sim, on_exit=[Shutdown(reason="the simulator finished")])),
+        RegisterEventHandler(OnProcessExit(target_action=controller,
+                                           on_exit=[Shutdown(reason="the controller exited")])),
+        transition(Transition.TRANSITION_CONFIGURE),
+    ]
+    return actions
 
 
 def generate_launch_description() -> LaunchDescription:
     """Return the demo launch description."""
-    params = os.path.join(get_package_share_directory("slip_bringup"), "config", "slip.yaml")
-    arg = LaunchConfiguration
-    return LaunchDescription([
-        DeclareLaunchArgument("controller", default_value="nlqr-p2"),
-        DeclareLaunchArgument("models_dir", default_value=default_models_dir()),
-        DeclareLaunchArgument("bag_dir", default_value="bags/launch-run"),
-        DeclareLaunchArgument("record", default_value="true"),
-        DeclareLaunchArgument("steps", default_value="0"),
-        Node(package="slip_controller_node", executable="slip_controller", name="slip_controller",
-             parameters=[params, {"controller": arg("controller"), "models_dir": arg("models_dir")}]),
-        Node(package="slip_sim_node", executable="slip_sim", name="slip_sim",
-             parameters=[params, {"steps": arg("steps")}]),
-        Node(package="slip_bringup", executable="slip_recorder", name="slip_recorder",
-             parameters=[params, {"bag_dir": arg("bag_dir")}], condition=IfCondition(arg("record"))),
-    ])
+    return LaunchDescription([DeclareLaunchArgument(name, default_value=default, description=text)
+                              for name, default, text in ARGUMENTS] + [OpaqueFunction(function=_setup)])

@@ -1,5 +1,11 @@
 """slip_controller: answers every ApexState with a TouchdownCommand before the step's deadline.
 
+A managed (lifecycle) node, the ros2_control convention for controllers: *configure* loads and verifies
+the model and warms it up, *activate* starts answering, *deactivate* stops answering (the simulator's
+fallback takes over and counts the misses), *cleanup* releases the controller and its endpoints.
+With ``autostart`` (the default) the node configures and activates itself; with ``autostart:=false``
+``ros2 lifecycle set`` or the launch file drives the transitions.
+
 The rules live in slip_core.runtime.solve_runner.SolveRunner: the solve runs on a worker thread
 with a budget of ``deadline - now - transport_margin``, and a watchdog publishes the declared
 fallback (the controller factory's ``fallback_for``: one-step LQR in 2D, the reference gait's
@@ -22,7 +28,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
@@ -61,28 +67,21 @@ def _descriptor(p: Param) -> ParameterDescriptor:
 PARAMETERS = [(p.name, p.default, _descriptor(p)) for p in CONTROLLER_PARAMETERS]
 
 
-class SlipController(Node):
-    """ROS 2 adapter of the slip_core controllers with deadline monitoring."""
+class SlipController(LifecycleNode):
+    """ROS 2 adapter of the slip_core controllers with deadline monitoring (a managed node)."""
 
     def __init__(self) -> None:
         super().__init__("slip_controller")
         self.declare_parameters("", PARAMETERS)
         g = lambda n: self.get_parameter(n).value  # noqa: E731
         self.model = g("model")
-        params = SPRINTER_3D if self.model == "3d" else PAPER_2D
+        self.params = SPRINTER_3D if self.model == "3d" else PAPER_2D
         name = g("controller")
         if name not in controller_choices(self.model):
             raise ValueError(f"controller {name!r} is not a {self.model} controller; one of "
                              f"{', '.join(controller_choices(self.model))}")
-
-        def build(n: str):
-            return make_controller(n, g("models_dir"), params, stall=g("test_solve_delay"), model=self.model,
-                                   presolve=bool(g("presolve")))
-
-        self.ctl = build(name)
-        self.fallback = fallback_for(self.model, params)
-        self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
         self.name = name
+        self.autostart = bool(g("autostart"))
         self.stall = float(g("test_stall"))
         self.summary_path = g("summary_path")
         self.slow_answer = float(g("slow_answer_log"))
@@ -90,8 +89,36 @@ class SlipController(Node):
         self.spin_mode = g("spin")
         if self.spin_mode not in SPIN_MODES:
             raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
+        self.answer_mode = g("answer")
+        if self.answer_mode not in ("auto", "inline", "worker"):
+            raise ValueError(f"answer must be 'auto', 'inline' or 'worker', got {self.answer_mode!r}")
         self.poll, self.period = BusyPoll(lead=0.004 if g("warm_up") else 0.002), PeriodEstimate()
         self._last_state: list[float] | None = None
+        self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
+        self.active = False
+        self.ctl = self.runner = self.switch = None
+        self.warm_up = False
+        self.inactive_apexes = 0
+        self._endpoints: list = []
+        self.changes = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": self._check_controller})
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _build(self, name: str):
+        g = lambda n: self.get_parameter(n).value  # noqa: E731
+        return make_controller(name, g("models_dir"), self.params, stall=g("test_solve_delay"), model=self.model,
+                               presolve=bool(g("presolve")))
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Load and verify the model, warm it up, create the endpoints (FAILURE, with the reason, if it cannot)."""
+        g = lambda n: self.get_parameter(n).value  # noqa: E731
+        try:
+            self.ctl = self._build(self.name)
+        except (ValueError, OSError) as e:  # ModelFileError is a ValueError
+            self.configure_error = str(e)
+            self.get_logger().error(f"refusing to configure: {e}")
+            return TransitionCallbackReturn.FAILURE
+        self.fallback = fallback_for(self.model, self.params)
         monitor = DeadlineMonitor(Thresholds(g("warn_miss_ratio"), g("error_miss_ratio"), g("warn_solve_p99"),
                                              g("error_solve_p99")))
         # warm up (numba compiles on a fresh checkout) before any endpoint exists: a matched
@@ -103,24 +130,56 @@ class SlipController(Node):
         self.pub_cmd = self.create_publisher(TouchdownCommand, topics.TOUCHDOWN_COMMAND, QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
         self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
-        answer = g("answer")
-        if answer not in ("auto", "inline", "worker"):
-            raise ValueError(f"answer must be 'auto', 'inline' or 'worker', got {answer!r}")
         self.runner = SolveRunner(self.ctl, self.fallback, self._publish, self._arm_watchdog,
                                   TransportMargin(float(g("transport_margin"))), monitor, now=self._now,
-                                  inline=None if answer == "auto" else answer == "inline")
+                                  inline=None if self.answer_mode == "auto" else self.answer_mode == "inline")
         self.monitor = self.runner.monitor
-        self.answer_mode = answer
-        self.switch = ControllerSwitch(build, warm_state=warm)
-        self.changes = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": self._check_controller})
-        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.warm_up = bool(g("warm_up")) and self.runner.inline and not hasattr(self.ctl, "prepare")
-        self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS)
-        self.create_subscription(Float64, topics.LANE_CHANGE, self.on_lane_change, QOS)
-        self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
+        self.switch = ControllerSwitch(self._build, warm_state=warm)
+        self._endpoints = [
+            self.pub_cmd, self.pub_diag, self._watchdog,
+            self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS),
+            self.create_subscription(Float64, topics.LANE_CHANGE, self.on_lane_change, QOS),
+            self.create_timer(g("diagnostics_period"), self.publish_diagnostics)]
         mode = "inline" if self.runner.inline else "worker + watchdog"
-        self.get_logger().info(f"slip_controller ready: {name} ({self.model}, {mode}, spin {self.spin_mode}), "
-                               f"models {g('models_dir')}")
+        self.get_logger().info(f"slip_controller configured: {self.name} ({self.model}, {mode}, spin "
+                               f"{self.spin_mode}), models {g('models_dir')}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Start answering apexes."""
+        self.active = True
+        self.get_logger().info(f"slip_controller active: answering with {self.name}")
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop answering: the simulator's fallback takes over (it counts the misses)."""
+        self.active = False
+        self.get_logger().info("slip_controller inactive: not answering (the simulator's fallback applies)")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Release the controller and the endpoints (configure again to resume)."""
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Write the summary and release everything."""
+        self.write_summary()
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release(self) -> None:
+        self.active = False
+        for e in self._endpoints:
+            destroy = {"Publisher": self.destroy_publisher, "Subscription": self.destroy_subscription,
+                       "Timer": self.destroy_timer}.get(type(e).__name__)
+            if destroy is not None:
+                destroy(e)
+        self._endpoints = []
+        if self.runner is not None:
+            self.runner.close()
+        self.ctl = self.runner = self.switch = None
 
     # ------------------------------------------------------------------ parameters
     def _check_controller(self, name: str) -> str:
@@ -137,6 +196,9 @@ class SlipController(Node):
                 return SetParametersResult(successful=False, reason=why)
         for p in params:
             if p.name == "controller" and p.value != self.name:
+                if self.switch is None:  # not configured: configure builds the new one
+                    self.name = p.value
+                    continue
                 self.switch.request(p.value)  # load, verify and warm off the hot path
                 self.get_logger().info(f"switching to {p.value}: building it; the swap comes at an apex")
         return SetParametersResult(successful=True)
@@ -170,6 +232,9 @@ class SlipController(Node):
         """Hand the apex to the solve runner (a malformed message is counted and dropped)."""
         received = self._now()
         self.poll.clear()
+        if not self.active:
+            self.inactive_apexes += 1
+            return
         if self.switch.requested is not None or self.changes.pending():
             self._apply_changes()
         if self.stall > 0:
@@ -245,12 +310,15 @@ class SlipController(Node):
     def summary(self) -> dict:
         """Return the controller's counts and percentiles."""
         d = {"controller": self.name}
+        if self.runner is None:
+            return {**d, "state": "unconfigured", "inactive_apexes": str(self.inactive_apexes)}
         d.update(self.monitor.values())
         tm = self.runner.margin
         d["transport_margin_ms"] = f"{tm.margin * 1e3:.3f}"
         d["apex_delivery_p99_ms"] = f"{tm.delivery.percentile(99) * 1e3:.3f}"
         d["answer"] = "inline" if self.runner.inline else "worker"
         d["spin"] = self.spin_mode
+        d["inactive_apexes"] = str(self.inactive_apexes)
         pre = self.ctl if hasattr(self.ctl, "hits") else getattr(self.ctl, "inner", None)
         if hasattr(pre, "hits"):
             d["presolve_hits"], d["presolve_misses"] = str(pre.hits), str(pre.misses)
@@ -268,8 +336,9 @@ class SlipController(Node):
         self.pub_diag.publish(arr)
 
     def write_summary(self) -> None:
-        """Write the JSON summary if a path was given."""
-        if self.summary_path:
+        """Write the JSON summary if a path was given (once: at shutdown or exit)."""
+        if self.summary_path and not getattr(self, "_summary_written", False):
+            self._summary_written = True
             with open(self.summary_path, "w", encoding="utf-8") as fh:
                 json.dump(self.summary(), fh, indent=2)
 
@@ -279,6 +348,11 @@ def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args if args is not None else sys.argv)
     try:
         node = SlipController()
+        if node.autostart:
+            node.trigger_configure()
+            if node.runner is None:
+                raise ValueError(getattr(node, "configure_error", "configure failed"))
+            node.trigger_activate()
     except (ValueError, OSError) as e:  # ModelFileError is a ValueError
         print(f"slip_controller: refusing to start: {e}", file=sys.stderr)
         rclpy.try_shutdown()
@@ -307,7 +381,8 @@ def main(args: list[str] | None = None) -> int:
         pass
     finally:
         node.write_summary()
-        node.runner.close()
+        if node.runner is not None:
+            node.runner.close()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

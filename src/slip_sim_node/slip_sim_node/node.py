@@ -24,6 +24,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
 
 from slip_core.physics.maps import step
 from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
@@ -36,6 +37,7 @@ from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
 from slip_core.runtime.spin import SPIN_MODES, BusyPoll
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
+from slip_msgs.srv import Perturb
 
 #: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
 #: the worker) could delay the executor's watchdog or a message by that long.
@@ -108,6 +110,8 @@ class SlipSim(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
         self.sub_cmd = self.create_subscription(TouchdownCommand, topics.TOUCHDOWN_COMMAND, self.on_command, QOS)
         self.create_subscription(Float64MultiArray, topics.PERTURB, self.on_perturb, QOS)
+        self.create_service(Trigger, "~/reset", self.on_reset)
+        self.create_service(Perturb, "~/perturb", self.on_perturb_service)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
         self.done = False
         self._event_due = 0.0
@@ -269,6 +273,22 @@ class SlipSim(Node):
             self.sim.inject(np.asarray(msg.data, dtype=float))
         except ValueError as e:
             self.get_logger().warn(f"perturbation ignored: {e}")
+
+    def on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """~/reset: the apex after the step under way is the initial state (counted as a reset)."""
+        self.sim.request_reset()
+        response.success = True
+        response.message = f"reset to {list(self.cfg.initial_state)} after step {self.sim.step_index}"
+        return response
+
+    def on_perturb_service(self, request: Perturb.Request, response: Perturb.Response) -> Perturb.Response:
+        """~/perturb: queue a perturbation for the next apex; refused (with the reason) if malformed."""
+        try:
+            self.sim.inject(np.asarray(request.delta, dtype=float))
+            response.accepted, response.message = True, f"applied at apex {self.sim.step_index + 1}"
+        except ValueError as e:
+            response.accepted, response.message = False, str(e)
+        return response
 
     # ------------------------------------------------------------------ health / exit
     def summary(self) -> dict:

@@ -39,12 +39,23 @@ def file_sha256(path: str) -> str:
 
 
 def default_models_dir() -> str:
-    """Return the models directory: $SLIP_MODELS, else $SLIP_ROOT/models, else ./models."""
+    """Return the models directory: $SLIP_MODELS, else $SLIP_ROOT/models, else the installed share, else ./models.
+
+    The share is ``share/slip_bringup/models`` of the first AMENT_PREFIX_PATH prefix that has one (what
+    ament_index_python's get_package_share_directory returns), so installed nodes find the models from
+    any working directory.
+    """
     env = os.environ.get("SLIP_MODELS")
     if env:
         return env
     root = os.environ.get("SLIP_ROOT")
-    return os.path.join(root, "models") if root else "models"
+    if root:
+        return os.path.join(root, "models")
+    for prefix in filter(None, os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)):
+        share = os.path.join(prefix, "share", "slip_bringup", "models")
+        if os.path.isfile(os.path.join(share, "manifest.json")):
+            return share
+    return "models"
 
 
 def write_json_atomic(path: str, data: dict) -> None:

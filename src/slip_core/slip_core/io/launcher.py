@@ -113,6 +113,17 @@ def read_json(path: str) -> dict:
         return {}
 
 
+def drive_lifecycle(launch: Launch, name: str, node: str, transitions: tuple[str, ...], timeout: float) -> None:
+    """Drive a managed node through transitions (slip_lifecycle); RuntimeError naming the node's reason if one fails."""
+    r = subprocess.run([find_executable("slip_bringup", "slip_lifecycle"), node, *transitions], capture_output=True,
+                       text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+    if r.returncode != 0:
+        time.sleep(0.2)  # let the node's log reach its file
+        why = [ln for ln in launch.tail(name, 40).splitlines() if "refusing" in ln or "ERROR" in ln]
+        raise RuntimeError(f"{name} did not become active ({(r.stderr.strip() or 'lifecycle failed')}): "
+                           f"{why[-1].strip() if why else launch.tail(name, 1).strip()}")
+
+
 def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch], None] | None = None) -> dict:
     """Run simulator + controller (+ recorder) for opts['steps'] steps; return the summary.
 
@@ -137,8 +148,11 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
                           "topic_regex": DEMO_TOPIC_REGEX})
         launch.start("controller", "slip_controller_node", "slip_controller",
                      {"controller": opts["controller"], "model": opts["model"], "models_dir": opts["models_dir"],
-                      "summary_path": ctl_summary,
+                      "summary_path": ctl_summary, "autostart": False,
                       **opts.get("controller_params", {})})
+        # a managed node: configure (load, verify, warm up) and activate it; no simulator until it is active
+        drive_lifecycle(launch, "controller", "/slip_controller", ("configure", "activate"),
+                        opts.get("wait_for_controller", 30.0) + 60.0)
         if bag:
             wait_for_file(os.path.join(run_dir, "recorder_ready"), launch, opts.get("wait_for_controller", 30.0))
         sim = launch.start("sim", "slip_sim_node", "slip_sim",

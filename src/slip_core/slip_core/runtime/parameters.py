@@ -114,6 +114,8 @@ SIM_PARAMETERS = (
 
 
 CONTROLLER_PARAMETERS = (
+    P("autostart", True, "configure and activate at start-up (false: a managed node that waits for `ros2 lifecycle "
+                         "set` or a launch file to drive configure and activate)"),
     P("controller", "nlqr-p2", f"2D: {', '.join(CONTROLLER_NAMES)}; 3D: {', '.join(CONTROLLER_NAMES_3D)}",
       choices=tuple(dict.fromkeys(CONTROLLER_NAMES + CONTROLLER_NAMES_3D)), dynamic=True),
     P("model", "2d", "'2d' or '3d'", choices=("2d", "3d")),

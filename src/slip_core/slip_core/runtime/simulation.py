@@ -97,6 +97,7 @@ class Simulator:
         self.rng = np.random.default_rng(config.perturb_seed)
         self.pending = np.zeros(5)
         self.stopped = False
+        self.reset_requested = False
         self._lqr = None  # built on first use by the 'lqr' fallback
         self.counts = {"steps": 0, "falls": 0, "deadline_misses": 0, "rejected": 0, "fallbacks": 0, "resets": 0,
                        "perturbations": 0}
@@ -155,6 +156,10 @@ class Simulator:
             raise ValueError("perturbation must be 2 (dvx, dz) or 5 (dx, dvx, dy, dvy, dz) finite numbers")
         self.pending = self.pending + d
 
+    def request_reset(self) -> None:
+        """Return to the initial state at the next apex (after the step under way; a step boundary)."""
+        self.reset_requested = True
+
     # ------------------------------------------------------------------ step
     def advance(self, control: tuple[float, float, float, float] | None, controller: str = "",
                 rejected: bool = False, latency: float = math.nan) -> Outcome:
@@ -173,6 +178,8 @@ class Simulator:
         k = self.step_index
         self.step_index += 1
         reset = False
+        if self.reset_requested and not r.success:
+            self.reset_requested = False  # the fall's own reset (or stop) answers it
         if r.success:
             self.last_control = control
             nxt = r.apex.copy()
@@ -181,6 +188,12 @@ class Simulator:
             self.state = nxt
             self._maybe_perturb()
             duration = r.t_apex
+            if self.reset_requested:  # ~/reset: the next apex is the initial state
+                self.state = np.asarray(self.cfg.initial_state, dtype=float).copy()
+                self.pending = np.zeros(5)
+                self.counts["resets"] += 1
+                self.reset_requested = False
+                reset = True
         else:
             self.counts["falls"] += 1
             duration = r.t_liftoff if math.isfinite(r.t_liftoff) else (r.t_touchdown if math.isfinite(r.t_touchdown)
@@ -189,6 +202,7 @@ class Simulator:
                 self.state = np.asarray(self.cfg.initial_state, dtype=float).copy()
                 self.last_control = tuple(float(v) for v in self.cfg.nominal_control)
                 self.counts["resets"] += 1
+                self.reset_requested = False
                 reset = True
             else:
                 self.stopped = True

@@ -1,0 +1,101 @@
+"""Issue 15: the controller as a managed (lifecycle) node, and the simulator's ~/reset and ~/perturb services."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from ros_tools import wait_progress
+
+from conftest import HELPERS, MODELS
+from slip_core.io.bags import read_bag
+from slip_core.io.launcher import Launch, find_executable, wait_for_file
+from slip_core.runtime.topics import DEMO_TOPIC_REGEX
+
+pytestmark = pytest.mark.ros
+
+
+def _lifecycle(*args):
+    return subprocess.run([find_executable("slip_bringup", "slip_lifecycle"), *args], capture_output=True, text=True,
+                          timeout=180)
+
+
+def _call(service_type, name, request_yaml):
+    r = subprocess.run([sys.executable, f"{HELPERS}/call_service.py", service_type, name, request_yaml],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_configure_activate_deactivate_and_the_simulators_fallback_takes_over(tmp_path):
+    run = tmp_path / "run"
+    launch = Launch(str(run))
+    bag, ready, progress = str(tmp_path / "bag"), str(run / "ready"), str(run / "progress")
+    launch.start("recorder", "slip_bringup", "slip_recorder", {"bag_dir": bag, "ready_path": ready,
+                                                               "topic_regex": DEMO_TOPIC_REGEX})
+    launch.start("controller", "slip_controller_node", "slip_controller",
+                 {"controller": "nlqr-p2", "models_dir": MODELS, "autostart": False,
+                  "summary_path": str(run / "ctl.json")})
+    try:
+        r = _lifecycle("/slip_controller", "configure")
+        assert r.returncode == 0 and r.stdout.strip() == "/slip_controller: inactive", r.stderr
+        wait_for_file(ready, launch, 120.0)  # configured: its command publisher exists
+        r = _lifecycle("/slip_controller", "activate")
+        assert r.returncode == 0 and r.stdout.strip() == "/slip_controller: active"
+        sim = launch.start("sim", "slip_sim_node", "slip_sim",
+                           {"steps": 24, "progress_path": progress, "expected_subscribers": 2,
+                            "wait_for_controller": 60.0, "summary_path": str(run / "sim.json")})
+        off = wait_progress(progress, 6)
+        assert _lifecycle("/slip_controller", "deactivate").returncode == 0
+        on = wait_progress(progress, off + 5)
+        assert _lifecycle("/slip_controller", "activate").returncode == 0
+        back = wait_progress(progress, on + 1)
+        sim.popen.wait(300)
+    finally:
+        launch.stop()
+    outs = sorted(read_bag(bag).messages["/slip/step_outcome"], key=lambda o: o.step)
+    assert [o.step for o in outs] == list(range(24))
+    inactive = [o for o in outs if off + 1 < o.step < on]
+    assert inactive and all(o.deadline_missed and o.controller == "fallback:lqr" for o in inactive)
+    assert all(o.controller == "nlqr-p2" for o in outs if o.step < off or o.step > back + 1)
+    assert sum(not o.success for o in outs) == 0  # the simulator's LQR fallback kept it up meanwhile
+    ctl = json.load(open(run / "ctl.json"))
+    assert int(ctl["inactive_apexes"]) >= len(inactive)
+
+
+def test_configure_fails_with_the_reason_on_a_models_directory_that_does_not_verify(tmp_path):
+    launch = Launch(str(tmp_path / "run"))
+    launch.start("controller", "slip_controller_node", "slip_controller",
+                 {"controller": "nlqr-p2", "models_dir": str(tmp_path), "autostart": False})
+    try:
+        r = _lifecycle("/slip_controller", "configure")
+        assert r.returncode == 1 and "transition configure failed" in r.stderr
+        assert launch.procs[0].popen.poll() is None  # unconfigured, alive, ready to be configured again
+    finally:
+        launch.stop()
+    assert "refusing to configure: no manifest.json in" in launch.tail("controller", 40)
+
+
+def test_reset_and_perturb_services(tmp_path):
+    run = tmp_path / "run"
+    launch = Launch(str(run))
+    progress = str(run / "progress")
+    launch.start("controller", "slip_controller_node", "slip_controller", {"controller": "nlqr-p2",
+                                                                          "models_dir": MODELS})
+    sim = launch.start("sim", "slip_sim_node", "slip_sim", {"steps": 40, "progress_path": progress,
+                                                            "real_time_factor": 3.0, "wait_for_controller": 60.0,
+                                                            "summary_path": str(run / "sim.json")})
+    try:
+        wait_progress(progress, 5)
+        bad = _call("slip_msgs/srv/Perturb", "/slip_sim/perturb", "{delta: [1.0, 2.0, 3.0]}")
+        assert not bad["accepted"] and "perturbation must be 2" in bad["message"]
+        ok = _call("slip_msgs/srv/Perturb", "/slip_sim/perturb", "{delta: [0.3, 0.0]}")
+        assert ok["accepted"]
+        wait_progress(progress, 15)
+        reset = _call("std_srvs/srv/Trigger", "/slip_sim/reset", "{}")
+        assert reset["success"] and "reset to" in reset["message"]
+        sim.popen.wait(300)
+    finally:
+        launch.stop()
+    s = json.load(open(run / "sim.json"))
+    assert s["resets"] == 1 and s["falls"] == 0 and s["steps"] == 40
