@@ -37,6 +37,7 @@ ARGUMENTS = (
     ("bags_dir", "bags", "directory that receives one bag directory per run"),
     ("run_id", "", "run identifier stamped on every message and the bag's name (default: launch-<time>)"),
     ("real_time_factor", "1.0", "simulated seconds per wall second"),
+    ("markers", "true", "publish /slip/markers (the hopper for Foxglove or RViz; config/foxglove_layout.json)"),
 )
 
 
@@ -55,7 +56,8 @@ def _setup(context):
         package="slip_sim_node", executable="slip_sim", name="slip_sim", output="screen",
         parameters=[params, {"steps": int(a["steps"]), "model": a["model"], "run_id": run_id,
                              "real_time_factor": float(a["real_time_factor"]),
-                             "expected_subscribers": 2 if record else 1}])
+                             "expected_subscribers": 2 if record else 1,
+                             "markers": a["markers"].lower() in ("true", "1", "yes")}])
     actions = [controller]
     if record:
         actions.append(Node(

@@ -19,12 +19,14 @@ from dataclasses import replace
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
 
 from slip_core.physics.maps import step
 from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
@@ -36,6 +38,7 @@ from slip_core.runtime.schedules import parse_perturb_schedule
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
 from slip_core.runtime.spin import SPIN_MODES, BusyPoll
+from slip_core.runtime.visual import FrameQueue, leg_direction, step_frames
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 from slip_msgs.srv import Perturb
 
@@ -110,6 +113,12 @@ class SlipSim(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
         self.sub_cmd = self.create_subscription(TouchdownCommand, topics.TOUCHDOWN_COMMAND, self.on_command, QOS)
         self.create_subscription(Float64MultiArray, topics.PERTURB, self.on_perturb, QOS)
+        self.markers = bool(g("markers"))
+        self.marker_rate = float(g("marker_rate"))
+        self.frames, self.footholds, self._viz_apex, self._commanded = FrameQueue(), [], None, {}
+        if self.markers:
+            self.pub_markers = self.create_publisher(MarkerArray, topics.MARKERS, QOS)
+            self.create_timer(1.0 / (self.marker_rate * loop_cfg.real_time_factor), self.publish_markers)
         self.create_service(Trigger, "~/reset", self.on_reset)
         self.create_service(Perturb, "~/perturb", self.on_perturb_service)
         self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
@@ -192,6 +201,7 @@ class SlipSim(Node):
         msg.x, msg.vx, msg.y, msg.vy, msg.z = (float(v) for v in a.state)
         msg.deadline.sec, msg.deadline.nanosec = divmod(deadline_ns, 1_000_000_000)
         set_time(msg.apex_time, p.apex_time)
+        self._viz_apex = (a.state.copy(), p.apex_time)
         msg.time_to_touchdown = a.time_to_touchdown
         self.pub_apex.publish(msg)
         self.poll.expect(p.stamp, p.deadline)  # the command is due: stay awake until it comes
@@ -235,6 +245,11 @@ class SlipSim(Node):
                      if r.machine_stall else "")
             self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}{stall}")
         self.publish_outcome(out, r.stamps)
+        if self.markers and self._viz_apex is not None:  # after the outcome: off the step's critical path
+            state, apex_time = self._viz_apex
+            self.frames.add(step_frames(state, out.control, self.cfg.params, self.marker_rate), apex_time,
+                            self.loop.cfg.real_time_factor, out.step)
+            self._commanded[out.step] = out.control
         if self.progress_path:
             with open(self.progress_path, "w", encoding="ascii") as fh:
                 fh.write(str(self.sim.step_index))
@@ -243,6 +258,50 @@ class SlipSim(Node):
                                    + ("; reset to the initial state" if out.reset else ""))
         if r.next_due is None:
             self.finish()
+
+    # ------------------------------------------------------------------ markers
+    def publish_markers(self) -> None:
+        """Publish every frame that is due as a MarkerArray stamped with its physical time."""
+        for phys, f, k in self.frames.due(self._wall()):
+            if f.stance and (not self.footholds or self.footholds[-1][0] != k):
+                self.footholds = (self.footholds + [(k, f.foot)])[-200:]
+            control = self._commanded.get(k)
+            self.pub_markers.publish(self._marker_array(phys, f, k, control))
+        for k in [k for k in self._commanded if k < self.sim.step_index - 2]:
+            del self._commanded[k]
+
+    def _marker_array(self, phys: float, f, k: int, control) -> MarkerArray:
+        def marker(mid: int, kind: int, rgba, scale) -> Marker:
+            m = Marker()
+            set_time(m.header.stamp, phys)
+            m.header.frame_id = "world"
+            m.ns, m.id, m.type, m.action = "slip", mid, kind, Marker.ADD
+            m.pose.orientation.w = 1.0
+            m.scale.x, m.scale.y, m.scale.z = scale
+            m.color.r, m.color.g, m.color.b, m.color.a = rgba
+            return m
+
+        pt = lambda v: Point(x=float(v[0]), y=float(v[1]), z=float(v[2]))  # noqa: E731
+        body = marker(0, Marker.SPHERE, (0.1, 0.3, 0.9, 1.0), (0.12, 0.12, 0.12))
+        body.pose.position = pt(f.body)
+        leg = marker(1, Marker.LINE_LIST, (0.4, 0.4, 0.4, 1.0), (0.025, 0.0, 0.0))
+        leg.points = [pt(f.body), pt(f.foot)]
+        foot = marker(2, Marker.SPHERE, (0.1, 0.1, 0.1, 1.0) if f.stance else (0.6, 0.6, 0.6, 1.0),
+                      (0.05, 0.05, 0.05))
+        foot.pose.position = pt(f.foot)
+        track = marker(3, Marker.LINE_STRIP, (0.1, 0.7, 0.2, 1.0), (0.02, 0.0, 0.0))
+        track.points = [pt(p) for _, p in self.footholds]
+        arrow = marker(4, Marker.ARROW, (1.0, 0.5, 0.0, 0.8), (0.02, 0.04, 0.06))
+        if control is not None:
+            end = tuple(b + d for b, d in zip(f.body, self.cfg.params.leg_length
+                                              * leg_direction(control[0], control[1])))
+            arrow.points = [pt(f.body), pt(end)]
+        else:
+            arrow.action = Marker.DELETE
+        text = marker(5, Marker.TEXT_VIEW_FACING, (1.0, 1.0, 1.0, 1.0), (0.0, 0.0, 0.1))
+        text.pose.position = pt((f.body[0], f.body[1], f.body[2] + 0.3))
+        text.text = f"step {k}" + (f"  theta {math.degrees(control[0]):.1f} deg" if control is not None else "")
+        return MarkerArray(markers=[body, leg, foot, track, arrow, text])
 
     def publish_outcome(self, out, stamps=None) -> None:
         """Publish a StepOutcome for one step, with its latency stamps when a command was applied."""

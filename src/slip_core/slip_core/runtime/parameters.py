@@ -72,6 +72,9 @@ def check_overrides(params: tuple[Param, ...], values: dict, node: str) -> list[
 
 
 SIM_PARAMETERS = (
+    P("markers", False, "publish visualization_msgs/MarkerArray on /slip/markers: body, leg, foot, ground track "
+                        "and the commanded touchdown angle, from the exact trajectory (Foxglove, RViz)"),
+    P("marker_rate", 60.0, "frames per simulated second on /slip/markers", 1.0, 1000.0),
     P("model", "2d", "'2d' (Bhounsule et al.) or '3d' (Carver et al. sprinter)", choices=("2d", "3d")),
     P("run_id", "", "run identifier stamped on every message (default: time-based)"),
     P("real_time_factor", 1.0, "sim seconds per wall second (1.0 = real time)", 0.01, 100.0, dynamic=True),

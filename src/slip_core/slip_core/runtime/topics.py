@@ -11,6 +11,7 @@ PERTURB = "/slip/perturb"
 LANE_CHANGE = "/slip/lane_change"
 DIAGNOSTICS = "/diagnostics"
 ROSOUT = "/rosout"
+MARKERS = "/slip/markers"
 
 #: The recorded topics and their ROS 2 type names (the recorder and the bag readers use this map).
 TOPICS = {
