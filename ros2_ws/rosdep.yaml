@@ -30,3 +30,10 @@ python3-rosbags-pip:
   ubuntu:
     pip:
       packages: [rosbags]
+python3-imageio-ffmpeg-pip:
+  debian:
+    pip:
+      packages: [imageio-ffmpeg]
+  ubuntu:
+    pip:
+      packages: [imageio-ffmpeg]

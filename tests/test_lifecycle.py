@@ -55,9 +55,13 @@ def test_configure_activate_deactivate_and_the_simulators_fallback_takes_over(tm
         launch.stop()
     outs = sorted(read_bag(bag).messages["/slip/step_outcome"], key=lambda o: o.step)
     assert [o.step for o in outs] == list(range(24))
-    inactive = [o for o in outs if off + 1 < o.step < on]
-    assert inactive and all(o.deadline_missed and o.controller == "fallback:lqr" for o in inactive)
-    assert all(o.controller == "nlqr-p2" for o in outs if o.step < off or o.step > back + 1)
+    # the steps the simulator's fallback answered: one contiguous block, from after the deactivate request
+    # (slip_lifecycle takes a process start, ~1 s) to the re-activation
+    inactive = [o.step for o in outs if o.controller == "fallback:lqr"]
+    assert len(inactive) >= 2 and inactive == list(range(inactive[0], inactive[-1] + 1)), inactive
+    assert off <= inactive[0] and inactive[-1] <= back + 1
+    assert all(o.deadline_missed for o in outs if o.step in inactive)
+    assert all(o.controller == "nlqr-p2" for o in outs if o.step not in inactive)
     assert sum(not o.success for o in outs) == 0  # the simulator's LQR fallback kept it up meanwhile
     ctl = json.load(open(run / "ctl.json"))
     assert int(ctl["inactive_apexes"]) >= len(inactive)

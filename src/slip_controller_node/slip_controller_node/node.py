@@ -149,7 +149,7 @@ class SlipController(LifecycleNode):
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Start answering apexes."""
         self.active = True
-        self.get_logger().info(f"slip_controller active: answering with {self.name}")
+        self.get_logger().info(f"slip_controller ready: active, answering with {self.name}")
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
