@@ -23,7 +23,6 @@ from launch_ros.event_handlers import OnStateTransition
 from launch_ros.events.lifecycle import ChangeState
 from lifecycle_msgs.msg import Transition
 
-from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import unique_bag_dir
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
@@ -44,8 +43,10 @@ ARGUMENTS = (
 def _setup(context):
     """Return the nodes and event handlers for the resolved arguments."""
     a = {name: LaunchConfiguration(name).perform(context) for name, _, _ in ARGUMENTS}
-    params = os.path.join(get_package_share_directory("slip_bringup"), "config", "slip.yaml")
-    models = a["models_dir"] or default_models_dir()
+    share = get_package_share_directory("slip_bringup")
+    params = os.path.join(share, "config", "slip.yaml")
+    # the models installed with the package (ament_index), unless given or set by $SLIP_MODELS
+    models = a["models_dir"] or os.environ.get("SLIP_MODELS") or os.path.join(share, "models")
     record = a["record"].lower() in ("true", "1", "yes")
     run_id = a["run_id"] or time.strftime("launch-%Y%m%d-%H%M%S")
     controller = LifecycleNode(
