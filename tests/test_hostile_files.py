@@ -30,8 +30,10 @@ from slip_core.io.bags import BagError, BagWriter, read_bag
 
 N_MESSAGES, PER_CHUNK = 60, 4
 TOPIC = "/slip/step_outcome"
-#: Examples per property: 40 in the suite, more under `make fuzz` (CI runs it with 400).
+#: Examples per property: 40 in the suite, more under `make fuzz` (CI runs it with 400). Derandomized, so a
+#: CI run is reproducible; SLIP_FUZZ_RANDOM=1 explores new examples (a failure prints its reproduction).
 FUZZ = settings(max_examples=int(os.environ.get("SLIP_FUZZ_EXAMPLES", "40")), deadline=None,
+                derandomize=os.environ.get("SLIP_FUZZ_RANDOM") != "1", database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 

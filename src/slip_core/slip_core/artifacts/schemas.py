@@ -139,6 +139,11 @@ def _short(text: str) -> str:
     return text if len(text) <= _MAX_MESSAGE else text[:_MAX_MESSAGE - 3] + "..."
 
 
+def one_line(text: str) -> str:
+    """Return text with every control character escaped (a message from a file never spans lines)."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+
+
 def json_depth(text: str) -> int:
     """Return the deepest nesting of objects and arrays in JSON text, scanning without parsing."""
     depth = deepest = 0
@@ -192,7 +197,7 @@ def validate(doc: Any, schema: dict, where: str) -> Any:
         return doc
     wanted = err.schema.get("description") if isinstance(err.schema, dict) else None
     message = f"{_short(repr(err.instance))}: expected {wanted}" if wanted else _short(err.message)
-    raise DocumentError(f"{where}: {err.json_path}: {message}")
+    raise DocumentError(one_line(f"{where}: {err.json_path}: {message}"))
 
 
 def _reject_constant(name: str) -> float:
