@@ -92,7 +92,9 @@ class SlipController(LifecycleNode):
         self.answer_mode = g("answer")
         if self.answer_mode not in ("auto", "inline", "worker"):
             raise ValueError(f"answer must be 'auto', 'inline' or 'worker', got {self.answer_mode!r}")
-        self.poll, self.period = BusyPoll(lead=0.004 if g("warm_up") else 0.002), PeriodEstimate()
+        warm = bool(g("warm_up")) or bool(g("keep_warm"))
+        self.keep_warm = bool(g("keep_warm"))
+        self.poll, self.period = BusyPoll(lead=0.004 if warm else 0.002), PeriodEstimate()
         self._last_state: list[float] | None = None
         self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
         self.active = False
@@ -134,7 +136,8 @@ class SlipController(LifecycleNode):
                                   TransportMargin(float(g("transport_margin"))), monitor, now=self._now,
                                   inline=None if self.answer_mode == "auto" else self.answer_mode == "inline")
         self.monitor = self.runner.monitor
-        self.warm_up = bool(g("warm_up")) and self.runner.inline and not hasattr(self.ctl, "prepare")
+        self.warm_up = ((bool(g("warm_up")) or self.keep_warm) and self.runner.inline
+                        and not hasattr(self.ctl, "prepare"))
         self.switch = ControllerSwitch(self._build, warm_state=warm)
         self._endpoints = [
             self.pub_cmd, self.pub_diag, self._watchdog,
@@ -369,7 +372,8 @@ def main(args: list[str] | None = None) -> int:
             hot = False
             while rclpy.ok():
                 t = node.poll.timeout(time.time())
-                if t == 0.0 and not hot and node.warm_up and node._last_state is not None:
+                if (t == 0.0 and (node.keep_warm or not hot) and node.warm_up and node.active
+                        and node._last_state is not None):
                     node.ctl.solve(node._last_state)  # warm the caches; the real apex comes in ~lead s
                 hot = t == 0.0
                 ex.spin_once(timeout_sec=t)

@@ -371,6 +371,7 @@ ROS_RUNS = (
     ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
     ("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "busy_poll", "answer": "worker"}, True),
     ("nlqr-p2/warm-up/record", "nlqr-p2", "2d", {"spin": "busy_poll", "warm_up": True}, True),
+    ("nlqr-p2/keep-warm/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": True}, True),
     ("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, False),
     ("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}, True),
     ("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}, True),

@@ -143,6 +143,8 @@ CONTROLLER_PARAMETERS = (
     P("warm_up", False, "busy_poll, inline answers: solve the last apex once more as the poll window opens "
                             "(keeps the solver's code and data in cache for the real apex; the answer is "
                             "discarded)"),
+    P("keep_warm", False, "busy_poll, inline answers: keep solving the last apex while the poll window is open "
+                          "(answers discarded), so the solver is hot when the real apex arrives"),
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before the next apex is due until it arrives)",
       choices=SPIN_MODES),
