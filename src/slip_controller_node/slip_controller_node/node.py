@@ -47,6 +47,8 @@ from slip_msgs.msg import ApexState, TouchdownCommand
 #: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
 #: the worker) could delay the executor's watchdog or a message by that long.
 SWITCH_INTERVAL = 0.0005
+#: Budget of a warm-up solve (s): bounds how long a real apex can wait behind one.
+WARM_BUDGET = 0.002
 
 QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.RELIABLE,
                  history=HistoryPolicy.KEEP_LAST)
@@ -92,8 +94,8 @@ class SlipController(LifecycleNode):
         self.answer_mode = g("answer")
         if self.answer_mode not in ("auto", "inline", "worker"):
             raise ValueError(f"answer must be 'auto', 'inline' or 'worker', got {self.answer_mode!r}")
-        warm = bool(g("warm_up")) or bool(g("keep_warm"))
-        self.keep_warm = bool(g("keep_warm"))
+        self.keep_warm = bool(g("keep_warm")) and self.model == "2d"
+        warm = bool(g("warm_up")) or self.keep_warm
         self.poll, self.period = BusyPoll(lead=0.004 if warm else 0.002), PeriodEstimate()
         self._last_state: list[float] | None = None
         self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
@@ -374,7 +376,7 @@ def main(args: list[str] | None = None) -> int:
                 t = node.poll.timeout(time.time())
                 if (t == 0.0 and (node.keep_warm or not hot) and node.warm_up and node.active
                         and node._last_state is not None):
-                    node.ctl.solve(node._last_state)  # warm the caches; the real apex comes in ~lead s
+                    node.ctl.solve(node._last_state, WARM_BUDGET)  # warm the caches; the apex comes in ~lead s
                 hot = t == 0.0
                 ex.spin_once(timeout_sec=t)
                 if t == 0.0:

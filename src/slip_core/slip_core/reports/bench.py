@@ -365,13 +365,14 @@ def bench_ros(args=None) -> dict:
 
 #: The real-time runs of the ros section: key, controller, model, controller parameters, record.
 #: The first five are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
-#: vs worker), the warm-up solve (off by default: it cut the solve but not the latency), and recording.
+#: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording.
 ROS_RUNS = (
     ("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, True),
     ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
     ("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "busy_poll", "answer": "worker"}, True),
-    ("nlqr-p2/warm-up/record", "nlqr-p2", "2d", {"spin": "busy_poll", "warm_up": True}, True),
-    ("nlqr-p2/keep-warm/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": True}, True),
+    ("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True},
+     True),
+    ("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}, True),
     ("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, False),
     ("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}, True),
     ("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}, True),

@@ -143,8 +143,9 @@ CONTROLLER_PARAMETERS = (
     P("warm_up", False, "busy_poll, inline answers: solve the last apex once more as the poll window opens "
                             "(keeps the solver's code and data in cache for the real apex; the answer is "
                             "discarded)"),
-    P("keep_warm", False, "busy_poll, inline answers: keep solving the last apex while the poll window is open "
-                          "(answers discarded), so the solver is hot when the real apex arrives"),
+    P("keep_warm", True, "2D, busy_poll, inline answers: keep solving the last apex (2 ms budget, answers "
+                         "discarded) while the poll window is open, so the solver is hot when the real apex "
+                         "arrives (in-node solve p50 0.72 -> 0.28 ms for nlqr-p2: docs/bench)"),
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before the next apex is due until it arrives)",
       choices=SPIN_MODES),
