@@ -2,6 +2,7 @@
 
 import json
 import os
+import signal
 import time
 
 from conftest import MODELS, ROOT
@@ -53,4 +54,13 @@ def start_stack(tmp_path, steps, sim_params=None, ctl_params=None, record=True):
     return launch, paths
 
 
-__all__ = ["demo", "wait_progress", "start_stack", "read_json", "json", "os", "ROOT"]
+def kill_at(launch, progress, name, step):
+    """SIGKILL the named process once the run reaches step; return the step count just after the kill."""
+    wait_progress(progress, step)
+    proc = next(x for x in launch.procs if x.name == name)
+    os.killpg(proc.popen.pid, signal.SIGKILL)
+    proc.popen.wait()
+    return wait_progress(progress, step)
+
+
+__all__ = ["kill_at", "demo", "wait_progress", "start_stack", "read_json", "json", "os", "ROOT"]

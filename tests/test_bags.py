@@ -3,14 +3,13 @@
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import yaml
-from ros_tools import demo, start_stack, wait_progress
+from ros_tools import demo, kill_at, start_stack
 
 from conftest import HELPERS
 from slip_core.io.bags import BagError, BagWriter, read_bag, unique_bag_dir
@@ -88,11 +87,7 @@ def test_mcap_file_layout(bag):
 def test_kill_9_recorder_keeps_everything_but_the_last_flush(tmp_path):
     launch, p = start_stack(tmp_path, steps=200, sim_params={"real_time_factor": 10.0})
     try:
-        wait_progress(p["progress"], 25)
-        rec = next(x for x in launch.procs if x.name == "recorder")
-        os.killpg(rec.popen.pid, signal.SIGKILL)
-        rec.popen.wait()
-        at_kill = wait_progress(p["progress"], 25)
+        at_kill = kill_at(launch, p["progress"], "recorder", 25)
     finally:
         launch.stop()
     c = read_bag(p["bag"])

@@ -193,3 +193,19 @@ def test_presolve_answers_inside_the_trust_region_by_first_order_correction(mode
     ps.prepare(c)
     far = np.asarray(c.predicted_state) + np.array([0.2, 0.0])
     assert not ps.solve(far, math.inf).reason.startswith("pre-solved") and ps.misses == 2
+
+
+@pytest.mark.parametrize("name", ["nlqr-p2", "nlqr-nn", "nlqr-exact"])
+def test_a_probe_warms_without_changing_the_controllers_state(ctls, name):
+    """keep_warm probes the last apex between real ones (on a 2 ms budget): the next real solve must start from
+    the state a run without probes has, or a recorded run no longer replays bit for bit."""
+    from slip_core.control.command import probe
+
+    ctl = ctls[name]
+    ctl.reset()
+    ctl.solve(np.array([2.5, 1.075]), math.inf)
+    before = ctl._warm.copy()
+    probe(ctl, np.array([2.3, 1.06]), 1e-9)  # cut after the first, coarse stage
+    assert np.array_equal(ctl._warm, before)
+    ctl.solve(np.array([2.3, 1.06]), 1e-9)  # the same solve without probe moves the warm start
+    assert not np.array_equal(ctl._warm, before)

@@ -8,7 +8,7 @@ import sys
 import time
 
 import pytest
-from ros_tools import demo, read_json, start_stack, wait_progress
+from ros_tools import demo, kill_at, read_json, start_stack, wait_progress
 
 from conftest import HELPERS, MODELS, WS
 from slip_core.io.bags import read_bag
@@ -69,11 +69,7 @@ def test_killing_and_restarting_the_controller_loses_no_step(tmp_path):
     # start on the fixed point, so that the simulator's fallback (hold the last command) keeps it up
     launch, p = start_stack(tmp_path, steps=30, sim_params={"initial_vx": 2.040249, "initial_z": 1.038})
     try:
-        wait_progress(p["progress"], 5)
-        ctl = next(x for x in launch.procs if x.name == "controller")
-        os.killpg(ctl.popen.pid, signal.SIGKILL)
-        ctl.popen.wait()
-        killed_at = wait_progress(p["progress"], 5)
+        killed_at = kill_at(launch, p["progress"], "controller", 5)
         wait_progress(p["progress"], killed_at + 4)
         launch.start("controller2", "slip_controller_node", "slip_controller",
                      {"controller": "nlqr-p2", "models_dir": MODELS})
@@ -101,11 +97,7 @@ def test_controller_killed_at_step_10_the_simulators_lqr_fallback_keeps_the_hopp
     # comes back. The simulator's default fallback is the one-step LQR of slip_core for the current apex.
     launch, p = start_stack(tmp_path, steps=100, sim_params={"real_time_factor": 4.0})
     try:
-        wait_progress(p["progress"], 10)
-        ctl = next(x for x in launch.procs if x.name == "controller")
-        os.killpg(ctl.popen.pid, signal.SIGKILL)
-        ctl.popen.wait()
-        killed_at = wait_progress(p["progress"], 10)
+        killed_at = kill_at(launch, p["progress"], "controller", 10)
         sim = next(x for x in launch.procs if x.name == "sim")
         sim.popen.wait(300)
     finally:

@@ -32,6 +32,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
+from slip_core.control.command import probe
 from slip_core.control.factory import fallback_for, make_controller
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
@@ -376,7 +377,7 @@ def main(args: list[str] | None = None) -> int:
                 t = node.poll.timeout(time.time())
                 if (t == 0.0 and (node.keep_warm or not hot) and node.warm_up and node.active
                         and node._last_state is not None):
-                    node.ctl.solve(node._last_state, WARM_BUDGET)  # warm the caches; the apex comes in ~lead s
+                    probe(node.ctl, node._last_state, WARM_BUDGET)  # warm the caches, change no state
                 hot = t == 0.0
                 ex.spin_once(timeout_sec=t)
                 if t == 0.0:

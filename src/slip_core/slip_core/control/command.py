@@ -55,3 +55,31 @@ def as_fallback(fallback: Controller, state, name: str, reason: str, t0: float,
     c = fallback.solve(state, budget)
     why = f"{reason} ({c.reason})" if c.reason else reason
     return replace(c, controller=name, solve_time=time.perf_counter() - t0, fallback=True, reason=why)
+
+
+def _controller_tree(ctl: object, seen: set[int] | None = None) -> list[object]:
+    """Return ctl and every controller reachable through its attributes (wrappers, fallbacks), once each."""
+    seen = set() if seen is None else seen
+    if id(ctl) in seen or not hasattr(ctl, "__dict__"):
+        return []
+    seen.add(id(ctl))
+    out = [ctl]
+    for v in vars(ctl).values():
+        if hasattr(v, "solve") and hasattr(v, "__dict__"):
+            out += _controller_tree(v, seen)
+    return out
+
+
+def probe(ctl: Controller, state, budget: float) -> Command:
+    """Return ctl's command for state without changing ctl (warm starts and counters are restored after).
+
+    For warming caches ahead of a real apex: the next real solve starts from exactly the state it would
+    have had, so a recorded run replays bit for bit.
+    """
+    saved = [(c, dict(vars(c))) for c in _controller_tree(ctl)]
+    try:
+        return ctl.solve(state, budget)
+    finally:
+        for c, d in saved:
+            vars(c).clear()
+            vars(c).update(d)
