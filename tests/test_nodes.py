@@ -55,7 +55,10 @@ def test_a_frozen_simulator_names_its_misses_machine_stalls(tmp_path):
         launch.stop()
     s = read_json(p["sim"])
     assert s["steps"] == 10 and s["deadline_misses"] == 10
-    assert 1 <= s["machine_stall_misses"] <= 3 and s["timer_lateness_max_ms"] >= 380
+    # the freeze is seen as a step taken >= 380 ms after its deadline. Whether it also shows as a late timer
+    # depends on where the stop lands (a stop between publishing the apex and arming its timer arms the timer
+    # late instead): so the deadline's lateness, not the timer's, is what must show it
+    assert 1 <= s["machine_stall_misses"] <= 3 and s["deadline_lateness_max_ms"] >= 380
 
 
 def test_slow_solve_is_answered_by_the_controllers_fallback_in_time(tmp_path):

@@ -44,6 +44,7 @@ def test_late_command_is_not_applied_and_the_step_misses():
     assert r.outcome.deadline_missed and r.outcome.controller == "fallback:lqr"
     assert not r.machine_stall  # the timer fired 2 ms late: the machine was awake
     assert loop.summary()["late_commands"] == 1
+    assert loop.summary()["deadline_lateness_max_ms"] == pytest.approx(2.0)
 
 
 def test_command_for_a_past_step_is_late_and_a_duplicate_is_ignored():

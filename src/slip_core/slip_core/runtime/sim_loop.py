@@ -88,6 +88,7 @@ class SimLoop:
         self.breakdown = Breakdown()
         self.machine_stall_misses = 0
         self.late_commands = 0
+        self.deadline_lateness_max = 0.0  # s: how late the step was taken after its deadline, at most
         self._awaiting: tuple[int, float] | None = None  # (step, deadline)
         self._received: tuple[tuple[float, float, float, float], str, float, dict] | None = None
         self._rejected = False
@@ -184,6 +185,7 @@ class SimLoop:
         deadline = self._awaiting[1]
         self._awaiting = None
         late = max(0.0, now - deadline)
+        self.deadline_lateness_max = max(self.deadline_lateness_max, late)
         stall = False
         stamps = None
         if self._received is not None:
@@ -220,6 +222,7 @@ class SimLoop:
                  timer_lateness_p50_ms=ms(self.timer_lateness.percentile(50)),
                  timer_lateness_p99_ms=ms(self.timer_lateness.percentile(99)),
                  timer_lateness_max_ms=ms(self.timer_lateness.max),
+                 deadline_lateness_max_ms=ms(self.deadline_lateness_max),
                  final_state=[float(v) for v in self.sim.state],
                  stages=self.breakdown.summary_ms(),
                  latency_ms_last=[round(v * 1e3, 4) for v in self.latency_last])
