@@ -24,9 +24,10 @@ import sys
 import time
 from dataclasses import replace
 
+import rcl_interfaces.msg as rcl_msg
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -38,7 +39,7 @@ from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import set_time
 from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap
-from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, Param, ParameterChanges, controller_choices
+from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, ParameterChanges, controller_choices, ros_descriptor
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin
 from slip_core.runtime.spin import SPIN_MODES, BusyPoll, PeriodEstimate
@@ -55,19 +56,7 @@ QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.REL
                  history=HistoryPolicy.KEEP_LAST)
 
 
-def _descriptor(p: Param) -> ParameterDescriptor:
-    """Return the ROS descriptor of a slip_core parameter definition (description, range, choices)."""
-    text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
-    d = ParameterDescriptor(description=text, read_only=not p.dynamic)
-    if p.lo is not None:
-        if p.integer:
-            d.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
-    return d
-
-
-PARAMETERS = [(p.name, p.default, _descriptor(p)) for p in CONTROLLER_PARAMETERS]
+PARAMETERS = [(p.name, p.default, ros_descriptor(p, rcl_msg)) for p in CONTROLLER_PARAMETERS]
 
 
 class SlipController(LifecycleNode):
@@ -196,10 +185,9 @@ class SlipController(LifecycleNode):
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Validate every change (reason on refusal); accepted ones apply at the next apex."""
-        for p in params:
-            why = self.changes.propose(p.name, p.value)
-            if why:
-                return SetParametersResult(successful=False, reason=why)
+        why = self.changes.propose_all((p.name, p.value) for p in params)
+        if why:
+            return SetParametersResult(successful=False, reason=why)
         for p in params:
             if p.name == "controller" and p.value != self.name:
                 if self.switch is None:  # not configured: configure builds the new one

@@ -17,10 +17,11 @@ import time
 from dataclasses import replace
 
 import numpy as np
+import rcl_interfaces.msg as rcl_msg
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -33,7 +34,7 @@ from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap
-from slip_core.runtime.parameters import SIM_PARAMETERS, Param, ParameterChanges
+from slip_core.runtime.parameters import SIM_PARAMETERS, ParameterChanges, ros_descriptor
 from slip_core.runtime.schedules import parse_perturb_schedule
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
@@ -50,19 +51,7 @@ QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.REL
                  history=HistoryPolicy.KEEP_LAST)
 
 
-def _descriptor(p: Param) -> ParameterDescriptor:
-    """Return the ROS descriptor of a slip_core parameter definition (description, range, choices)."""
-    text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
-    d = ParameterDescriptor(description=text, read_only=not p.dynamic)
-    if p.lo is not None:
-        if p.integer:
-            d.integer_range = [IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
-    return d
-
-
-PARAMETERS = [(p.name, p.default, _descriptor(p)) for p in SIM_PARAMETERS]
+PARAMETERS = [(p.name, p.default, ros_descriptor(p, rcl_msg)) for p in SIM_PARAMETERS]
 
 
 class SlipSim(Node):
@@ -177,10 +166,9 @@ class SlipSim(Node):
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Validate every change (reason on refusal); accepted ones apply before the next apex."""
-        for p in params:
-            why = self.changes.propose(p.name, p.value)
-            if why:
-                return SetParametersResult(successful=False, reason=why)
+        why = self.changes.propose_all((p.name, p.value) for p in params)
+        if why:
+            return SetParametersResult(successful=False, reason=why)
         return SetParametersResult(successful=True)
 
     def publish_apex(self) -> None:

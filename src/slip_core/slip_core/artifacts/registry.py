@@ -5,9 +5,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from ..physics.params import SlipParams
-from .files import file_sha256
 from .laws import LAW_KIND_2D, LAW_KIND_3D, load_law, load_law_3d
-from .manifest import ModelFileError, checked_entry, read_manifest
+from .manifest import ModelFileError, read_manifest
 from .surrogate import KINDS, load_model
 
 
@@ -33,9 +32,8 @@ def verify_models(models_dir: str) -> list[dict]:
             loader = LOADERS.get(e.get("kind"))
             if loader is None:
                 raise ModelFileError(f"model {name!r}: unknown kind {e.get('kind')!r}; known: {sorted(LOADERS)}")
-            _, path = checked_entry(models_dir, name, (e["kind"],))
-            loader(name, models_dir, e)
-            row["sha256"] = file_sha256(path)
+            loader(name, models_dir, e)  # the checked load: path, sha256, format, parameters
+            row["sha256"] = e["sha256"]
         except (ModelFileError, KeyError, TypeError, ValueError) as err:
             row["ok"], row["problem"] = False, str(err)
         row["metrics_test"] = e.get("metrics_test", {})

@@ -9,7 +9,7 @@ import time
 
 import yaml
 
-from ..runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, check_overrides
+from ..runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, check_overrides, controller_choices
 from .common import CliError, emit
 
 
@@ -76,10 +76,8 @@ DEMO_BOUNDS = {"steps": (_SIM["steps"].lo, _SIM["steps"].hi),
 
 def _check_demo_args(args: argparse.Namespace) -> None:
     """Raise CliError naming every out-of-range or non-finite demo option (one line each), before launching."""
-    from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
-
     bad = []
-    names = CONTROLLER_NAMES if args.model == "2d" else CONTROLLER_NAMES_3D
+    names = controller_choices(args.model)
     if args.controller not in names:
         bad.append(f"--controller {args.controller!r}: expected one of {', '.join(names)} for --model {args.model}")
     for name, (lo, hi) in DEMO_BOUNDS.items():

@@ -7,6 +7,7 @@ and ``--controller-param`` values against the same definitions before it starts 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 from ..artifacts.files import default_models_dir
@@ -50,6 +51,21 @@ class Param:
         if self.choices is not None and value not in self.choices:
             return f"{self.name}={value!r}: expected one of {', '.join(self.choices)}"
         return ""
+
+
+def ros_descriptor(p: Param, msg):
+    """Return the rcl_interfaces ParameterDescriptor of p (description, range, choices, read_only).
+
+    ``msg`` is the ``rcl_interfaces.msg`` module, passed in by the node: slip_core never imports ROS.
+    """
+    text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
+    d = msg.ParameterDescriptor(description=text, read_only=not p.dynamic)
+    if p.lo is not None:
+        if p.integer:
+            d.integer_range = [msg.IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
+        else:
+            d.floating_point_range = [msg.FloatingPointRange(from_value=float(p.lo), to_value=float(p.hi), step=0.0)]
+    return d
 
 
 def P(name: str, default, description: str, lo: float | None = None, hi: float | None = None,  # noqa: N802
@@ -172,8 +188,6 @@ class ParameterChanges:
     extra: dict | None = None  # name -> callable(value) -> reason ('' when admissible)
 
     def __post_init__(self) -> None:
-        import threading
-
         self._known = {p.name: p for p in self.params}
         self._pending: dict = {}
         self._lock = threading.Lock()
@@ -190,6 +204,14 @@ class ParameterChanges:
             return why
         with self._lock:
             self._pending[name] = value
+        return ""
+
+    def propose_all(self, changes) -> str:
+        """Return the first refusal among (name, value) changes ('' when every one is queued)."""
+        for name, value in changes:
+            why = self.propose(name, value)
+            if why:
+                return why
         return ""
 
     def pending(self) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -33,12 +34,9 @@ class ControllerSwitch:
 
     build: Callable[[str], Controller]  # name -> controller (loads and verifies its models)
     warm_state: list[float] = field(default_factory=lambda: [2.04, 1.038])
-    clock: Callable[[], float] = field(default=None)  # type: ignore[assignment]
+    clock: Callable[[], float] = time.perf_counter
 
     def __post_init__(self) -> None:
-        import time
-
-        self.clock = self.clock or time.perf_counter
         self._lock = threading.Lock()
         self._ready: Switch | None = None
         self._generation = 0

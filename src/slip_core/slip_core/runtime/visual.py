@@ -73,15 +73,14 @@ class FrameQueue:
     """
 
     def __init__(self, max_frames: int = 2000) -> None:
-        self._q: list[tuple[float, float, Frame, int]] = []
+        self._q: list[tuple[float, Frame, int]] = []
         self.max_frames = max_frames
         self.dropped = 0
 
     def add(self, frames: list[Frame], apex_time: float, real_time_factor: float, step: int) -> None:
         """Queue a step's frames; the oldest are dropped beyond max_frames (a viewer that cannot keep up)."""
         for f in frames:
-            at = apex_time + f.t / real_time_factor
-            self._q.append((at, at, f, step))
+            self._q.append((apex_time + f.t / real_time_factor, f, step))
         if len(self._q) > self.max_frames:
             self.dropped += len(self._q) - self.max_frames
             del self._q[: len(self._q) - self.max_frames]
@@ -91,6 +90,6 @@ class FrameQueue:
         k = 0
         while k < len(self._q) and self._q[k][0] <= now:
             k += 1
-        out = [(phys, f, step) for _, phys, f, step in self._q[:k]]
+        out = self._q[:k]
         del self._q[:k]
         return out
