@@ -73,3 +73,22 @@ def add_params(p: argparse.ArgumentParser) -> None:
     p.add_argument("--leg-length", dest="leg_length", type=float, help="leg rest length l0, m")
     p.add_argument("--stiffness", type=float, help="nominal leg stiffness k, N/m")
     p.add_argument("--gravity", type=float, help="gravity, m/s^2")
+
+
+def add_engine_options(p: argparse.ArgumentParser) -> None:
+    """Add --scheduler and --workers (where the verb's parallel work runs: slip_core.sweeps.engine)."""
+    p.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                   help="run on this existing Dask cluster (every worker needs the same slip_core installed); "
+                        "default: a local cluster started and closed by the command")
+    p.add_argument("--workers", type=int, help="local cluster: worker processes (default: one per core)")
+
+
+def engine_from(args: argparse.Namespace):
+    """Return the sweeps Engine the --scheduler/--workers options ask for."""
+    from ..sweeps.engine import Engine
+
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise CliError(f"--workers {args.workers}: expected 1..256")
+    if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
+        raise CliError(f"--scheduler {args.scheduler!r}: expected an address like tcp://HOST:8786")
+    return Engine(scheduler=args.scheduler, workers=args.workers)

@@ -166,7 +166,7 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
         # the controller must come up (or refuse) before the simulator gives up waiting for it
         t_end = time.monotonic() + opts.get("timeout", 600.0)
         last = -1
-        from ..learning.progress import progress as progress_bar  # the demo's bar: not on the nodes' path
+        from ..sweeps.progress import progress as progress_bar  # the demo's bar: not on the nodes' path
 
         with progress_bar(total=opts["steps"], desc=f"demo {opts['controller']}", unit="step",
                           enabled=progress) as bar:

@@ -28,8 +28,8 @@ from ..control.deadbeat3d import Deadbeat3D
 from ..numerics.newton import NEWTON_TOL
 from ..physics.maps import CONTROL_NAMES
 from ..physics.params import PAPER_2D, SlipParams
+from ..sweeps.engine import parallel_map
 from .datasets import sobol_design
-from .parallel import parallel_map
 
 #: The 2D law's grid of apex states (vx m/s, z m).
 GRID_VX = np.round(np.arange(0.25, 5.5001, 0.125), 10)

@@ -195,7 +195,7 @@ def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> 
     import multiprocessing
     import socket
 
-    from ..learning.progress import progress as tqdm
+    from ..sweeps.progress import progress as tqdm
 
     gaps = []
     t0 = last = time.perf_counter()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..control.deadbeat3d import Deadbeat3D
-from ..learning.parallel import parallel_map
+from ..sweeps.engine import parallel_map
 
 
 def _domain_row(args) -> np.ndarray:

@@ -8,88 +8,24 @@ regulator's fixed point after step 5.  Initial conditions are spread over the co
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..artifacts.bundle import ModelBundle
 from ..control.factory import make_controller
-from ..learning.parallel import parallel_map
-from ..physics.failures import Failure
-from ..physics.maps import step
+from ..control.rollout import Rollout, rollout
 from ..physics.params import PAPER_2D, PAPER_VX, PAPER_Z, SlipParams
+from ..sweeps.engine import Engine, parallel_map
 
 PAPER_STABILISED = {"dlqr": 48.89, "nlqr-p2": 91.11, "nlqr-gp": 82.22, "nlqr-nn": 93.0, "nlqr-exact": 96.67}
-N_STEPS = 5
-CONVERGED_TOL = 0.01
-#: Solve budget per step in the offline evaluation: the apex-to-touchdown time at the fixed point.
-DEFAULT_BUDGET = 0.1416
-
-
-@dataclass
-class Rollout:
-    """One initial condition under one controller: per-step states, commands and timings."""
-
-    controller: str
-    initial: tuple[float, float]
-    states: list  # apex states (vx, z), including the initial one
-    commands: list  # (theta, phi, k_c, k_d) per step
-    costs: list
-    solve_times: list  # s
-    deadlines: list  # s, apex-to-touchdown time per step
-    fallbacks: list
-    failure: str  # Failure name, NONE when all steps succeeded
-    presolved: list = field(default_factory=list)  # per step: answered from a pre-solve
-
-    @property
-    def stabilized(self) -> bool:
-        """Return True when all steps succeeded."""
-        return self.failure == Failure.NONE.name
-
-    def converged(self, x_star: np.ndarray, tol: float = CONVERGED_TOL) -> bool:
-        """Return True when the final apex is within tol (relative, per component) of x_star."""
-        if not self.stabilized:
-            return False
-        x = np.asarray(self.states[-1])
-        return bool(np.all(np.abs(x - x_star) <= tol * np.abs(x_star)))
-
-    def steps_to_converge(self, x_star: np.ndarray, tol: float = CONVERGED_TOL) -> int | None:
-        """Return the first step after which the apex stays within tol of x_star, or None."""
-        for k in range(1, len(self.states)):
-            if all(np.all(np.abs(np.asarray(s) - x_star) <= tol * np.abs(x_star)) for s in self.states[k:]):
-                return k if self.stabilized else None
-        return None
-
-
-def rollout(ctl, x0: tuple[float, float], params: SlipParams, n_steps: int = N_STEPS,
-            budget: float = DEFAULT_BUDGET) -> Rollout:
-    """Return the rollout of n_steps exact steps from x0 with the controller in the loop."""
-    ctl.reset()
-    x = np.array(x0, dtype=float)
-    r = Rollout(ctl.name, (float(x0[0]), float(x0[1])), [x.tolist()], [], [], [], [], [], Failure.NONE.name)
-    for _ in range(n_steps):
-        cmd = ctl.solve(x, budget)
-        r.presolved.append(cmd.reason.startswith("pre-solved"))
-        if hasattr(ctl, "prepare"):  # pre-solving: for the apex this command predicts, before it comes
-            ctl.prepare(cmd)
-        r.commands.append(list(cmd.control()))
-        r.costs.append(cmd.predicted_cost)
-        r.solve_times.append(cmd.solve_time)
-        r.fallbacks.append(cmd.fallback)
-        res = step(x, cmd.control(), params)
-        r.deadlines.append(res.t_touchdown)
-        if not res.success:
-            r.failure = res.failure.name
-            break
-        x = res.apex_2d
-        r.states.append(x.tolist())
-    return r
 
 
 _WORKER: dict = {}
 
 
-def _init_worker(names, models_dir, params_dict, enforce_touchdown, presolve=False):
+def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, presolve=False):
     params = SlipParams.from_dict(params_dict)
+    models_dir = bundle.unpack()
     _WORKER["params"] = params
     _WORKER["ctl"] = {n: make_controller(n, models_dir, params, enforce_touchdown=enforce_touchdown, presolve=presolve)
                       for n in names}
@@ -107,16 +43,16 @@ def initial_conditions() -> list[tuple[float, float]]:
 
 def evaluate(names: list[str], models_dir: str, params: SlipParams = PAPER_2D, progress: bool = True,
              workers: int | None = None, enforce_touchdown: bool = True,
-             presolve: bool = False) -> dict[str, list[Rollout]]:
-    """Return {controller: rollouts over the 90 initial conditions}, run in parallel."""
+             presolve: bool = False, engine: Engine | None = None) -> dict[str, list[Rollout]]:
+    """Return {controller: rollouts over the 90 initial conditions}, run on the engine's workers."""
     for n in names:  # fail fast, in this process, on an unknown name or a bad model file
         make_controller(n, models_dir, params)
     ics = initial_conditions()
     jobs = [(n, x0) for n in names for x0 in ics]
     out: dict[str, list[Rollout]] = {n: [] for n in names}
-    init = (names, models_dir, params.to_dict(), enforce_touchdown, presolve)
+    init = (names, ModelBundle.from_dir(models_dir), params.to_dict(), enforce_touchdown, presolve)
     for r in parallel_map(_run_ic, jobs, desc="evaluating", unit="run", progress=progress, workers=workers,
-                          initializer=_init_worker, initargs=init, chunksize=5):
+                          engine=engine, initializer=_init_worker, initargs=init, chunksize=5):
         out[r.controller].append(r)
     return out
 

@@ -1,0 +1,71 @@
+"""``slip sweep``: basins of attraction and deadbeat domains on the Dask engine, into Zarr stores."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from .common import CliError, add_engine_options, emit, engine_from
+
+DEFAULT_BASIN_CONTROLLERS = "dlqr,nlqr-p2,nlqr-exact,deadbeat"
+
+
+def cmd_basin(args: argparse.Namespace) -> None:
+    """Run or resume a basin sweep; print the per-controller table (or --json); --plot writes PNGs."""
+    from ..artifacts.files import default_models_dir
+    from ..reports.basin import plot_basins
+    from ..sweeps.basin import Axis, BasinSpec, run_basin
+    from ..sweeps.engine import EngineError
+    from ..sweeps.store import SweepStore
+
+    try:
+        spec = BasinSpec(tuple(c.strip() for c in args.controllers.split(",") if c.strip()),
+                         Axis.parse(args.vx, "vx"), Axis.parse(args.z, "z"), steps=args.steps, chunk=args.chunk,
+                         enforce_touchdown=not args.bounds_only)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    engine = engine_from(args)
+    try:
+        doc = run_basin(spec, args.models_dir or default_models_dir(), args.out, engine=engine, resume=args.resume,
+                        progress=not args.json)
+    except EngineError as e:
+        raise CliError(str(e)) from None
+    if args.plot:
+        doc["plots"] = plot_basins(SweepStore.read(args.out), args.plot)
+
+    def text(d):
+        r = d["run"]
+        lines = [f"basin over {d['grid'][0]} x {d['grid'][1]} states, {d['steps']} steps "
+                 f"({r['tasks_run']} tasks run, {r['tasks_skipped']} already in {r['store']}, {r['seconds']:.1f} s)",
+                 f"{'controller':12s} {'stabilised':>10s} {'converged':>9s} {'area':>12s} {'steps to x*':>11s}"]
+        for c, s in d["controllers"].items():
+            ms = s["mean_steps_to_converge"]
+            lines.append(f"{c:12s} {s['stabilized_pct']:9.2f}% {s['converged_pct']:8.2f}% "
+                         f"{s['basin_area']:8.4f} m²/s {ms if math.isfinite(ms) else float('nan'):11.2f}")
+        lines.append(f"(area: converged share x the box's {d['box_area']:.3f} m²/s; converged: within 1 % of x* "
+                     "after the last step)")
+        if d.get("plots"):
+            lines.append("wrote " + ", ".join(d["plots"]))
+        return "\n".join(lines)
+
+    emit(args, doc, text)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the sweep verb and its basin and domain sub-verbs."""
+    p = sub.add_parser("sweep", help="basins of attraction and deadbeat domains on Dask (Zarr results, --resume)")
+    ss = p.add_subparsers(dest="sweep", metavar="SWEEP", required=True)
+    b = ss.add_parser("basin", help="which initial apexes (vx, z) each 2D controller recovers from")
+    b.add_argument("--controllers", default=DEFAULT_BASIN_CONTROLLERS)
+    b.add_argument("--vx", default="0.5:5:200", metavar="LO:HI:N", help="initial apex speeds, m/s")
+    b.add_argument("--z", default="0.95:1.15:200", metavar="LO:HI:N", help="initial apex heights, m")
+    b.add_argument("--steps", type=int, default=10, help="steps per initial state")
+    b.add_argument("--chunk", type=int, default=400, help="states per task (one Zarr chunk each)")
+    b.add_argument("--bounds-only", action="store_true", help="the paper's box-only constraint set")
+    b.add_argument("--models-dir", help="models directory (default: $SLIP_MODELS or ./models)")
+    b.add_argument("--out", default="out/basin.zarr", help="the Zarr store of the results")
+    b.add_argument("--resume", action="store_true", help="compute only the tasks missing from --out")
+    b.add_argument("--plot", metavar="DIR", help="write basin-<controller>.png into DIR")
+    add_engine_options(b)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(fn=cmd_basin)

@@ -1,0 +1,1 @@
+"""Sweeps: the Dask engine every parallel map goes through, Zarr result stores, basins and deadbeat domains."""
