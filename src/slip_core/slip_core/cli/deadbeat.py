@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 
-from .common import CliError, emit
+from .common import CliError, add_engine_options, emit, engine_from
 
 NAMES = ("x", "vx", "y", "vy", "z")
 
@@ -93,7 +93,8 @@ def cmd_domain(args: argparse.Namespace) -> None:
         bound = PERTURBATION_BOUND[name]
         if not (math.isfinite(lo) and math.isfinite(hi) and -bound <= lo < hi <= bound):
             raise CliError(f"--{name}-range {lo:g} {hi:g}: expected LO < HI within [-{bound:g}, {bound:g}] m")
-    res = domain_map(args.synergy, args.criteria, args.x_range, args.y_range, args.n, progress=not args.json)
+    res = domain_map(args.synergy, args.criteria, args.x_range, args.y_range, args.n, progress=not args.json,
+                     engine=engine_from(args))
     os.makedirs(args.out, exist_ok=True)
     npz = os.path.join(args.out, f"deadbeat_domain_{args.synergy}.npz")
     np.savez(npz, **{k: v for k, v in res.items() if isinstance(v, np.ndarray)})
@@ -126,5 +127,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--y-range", type=float, nargs=2, default=(-0.6, 0.6), metavar=("LO", "HI"))
     p.add_argument("--n", type=int, default=41, help="grid points per axis")
     p.add_argument("--out", default="out/deadbeat")
+    add_engine_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_domain)

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..physics.params import PAPER_THETA0
 from . import animate, bag, deadbeat, eval, models, run, sweep
-from .common import CliError, OneLineParser, add_params, emit, params_from
+from .common import CliError, OneLineParser, add_engine_options, add_params, emit, engine_from, params_from
 
 
 # ---------------------------------------------------------------------------------------------
@@ -116,7 +116,8 @@ def cmd_dataset(args: argparse.Namespace) -> None:
     from ..physics.failures import Failure
 
     p = params_from(args)
-    ds = paper_dataset(p, progress=not args.json)
+    with engine_from(args) as engine:
+        ds = paper_dataset(p, progress=not args.json, engine=engine)
     ds.save(args.out)
     counts = Counter(Failure(int(c)).name for c in ds.codes)
     d = {"path": args.out, "inputs": int(ds.codes.size), "successes": int(ds.success.sum()),
@@ -195,6 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/paper_grid.npz")
     add_params(p)
     p.add_argument("--json", action="store_true")
+    add_engine_options(p)
     p.set_defaults(fn=cmd_dataset, model="2d")
 
     p = sub.add_parser("bench", help="benchmarks with percentiles and baselines")
@@ -232,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as e:
         print(f"slip {args.verb}: error: {e}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError) as e:
+    except (ValueError, FileNotFoundError, PermissionError, IsADirectoryError, ConnectionError) as e:
         print(f"slip {args.verb}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

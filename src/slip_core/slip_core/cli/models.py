@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..artifacts.files import default_models_dir
-from .common import CliError, emit
+from .common import CliError, add_engine_options, emit, engine_from
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -22,18 +22,22 @@ def cmd_train(args: argparse.Namespace) -> None:
         bad = [n for n in names if n not in known]
         if bad:
             raise CliError(f"unknown model(s) {bad}; known: {sorted(known)}")
-        try:
-            entries = train(tuple(known[n] for n in names), out, PAPER_2D, seed=args.seed,
-                            progress=not args.json, dataset_path=args.dataset)
-        except ModelFileError as e:
-            raise CliError(str(e)) from None
-        result["models"] = {n: {"file": e["file"], "sha256": e["sha256"], "metrics_test": e["metrics_test"],
-                                "n_train": e["n_train"], "fit_seconds": e["fit_seconds"]} for n, e in entries.items()}
-        result["paper_comparison"] = paper_accuracy_table(entries)
-    if args.deadbeat or args.deadbeat_only:
-        from ..learning.laws import train_deadbeat_law
+    engine = engine_from(args)
+    with engine.session():
+        if not args.deadbeat_only:
+            try:
+                entries = train(tuple(known[n] for n in names), out, PAPER_2D, seed=args.seed,
+                                progress=not args.json, dataset_path=args.dataset, engine=engine)
+            except ModelFileError as e:
+                raise CliError(str(e)) from None
+            result["models"] = {n: {"file": e["file"], "sha256": e["sha256"], "metrics_test": e["metrics_test"],
+                                    "n_train": e["n_train"], "fit_seconds": e["fit_seconds"]}
+                                for n, e in entries.items()}
+            result["paper_comparison"] = paper_accuracy_table(entries)
+        if args.deadbeat or args.deadbeat_only:
+            from ..learning.laws import train_deadbeat_law
 
-        result["deadbeat"] = train_deadbeat_law(out, model=args.model, progress=not args.json)
+            result["deadbeat"] = train_deadbeat_law(out, model=args.model, progress=not args.json, engine=engine)
 
     def text(d):
         lines = [f"models written to {d['models_dir']}"]
@@ -91,6 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--deadbeat", action="store_true", help="also tabulate the deadbeat law")
     p.add_argument("--deadbeat-only", action="store_true", help="only tabulate the deadbeat law")
     p.add_argument("--model", choices=("2d", "3d"), default="2d", help="deadbeat law for the 2D or 3D model")
+    add_engine_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_train)
 

@@ -51,6 +51,56 @@ def cmd_basin(args: argparse.Namespace) -> None:
     emit(args, doc, text)
 
 
+def cmd_domain(args: argparse.Namespace) -> None:
+    """Run or resume an N-D domain sweep of the 3D two-step deadbeat law; --plot writes the 2D slices."""
+    from ..reports.domain import plot_domain_slices
+    from ..sweeps.domain import DEFAULT_RANGES, DomainSpec, run_domain
+    from ..sweeps.engine import EngineError
+    from ..sweeps.store import SweepStore
+
+    if args.model != "3d":
+        raise CliError("--model 2d: the 2D law is a table over (vx, z); see `slip models` for its domain")
+    axes = tuple(a.strip() for a in args.axes.split(",") if a.strip())
+    ranges = dict(DEFAULT_RANGES)
+    for item in args.range or []:
+        name, _, val = item.partition("=")
+        lo, _, hi = val.partition(":")
+        try:
+            ranges[name] = (float(lo), float(hi))
+        except ValueError:
+            raise CliError(f"--range {item!r}: expected NAME=LO:HI, e.g. x=-1:1") from None
+        if name not in axes:
+            raise CliError(f"--range {item!r}: {name!r} is not one of --axes {args.axes}")
+    try:
+        grid = tuple(int(g) for g in args.grid.lower().split("x"))
+    except ValueError:
+        raise CliError(f"--grid {args.grid!r}: expected sizes like 31x31x11") from None
+    try:
+        spec = DomainSpec(args.synergy, args.criteria, axes, tuple(ranges.get(a, (0.0, 0.0)) for a in axes), grid,
+                          chunk=args.chunk)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    try:
+        doc = run_domain(spec, args.out, engine=engine_from(args), resume=args.resume, progress=not args.json)
+    except EngineError as e:
+        raise CliError(str(e)) from None
+    if args.plot:
+        doc["plots"] = plot_domain_slices(SweepStore.read(args.out), args.plot)
+
+    def text(d):
+        r = d["run"]
+        lines = [f"domain of {d['synergy']} ({d['criteria']}) over {' x '.join(map(str, d['grid']))} points of "
+                 f"({', '.join(d['axes'])}): {d['in_domain']} of {d['points']} admit a law",
+                 f"  {d['from_reference']} by continuation from the reference, {d['from_neighbours']} more from solved "
+                 f"neighbours in {d['waves']} waves ({r['edges_tried']} edges tried, {r['seconds']:.1f} s, "
+                 f"{r['store']})"]
+        if d.get("plots"):
+            lines.append("wrote " + ", ".join(d["plots"]))
+        return "\n".join(lines)
+
+    emit(args, doc, text)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the sweep verb and its basin and domain sub-verbs."""
     p = sub.add_parser("sweep", help="basins of attraction and deadbeat domains on Dask (Zarr results, --resume)")
@@ -69,3 +119,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_engine_options(b)
     b.add_argument("--json", action="store_true")
     b.set_defaults(fn=cmd_basin)
+
+    d = ss.add_parser("domain", help="where the 3D two-step deadbeat law exists, in N dimensions (Figs. 7, 9)")
+    d.add_argument("--model", choices=("2d", "3d"), default="3d")
+    d.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1s")
+    d.add_argument("--criteria", choices=("trajectory", "path", "compass"), default="trajectory")
+    d.add_argument("--axes", default="x,y", help="perturbed apex components, comma-separated (x, vx, y, vy, z)")
+    d.add_argument("--grid", default="31x31", help="points per axis, e.g. 31x31x11")
+    d.add_argument("--range", action="append", metavar="NAME=LO:HI",
+                   help="an axis's perturbation range (m or m/s); defaults x=-1:1 y=-0.6:0.6 vx=-0.5:0.5 "
+                        "vy=-0.5:0.5 z=-0.03:0.1")
+    d.add_argument("--chunk", type=int, default=64, help="points per task")
+    d.add_argument("--out", default="out/domain.zarr", help="the Zarr store of the results")
+    d.add_argument("--resume", action="store_true", help="compute only what is missing from --out")
+    d.add_argument("--plot", metavar="DIR", help="write one PNG per pair of axes into DIR")
+    add_engine_options(d)
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(fn=cmd_domain)

@@ -117,11 +117,14 @@ class Deadbeat3D:
         return out, ok
 
     def solve(self, x0, synergy: str = "E1", criteria: str = "trajectory", step_index: int = 0,
-              budget: float = math.inf, guess: np.ndarray | None = None, max_polish: int = 8) -> Schedule:
+              budget: float = math.inf, guess: np.ndarray | None = None, max_polish: int = 8,
+              start: tuple[np.ndarray, np.ndarray] | None = None) -> Schedule:
         """Return the schedule correcting apex x0 (at reference step step_index) onto the reference.
 
         With ``guess`` (first-step controls, e.g. from the tabulated law) Newton starts there at x0
         and runs at most max_polish iterations instead of the continuation from the reference.
+        With ``start`` = (apex, its N x 4 schedule), already solved, the continuation runs from that
+        apex instead of the reference (the paper's mesh exploration, one neighbour to the next).
         """
         t0 = time.perf_counter()
         key = (synergy, criteria)
@@ -185,7 +188,10 @@ class Deadbeat3D:
             if v is not None and res >= 1e-10:
                 v = None
         else:
-            # continuation from the reference apex of the same step to the perturbed one
+            # continuation to the perturbed apex: from the reference apex of the same step, or a solved neighbour
+            if start is not None:
+                ref_x = np.asarray(start[0], dtype=float)
+                v0 = np.asarray(start[1], dtype=float).ravel()[free] / scale[free]
             v, it, st, res, why = newton_continuation(residual_jac, ref_x, v0, x0, tol=1e-10, max_iter=8,
                                                       budget=budget)
         dt = time.perf_counter() - t0

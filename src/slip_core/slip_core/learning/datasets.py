@@ -14,11 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import qmc
-from tqdm import tqdm
 
 from ..artifacts.files import atomic_write
 from ..physics.maps import CONTROL_NAMES, expand_controls, step_batch
 from ..physics.params import PAPER_VX, PAPER_Z, SlipParams
+from ..sweeps.engine import Engine
 
 #: The paper's grid: vx 0.5..5 by 0.5, z 0.95..1.15 by 0.025, theta 5..60 deg by 5 deg.
 PAPER_THETA_DEG = np.arange(5.0, 60.0001, 5.0)
@@ -103,8 +103,9 @@ def simulate(
     design: str,
     progress: bool = True,
     chunk: int = 4096,
+    engine: Engine | None = None,
 ) -> Dataset:
-    """Return the dataset of one exact step for every row (parallel over cores, progress bar)."""
+    """Return the dataset of one exact step for every row, chunks of rows on the engine's workers (progress bar)."""
     states = np.atleast_2d(np.asarray(states, dtype=float))
     controls = np.atleast_2d(np.asarray(controls, dtype=float))
     full = expand_controls(controls, control_names, params)
@@ -113,19 +114,29 @@ def simulate(
     nxt = np.full((n, d), np.nan)
     codes = np.empty(n, dtype=np.int64)
     idx = [1, 4] if d == 2 else list(range(5))
-    with tqdm(total=n, desc=f"simulating {design}", unit="step", disable=not progress, leave=False) as bar:
-        for a in range(0, n, chunk):
-            b = min(n, a + chunk)
-            res = step_batch(states[a:b], full[a:b], params, parallel=True)
-            codes[a:b] = res.codes
-            ok = res.codes == 0
-            nxt[a:b][ok] = res.apex[ok][:, idx]
-            bar.update(b - a)
+    bounds = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
+
+    def done(i, res):
+        a, b = bounds[i]
+        codes[a:b] = res[0]
+        ok = res[0] == 0
+        nxt[a:b][ok] = res[1][ok][:, idx]
+
+    (engine or Engine()).run(step_rows, [(states[a:b], full[a:b]) for a, b in bounds], context=params,
+                             sizes=[b - a for a, b in bounds], desc=f"simulating {design}", unit="step",
+                             progress=progress, on_done=done)
     names = ("vx", "z") if d == 2 else ("x", "vx", "y", "vy", "z")
     return Dataset(states, controls, nxt, codes, names, tuple(control_names), params, design)
 
 
-def sprinter_dataset(params: SlipParams, n_log2: int, seed: int, progress: bool = True) -> Dataset:
+def step_rows(params: SlipParams, states: np.ndarray, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (failure codes, next apexes (N, 5)) of one exact step per row, in this (single-threaded) worker."""
+    res = step_batch(states, controls, params, parallel=False)
+    return res.codes, res.apex
+
+
+def sprinter_dataset(params: SlipParams, n_log2: int, seed: int, progress: bool = True,
+                     engine: Engine | None = None) -> Dataset:
     """Return a Sobol dataset of the 3D map around the sprinter gait, translation-invariant form.
 
     Inputs: apex (vx, vy, z) at x = y = 0 and controls (theta, phi, k_c, k_d); outputs: the next
@@ -141,15 +152,15 @@ def sprinter_dataset(params: SlipParams, n_log2: int, seed: int, progress: bool 
                        [0.75 * k, 1.3 * k], [0.75 * k, 1.3 * k]])
     pts = sobol_design(bounds, 2**n_log2, seed)
     states = np.column_stack([np.zeros(len(pts)), pts[:, 0], np.zeros(len(pts)), pts[:, 1], pts[:, 2]])
-    full = simulate(states, pts[:, 3:], CONTROL_NAMES, params, "sobol-3d", progress=progress)
+    full = simulate(states, pts[:, 3:], CONTROL_NAMES, params, "sobol-3d", progress=progress, engine=engine)
     return Dataset(pts[:, :3], pts[:, 3:], full.next_states, full.codes, ("vx", "vy", "z"), CONTROL_NAMES, params,
                    "sobol-3d", ("dx", "vx", "dy", "vy", "z"))
 
 
-def paper_dataset(params: SlipParams, progress: bool = True) -> Dataset:
+def paper_dataset(params: SlipParams, progress: bool = True, engine: Engine | None = None) -> Dataset:
     """Return the paper's 1080-point grid dataset (paper: 164 successful steps)."""
     s, c = paper_grid()
-    return simulate(s, c, ("touchdown_angle",), params, "paper-grid", progress=progress, chunk=128)
+    return simulate(s, c, ("touchdown_angle",), params, "paper-grid", progress=progress, chunk=128, engine=engine)
 
 
 __all__ = ["Dataset", "paper_grid", "paper_dataset", "simulate", "sobol_design", "CONTROL_NAMES"]

@@ -28,7 +28,7 @@ from ..control.deadbeat3d import Deadbeat3D
 from ..numerics.newton import NEWTON_TOL
 from ..physics.maps import CONTROL_NAMES
 from ..physics.params import PAPER_2D, SlipParams
-from ..sweeps.engine import parallel_map
+from ..sweeps.engine import Engine, parallel_map
 from .datasets import sobol_design
 
 #: The 2D law's grid of apex states (vx m/s, z m).
@@ -48,23 +48,25 @@ def _solve_row(args) -> np.ndarray:
 
 
 def tabulate_law_2d(params: SlipParams = PAPER_2D, parameterisation: str = "synergy", progress: bool = True,
-                    workers: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    workers: int | None = None,
+                    engine: Engine | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return (vx grid, z grid, controls (n_vx, n_z, 4) in rad and N/m) of the law, NaN where no law exists."""
     jobs = [(vx, GRID_Z, params, parameterisation) for vx in GRID_VX]
-    rows = parallel_map(_solve_row, jobs, desc="deadbeat law", unit="row", progress=progress, workers=workers)
+    rows = parallel_map(_solve_row, jobs, desc="deadbeat law", unit="row", progress=progress, workers=workers,
+                        engine=engine)
     return GRID_VX.copy(), GRID_Z.copy(), np.stack(rows)
 
 
-def train_deadbeat_law(models_dir: str, model: str = "2d", progress: bool = True) -> dict:
+def train_deadbeat_law(models_dir: str, model: str = "2d", progress: bool = True, engine: Engine | None = None) -> dict:
     """Tabulate the deadbeat law, write it to models_dir and the manifest; return its entry."""
     if model == "3d":
-        return train_deadbeat_law_3d(models_dir, progress=progress)
+        return train_deadbeat_law_3d(models_dir, progress=progress, engine=engine)
     if model != "2d":
         raise ValueError(f"model must be 2d or 3d, got {model!r}")
     params = PAPER_2D
     db = Deadbeat2D(params)
     t0 = time.perf_counter()
-    gvx, gz, table = tabulate_law_2d(params, progress=progress)
+    gvx, gz, table = tabulate_law_2d(params, progress=progress, engine=engine)
     header = {"format": LAW_FORMAT, "kind": LAW_KIND_2D, "model": "2d", "params": params.to_dict(),
               "x_star": db.x_star.tolist(), "theta_star": db.theta_star, "parameterisation": "synergy",
               "state_names": ["vx", "z"], "stiffness_bounds": list(STIFFNESS_BOUNDS),
@@ -99,13 +101,13 @@ def _solve_samples(args):
 
 
 def train_deadbeat_law_3d(models_dir: str, synergy: str = "E1s", n_log2: int = 10, seed: int = 0,
-                          progress: bool = True) -> dict:
+                          progress: bool = True, engine: Engine | None = None) -> dict:
     """Sample the first-step policy over LAW_BOX, fit a cubic per control, write it; return its manifest entry."""
     t0 = time.perf_counter()
     deltas = sobol_design(LAW_BOX, 2**n_log2, seed)
     chunks = np.array_split(deltas, 32)
     rows = parallel_map(_solve_samples, [(synergy, c) for c in chunks], desc=f"deadbeat 3d law ({synergy}, path)",
-                        unit="chunk", progress=progress)
+                        unit="chunk", progress=progress, engine=engine)
     u = np.vstack(rows)
     ok = np.all(np.isfinite(u), axis=1)
     if ok.sum() < 100:

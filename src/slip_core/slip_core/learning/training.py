@@ -16,6 +16,7 @@ import numpy as np
 
 from ..artifacts.manifest import update_manifest
 from ..physics.params import PAPER_2D, SPRINTER_3D, ControlBounds, SlipParams
+from ..sweeps.engine import Engine
 from .datasets import Dataset, paper_dataset, simulate, sobol_design, sprinter_dataset
 from .estimators import fit_surrogate
 
@@ -50,20 +51,20 @@ SOBOL_3D_LOG2 = 12
 SOBOL_KD_LOG2 = 12
 
 
-def make_dataset(design: str, params: SlipParams, seed: int, progress: bool = True) -> Dataset:
+def make_dataset(design: str, params: SlipParams, seed: int, progress: bool = True,
+                 engine: Engine | None = None) -> Dataset:
     """Return the simulated dataset of a design name."""
     if design == "paper-grid":
-        return paper_dataset(params, progress=progress)
+        return paper_dataset(params, progress=progress, engine=engine)
     if design == "sobol-kd":
         b = ControlBounds()
         bounds = np.array([[0.5, 5.0], [0.95 * params.leg_length, 1.15 * params.leg_length],
                            list(b.touchdown_angle), list(b.stiffness_decompression)])
         pts = sobol_design(bounds, 2**SOBOL_KD_LOG2, seed)
         return simulate(pts[:, :2], pts[:, 2:], ("touchdown_angle", "stiffness_decompression"), params,
-                        "sobol-kd", progress=progress)
+                        "sobol-kd", progress=progress, engine=engine)
     if design == "sobol-3d":
-
-        return sprinter_dataset(SPRINTER_3D, SOBOL_3D_LOG2, seed, progress=progress)
+        return sprinter_dataset(SPRINTER_3D, SOBOL_3D_LOG2, seed, progress=progress, engine=engine)
     raise ValueError(f"unknown design {design!r}; known: paper-grid, sobol-kd, sobol-3d")
 
 
@@ -94,6 +95,7 @@ def train(
     seed: int = 0,
     progress: bool = True,
     dataset_path: str | None = None,
+    engine: Engine | None = None,
 ) -> dict:
     """Train the given specs, write their files and the manifest; return {name: manifest entry}."""
     from tqdm import tqdm
@@ -109,7 +111,7 @@ def train(
     with tqdm(total=len(specs), desc="training", unit="model", disable=not progress) as bar:
         for spec in specs:
             if spec.design not in datasets:
-                datasets[spec.design] = make_dataset(spec.design, params, seed, progress)
+                datasets[spec.design] = make_dataset(spec.design, params, seed, progress, engine)
             ds = datasets[spec.design]
             ok = np.flatnonzero(ds.success)
             if ok.size == 0:

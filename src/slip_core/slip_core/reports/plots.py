@@ -133,9 +133,11 @@ def plot_domain(res: dict, path: str) -> str:
     im = ax.pcolormesh(res["x"], res["y"], d, cmap=cmap, shading="nearest")
     fig.colorbar(im, ax=ax, label="2-norm to the reference after step 1 (0 = one-step correction)")
     ax.plot(0, 0, "k*", ms=12)
-    ax.set_xlabel("initial in-line perturbation x (m)")
-    ax.set_ylabel("initial lateral perturbation y (m)")
-    ax.set_title(f"domain of the two-step deadbeat law, synergies {res['synergy']} (white: no law)")
+    ax.set_xlabel(res.get("x_label", "initial in-line perturbation x (m)"))
+    ax.set_ylabel(res.get("y_label", "initial lateral perturbation y (m)"))
+    note = f"\n{res['note']}" if res.get("note") else ""
+    ax.set_title(f"domain of the two-step deadbeat law, synergies {res['synergy']} (white: no law){note}",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -26,7 +26,7 @@ from .progress import progress as progress_bar
 DASK_LOG_LEVEL = logging.ERROR
 
 
-class EngineError(RuntimeError):
+class EngineError(ConnectionError):
     """The cluster could not be reached or runs other code than the client."""
 
 
@@ -89,8 +89,9 @@ class Engine:
                 raise EngineError(f"cannot reach the Dask scheduler at {self.scheduler} ({e})") from None
             self._check_workers()
             return
+        # the scheduler always serves HTTP (health, metrics): on a free port, so two sweeps never collide
         self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                     dashboard_address=None, silence_logs=DASK_LOG_LEVEL)
+                                     dashboard_address=":0", silence_logs=DASK_LOG_LEVEL)
         self._client = Client(self._cluster)
 
     def close(self) -> None:
