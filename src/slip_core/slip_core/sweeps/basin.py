@@ -129,15 +129,16 @@ def run_basin(spec: BasinSpec, models_dir: str, out: str, engine: Engine | None 
         make_controller(c, models_dir, spec.params, enforce_touchdown=spec.enforce_touchdown)
     doc = {"kind": "basin", **spec.to_dict(), "n_states": spec.n_states, "code_version": code_version(),
            "model_hashes": bundle.model_hashes(), "x_star": paper_regulator(spec.params).x0.tolist()}
-    store = SweepStore.open(out, doc, spec.controllers, BASIN_ARRAYS, resume=resume)
-    tasks = [(c, i) for c in spec.controllers for i in store.missing(c)]
-    skipped = len(spec.controllers) * store.n_chunks - len(tasks)
-    t0 = time.perf_counter()
     engine = engine or Engine()
-    engine.run(basin_chunk, tasks, context=(bundle, spec),
-               sizes=[store.bounds(i)[1] - store.bounds(i)[0] for _, i in tasks],
-               desc="basin", unit="state", progress=progress,
-               on_done=lambda k, values: store.write(tasks[k][0], tasks[k][1], values))
+    with engine.session():  # the cluster is reached (and its code checked) before the store is touched
+        store = SweepStore.open(out, doc, spec.controllers, BASIN_ARRAYS, resume=resume)
+        tasks = [(c, i) for c in spec.controllers for i in store.missing(c)]
+        skipped = len(spec.controllers) * store.n_chunks - len(tasks)
+        t0 = time.perf_counter()
+        engine.run(basin_chunk, tasks, context=(bundle, spec),
+                   sizes=[store.bounds(i)[1] - store.bounds(i)[0] for _, i in tasks],
+                   desc="basin", unit="state", progress=progress,
+                   on_done=lambda k, values: store.write(tasks[k][0], tasks[k][1], values))
     summary = summarise_basin(store)
     summary["run"] = {"tasks_run": len(tasks), "tasks_skipped": skipped, "seconds": time.perf_counter() - t0,
                       "workers": engine.workers if engine.scheduler is None else None, "store": out}

@@ -171,10 +171,10 @@ def run_domain(spec: DomainSpec, out: str, engine: Engine | None = None, resume:
     """Run (or resume) the domain sweep into the Zarr store ``out``; return its summary."""
     doc = {"kind": "domain", **spec.to_dict(), "n_states": spec.n_points, "code_version": code_version(),
            "model": "3d"}
-    store = SweepStore.open(out, doc, ["domain"], domain_arrays(spec), resume=resume)
     engine = engine or Engine()
     t0 = time.perf_counter()
-    with engine.session():
+    with engine.session():  # the cluster is reached (and its code checked) before the store is touched
+        store = SweepStore.open(out, doc, ["domain"], domain_arrays(spec), resume=resume)
         todo = store.missing("domain")
         engine.run(reference_chunk, [(i,) for i in todo], context=spec,
                    sizes=[store.bounds(i)[1] - store.bounds(i)[0] for i in todo], desc="domain, wave 0",

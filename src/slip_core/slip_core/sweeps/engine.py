@@ -82,9 +82,10 @@ class Engine:
             return
         from dask.distributed import Client, LocalCluster
 
+        logging.getLogger("distributed").setLevel(DASK_LOG_LEVEL)
         if self.scheduler:
             try:
-                self._client = Client(self.scheduler, timeout="10s")
+                self._client = Client(self.scheduler, timeout="5s")
             except (OSError, TimeoutError) as e:
                 raise EngineError(f"cannot reach the Dask scheduler at {self.scheduler} ({e})") from None
             self._check_workers()
