@@ -37,3 +37,17 @@ python3-imageio-ffmpeg-pip:
   ubuntu:
     pip:
       packages: [imageio-ffmpeg]
+python3-dask-distributed-pip:
+  debian:
+    pip:
+      packages: [dask, distributed]
+  ubuntu:
+    pip:
+      packages: [dask, distributed]
+python3-zarr-pip:
+  debian:
+    pip:
+      packages: [zarr]
+  ubuntu:
+    pip:
+      packages: [zarr]
