@@ -120,6 +120,12 @@ class Engine:
         """Raise EngineError unless every worker imports slip_core with the client's code_version()."""
         if self.n_workers() == 0:
             raise EngineError(f"the Dask scheduler at {self.scheduler} has no workers")
+        try:  # Dask's own check: python, dask, distributed, msgpack, cloudpickle... the same everywhere
+            self.client.get_versions(check=True)
+        except ValueError as e:
+            first = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), str(e))
+            raise EngineError(f"the cluster at {self.scheduler} runs other library versions than the client "
+                              f"({first}); install ros2_ws/requirements.lock on every worker") from None
         mine = code_version()
         try:
             theirs = self.client.run(_worker_code_version)
