@@ -95,3 +95,55 @@ def test_trajectory_events_consistent(paper):
     assert legs.max() <= paper.leg_length + 1e-9
     assert legs.min() == pytest.approx(r.min_leg_length)
     np.testing.assert_allclose(tr.position[-1][[0, 2]], r.apex[[0, 4]], rtol=1e-12)
+
+
+# ---- issue 14: viscous leg damping in stance -------------------------------------------------------------
+DAMPED_CASES = [((2.5, 1.075), (0.40, 0.0, 1e4, 1e4), 40.0), ((2.04, 1.038), (0.349, 0.0, 9e3, 1.2e4), 100.0),
+                ((3.5, 1.12), (0.55, 0.0, 1.5e4, 1.1e4), 20.0), ((1.2, 1.05), (0.2, 0.0, 1e4, 1e4), 150.0),
+                ((2.0, 1.1), (0.3, 0.0, 1e4, 1.3e4), 300.0)]
+
+
+@pytest.mark.parametrize("x,u,c", DAMPED_CASES)
+def test_damped_step_matches_the_reference_and_its_energy_balance(paper, x, u, c):
+    """With c > 0 the kernel's next apex is the reference's, and the energy lost is exactly the damper's work
+    plus the spring energy the massless leg still held at lift-off (both integrated by the reference)."""
+    p = paper.with_(damping=c)
+    r = step(x, u, p)
+    e = {}
+    f, ref = reference_step((0.0, x[0], 0.0, 0.0, x[1]), u, p, energy=e)
+    assert r.success and f == Failure.NONE, (r.failure, f)
+    np.testing.assert_allclose(r.apex[[1, 4]], ref[[1, 4]], rtol=1e-8)
+    e0 = energy(x, p) + 0.0  # kinetic + potential at the apex
+    lost_ref = e0 - energy(ref, p)
+    assert e["damper_work"] > 0 and e["spring_energy_at_liftoff"] > 0
+    kc, kd = u[2], u[3]
+    switch = 0.5 * (kd - kc) * (p.leg_length - r.min_leg_length) ** 2  # stiffness switch at the bottom
+    assert lost_ref == pytest.approx(e["damper_work"] + e["spring_energy_at_liftoff"] - switch, rel=1e-7)
+    assert e0 - energy(r.apex, p) == pytest.approx(lost_ref, rel=1e-6)
+
+
+def test_damped_lift_off_comes_before_rest_length(paper):
+    """The ground cannot pull: with damping the foot leaves while the leg is still compressed."""
+    from slip_core.physics.maps import trajectory
+
+    p = paper.with_(damping=80.0)
+    t = trajectory((2.5, 1.075), 0.4, p)
+    lift = t.result.t_liftoff
+    i = np.searchsorted(t.t, lift) - 1
+    foot = np.array([*t.result.foot, 0.0])
+    leg = np.linalg.norm(t.position[i] - foot)
+    assert leg < p.leg_length - 1e-4
+    assert energy(t.result.apex, p) < energy((2.5, 1.075), p)
+
+
+def test_zero_damping_is_bit_identical_and_files_unchanged(paper):
+    """damping = 0 takes today's code path to the bit, and a parameter dict without it stays as before."""
+    assert "damping" not in paper.to_dict()
+    assert paper.with_(damping=0.0).to_dict() == paper.to_dict()
+    s, c = paper_grid()
+    a = step_batch(s, c, paper)
+    b = step_batch(s, c, paper.with_(damping=0.0))
+    assert np.array_equal(a.apex, b.apex, equal_nan=True) and np.array_equal(a.codes, b.codes)
+    d = step_batch(s, c, paper.with_(damping=1.0))
+    ok = (a.codes == 0) & (d.codes == 0)
+    assert ok.sum() > 100 and not np.array_equal(a.apex[ok], d.apex[ok])

@@ -49,25 +49,27 @@ _COLLAPSED, _NON_FINITE, _TIMEOUT = int(Failure.LEG_COLLAPSED), int(Failure.NON_
 
 
 @njit(cache=True, inline="always")
-def _acc(rx, ry, rz, w2, l0, g):
+def _acc(rx, ry, rz, vx, vy, vz, w2, cm, l0, g):
+    # leg force along r: k (l0 - l) - c dl/dt, per unit mass; with cm = c / m = 0 the damper term is an
+    # exact -0.0, so the undamped hopper's numbers are unchanged to the bit
     r = math.sqrt(rx * rx + ry * ry + rz * rz)
-    s = w2 * (l0 / r - 1.0)
+    s = w2 * (l0 / r - 1.0) - cm * ((rx * vx + ry * vy + rz * vz) / (r * r))
     return s * rx, s * ry, s * rz - g
 
 
 @njit(cache=True, nogil=True)
-def _rk4(rx, ry, rz, vx, vy, vz, h, w2, l0, g):
-    a1x, a1y, a1z = _acc(rx, ry, rz, w2, l0, g)
+def _rk4(rx, ry, rz, vx, vy, vz, h, w2, cm, l0, g):
+    a1x, a1y, a1z = _acc(rx, ry, rz, vx, vy, vz, w2, cm, l0, g)
     hh = 0.5 * h
     r2x, r2y, r2z = rx + hh * vx, ry + hh * vy, rz + hh * vz
     v2x, v2y, v2z = vx + hh * a1x, vy + hh * a1y, vz + hh * a1z
-    a2x, a2y, a2z = _acc(r2x, r2y, r2z, w2, l0, g)
+    a2x, a2y, a2z = _acc(r2x, r2y, r2z, v2x, v2y, v2z, w2, cm, l0, g)
     r3x, r3y, r3z = rx + hh * v2x, ry + hh * v2y, rz + hh * v2z
     v3x, v3y, v3z = vx + hh * a2x, vy + hh * a2y, vz + hh * a2z
-    a3x, a3y, a3z = _acc(r3x, r3y, r3z, w2, l0, g)
+    a3x, a3y, a3z = _acc(r3x, r3y, r3z, v3x, v3y, v3z, w2, cm, l0, g)
     r4x, r4y, r4z = rx + h * v3x, ry + h * v3y, rz + h * v3z
     v4x, v4y, v4z = vx + h * a3x, vy + h * a3y, vz + h * a3z
-    a4x, a4y, a4z = _acc(r4x, r4y, r4z, w2, l0, g)
+    a4x, a4y, a4z = _acc(r4x, r4y, r4z, v4x, v4y, v4z, w2, cm, l0, g)
     h6 = h / 6.0
     return (
         rx + h6 * (vx + 2.0 * v2x + 2.0 * v3x + v4x),
@@ -80,22 +82,27 @@ def _rk4(rx, ry, rz, vx, vy, vz, h, w2, l0, g):
 
 
 @njit(cache=True, inline="always")
-def _event(kind, rx, ry, rz, vx, vy, vz, l0):
+def _event(kind, rx, ry, rz, vx, vy, vz, w2, cm, l0):
     if kind == 0:  # bottom: radial velocity r . v crosses zero upward
         return rx * vx + ry * vy + rz * vz
-    return math.sqrt(rx * rx + ry * ry + rz * rz) - l0  # lift-off: |r| - l0 crosses zero upward
+    r = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if cm == 0.0:
+        return r - l0  # lift-off: |r| - l0 crosses zero upward
+    # damped lift-off: the leg force k (l0 - l) - c dl/dt falls to zero while the leg lengthens (the ground
+    # cannot pull); it comes before l = l0, where the force is already -c dl/dt < 0
+    return cm * ((rx * vx + ry * vy + rz * vz) / r) - w2 * (l0 - r)
 
 
 @njit(cache=True, nogil=True)
-def _locate(kind, rx, ry, rz, vx, vy, vz, h, g0, g1, w2, l0, g):
+def _locate(kind, rx, ry, rz, vx, vy, vz, h, g0, g1, w2, cm, l0, g):
     """Return the sub-step tau in (0, h] where the event crosses zero (Illinois method)."""
     a, fa, b, fb = 0.0, g0, h, g1
     side = 0
     tau = b
     for _ in range(60):
         tau = (a * fb - b * fa) / (fb - fa)
-        s = _rk4(rx, ry, rz, vx, vy, vz, tau, w2, l0, g)
-        ft = _event(kind, s[0], s[1], s[2], s[3], s[4], s[5], l0)
+        s = _rk4(rx, ry, rz, vx, vy, vz, tau, w2, cm, l0, g)
+        ft = _event(kind, s[0], s[1], s[2], s[3], s[4], s[5], w2, cm, l0)
         if ft == 0.0 or (b - a) < 1e-15:
             break
         if (ft < 0.0) == (fa < 0.0):
@@ -114,13 +121,14 @@ def _locate(kind, rx, ry, rz, vx, vy, vz, h, g0, g1, w2, l0, g):
 
 
 @njit(cache=True, nogil=True)
-def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
-    """Integrate stance from touchdown; return (failure code, n recorded rows).
+def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, c, collapse, out, rec):
+    """Integrate stance from touchdown with leg damping c (N s/m); return (failure code, n recorded rows).
 
     ``out[0:8]`` receives (t_bottom, t_liftoff, rx, ry, rz, vx, vy, vz, min_leg) relative to
     touchdown and the foot.  When ``rec`` has rows, (t, rx, ry, rz, vx, vy, vz) is recorded.
     """
     w2 = kc / m
+    cm = c / m
     omega = math.sqrt(max(kc, kd) / m)
     t_max = MAX_STANCE_PERIODS * 2.0 * math.pi / math.sqrt(min(kc, kd) / m)
     t = 0.0
@@ -134,7 +142,7 @@ def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
         rec[0, 1], rec[0, 2], rec[0, 3] = rx, ry, rz
         rec[0, 4], rec[0, 5], rec[0, 6] = vx, vy, vz
         nrec = 1
-    g_prev = _event(0, rx, ry, rz, vx, vy, vz, l0)
+    g_prev = _event(0, rx, ry, rz, vx, vy, vz, w2, cm, l0)
     if g_prev >= 0.0:
         return _NO_TOUCHDOWN, nrec  # the leg would lengthen at contact: no stance
     code = _NONE
@@ -143,13 +151,13 @@ def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
         leg = math.sqrt(rx * rx + ry * ry + rz * rz)
         speed = math.sqrt(vx * vx + vy * vy + vz * vz)
         h = STEP_FRACTION / max(omega, speed / leg)
-        s = _rk4(rx, ry, rz, vx, vy, vz, h, w2, l0, g)
-        g_new = _event(kind, s[0], s[1], s[2], s[3], s[4], s[5], l0)
+        s = _rk4(rx, ry, rz, vx, vy, vz, h, w2, cm, l0, g)
+        g_new = _event(kind, s[0], s[1], s[2], s[3], s[4], s[5], w2, cm, l0)
         step = h
         crossed = g_new >= 0.0
         if crossed:
-            step = _locate(kind, rx, ry, rz, vx, vy, vz, h, g_prev, g_new, w2, l0, g)
-            s = _rk4(rx, ry, rz, vx, vy, vz, step, w2, l0, g)
+            step = _locate(kind, rx, ry, rz, vx, vy, vz, h, g_prev, g_new, w2, cm, l0, g)
+            s = _rk4(rx, ry, rz, vx, vy, vz, step, w2, cm, l0, g)
         rx, ry, rz, vx, vy, vz = s
         t += step
         leg = math.sqrt(rx * rx + ry * ry + rz * rz)
@@ -174,7 +182,7 @@ def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
                 kind = 1
                 t_bottom = t
                 w2 = kd / m
-                g_prev = _event(1, rx, ry, rz, vx, vy, vz, l0)
+                g_prev = _event(1, rx, ry, rz, vx, vy, vz, w2, cm, l0)
                 if g_prev >= 0.0:  # numerically at rest length already
                     break
                 continue
@@ -189,7 +197,7 @@ def stance_kernel(rx, ry, rz, vx, vy, vz, m, l0, g, kc, kd, collapse, out, rec):
 
 
 @njit(cache=True, nogil=True)
-def step_kernel(x0, vx0, y0, vy0, z0, theta, phi, kc, kd, m, l0, g, min_apex, collapse, out, rec):
+def step_kernel(x0, vx0, y0, vy0, z0, theta, phi, kc, kd, m, l0, g, c, min_apex, collapse, out, rec):
     """One apex-to-apex step; fills ``out`` (N_OUT,) and returns the failure code (0 = ok)."""
     for i in range(N_OUT):
         out[i] = math.nan
@@ -207,7 +215,7 @@ def step_kernel(x0, vx0, y0, vy0, z0, theta, phi, kc, kd, m, l0, g, min_apex, co
     out[OUT_FOOT_X], out[OUT_FOOT_Y] = fx, fy
     sout = np.empty(9)
     code, _ = stance_kernel(
-        -l0 * st * cp, -l0 * st * sp, l0 * ct, vx0, vy0, -g * t_td, m, l0, g, kc, kd, collapse, sout, rec
+        -l0 * st * cp, -l0 * st * sp, l0 * ct, vx0, vy0, -g * t_td, m, l0, g, kc, kd, c, collapse, sout, rec
     )
     out[OUT_MIN_LEG] = sout[8]
     if code != _NONE:
@@ -237,7 +245,7 @@ def step_kernel(x0, vx0, y0, vy0, z0, theta, phi, kc, kd, m, l0, g, min_apex, co
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def step_batch(states, controls, m, l0, g, min_apex, collapse, out, codes):
+def step_batch(states, controls, m, l0, g, c, min_apex, collapse, out, codes):
     """Run ``step_kernel`` over rows of states (N, 5) and controls (N, 4) in parallel."""
     n = states.shape[0]
     for i in prange(n):
@@ -245,12 +253,12 @@ def step_batch(states, controls, m, l0, g, min_apex, collapse, out, codes):
         codes[i] = step_kernel(
             states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4],
             controls[i, 0], controls[i, 1], controls[i, 2], controls[i, 3],
-            m, l0, g, min_apex, collapse, out[i], rec,
+            m, l0, g, c, min_apex, collapse, out[i], rec,
         )
 
 
 @njit(cache=True, nogil=True)
-def step_serial(states, controls, m, l0, g, min_apex, collapse, out, codes):
+def step_serial(states, controls, m, l0, g, c, min_apex, collapse, out, codes):
     """Run ``step_kernel`` over rows in one thread (for small batches inside a solve)."""
     n = states.shape[0]
     rec = np.empty((0, 7))
@@ -258,5 +266,5 @@ def step_serial(states, controls, m, l0, g, min_apex, collapse, out, codes):
         codes[i] = step_kernel(
             states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4],
             controls[i, 0], controls[i, 1], controls[i, 2], controls[i, 3],
-            m, l0, g, min_apex, collapse, out[i], rec,
+            m, l0, g, c, min_apex, collapse, out[i], rec,
         )

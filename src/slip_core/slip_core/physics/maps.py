@@ -141,7 +141,7 @@ def step(state, control, params: SlipParams) -> StepResult:
     out = np.empty(dyn.N_OUT)
     code = dyn.step_kernel(
         s[0], s[1], s[2], s[3], s[4], c[0], c[1], c[2], c[3],
-        params.mass, params.leg_length, params.gravity,
+        params.mass, params.leg_length, params.gravity, params.damping,
         params.min_apex_height_ratio * params.leg_length, params.collapse_ratio, out, _NO_REC,
     )
     return _result(code, out)
@@ -211,7 +211,7 @@ def step_batch(states, controls, params: SlipParams, parallel: bool | None = Non
     if parallel is None:
         parallel = n >= 256
     fn = dyn.step_batch if parallel else dyn.step_serial
-    fn(s, c, params.mass, params.leg_length, params.gravity,
+    fn(s, c, params.mass, params.leg_length, params.gravity, params.damping,
        params.min_apex_height_ratio * params.leg_length, params.collapse_ratio, out, codes)
     bad = ~((np.abs(c[:, 0]) < math.pi / 2) & (c[:, 2] > 0) & (c[:, 3] > 0)) & (codes != Failure.NON_FINITE)
     codes[bad] = Failure.NON_FINITE
@@ -251,7 +251,7 @@ def trajectory(state, control, params: SlipParams, flight_samples: int = 40) -> 
         sout = np.empty(9)
         _, nrec = dyn.stance_kernel(
             -l0 * math.sin(theta) * math.cos(phi), -l0 * math.sin(theta) * math.sin(phi), l0 * math.cos(theta),
-            s[1], s[3], -g * t_td, params.mass, l0, g, kc, kd, params.collapse_ratio, sout, rec,
+            s[1], s[3], -g * t_td, params.mass, l0, g, kc, kd, params.damping, params.collapse_ratio, sout, rec,
         )
         r = rec[:nrec]
         fx, fy = res.foot

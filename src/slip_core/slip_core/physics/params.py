@@ -18,6 +18,7 @@ class SlipParams:
     gravity: float = 9.81  # m/s^2
     min_apex_height_ratio: float = 0.95  # apex below this * l0 is a failure (paper, sec. 4.4)
     collapse_ratio: float = 0.05  # leg shorter than this * l0 counts as collapsed
+    damping: float = 0.0  # N s/m, viscous leg damping in stance (0: the papers' lossless spring)
 
     def __post_init__(self) -> None:
         for name in ("mass", "leg_length", "stiffness", "gravity"):
@@ -26,10 +27,15 @@ class SlipParams:
                 raise ValueError(f"SlipParams.{name} must be a positive finite number, got {v!r}")
         if not (0.0 <= self.collapse_ratio < 1.0):
             raise ValueError(f"SlipParams.collapse_ratio must be in [0, 1), got {self.collapse_ratio!r}")
+        if not (isinstance(self.damping, (int, float)) and math.isfinite(self.damping) and self.damping >= 0):
+            raise ValueError(f"SlipParams.damping must be a finite number >= 0, got {self.damping!r}")
 
     def to_dict(self) -> dict:
-        """Return the parameters as a plain JSON-able dict."""
-        return asdict(self)
+        """Return the parameters as a plain JSON-able dict (damping only when non-zero, as files before it)."""
+        d = asdict(self)
+        if d["damping"] == 0.0:
+            del d["damping"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> SlipParams:
@@ -42,7 +48,7 @@ class SlipParams:
 
     def matches(self, other: SlipParams, rtol: float = 1e-12) -> bool:
         """Return True when every field equals the other's to relative tolerance rtol."""
-        a, b = self.to_dict(), other.to_dict()
+        a, b = asdict(self), asdict(other)
         return all(math.isclose(a[k], b[k], rel_tol=rtol, abs_tol=0.0) for k in a)
 
     def with_(self, **changes: float) -> SlipParams:

@@ -21,11 +21,17 @@ def reference_step(
     params: SlipParams,
     rtol: float = 1e-13,
     atol: float = 1e-13,
+    energy: dict | None = None,
 ) -> tuple[Failure, np.ndarray]:
-    """Return (failure, next apex (x, vx, y, vy, z)) by integrating flight, stance and flight."""
+    """Return (failure, next apex (x, vx, y, vy, z)) by integrating flight, stance and flight.
+
+    With leg damping c the stance state carries the damper's work W (dW/dt = c (dl/dt)^2, J); a dict
+    passed as ``energy`` receives ``damper_work`` and ``spring_energy_at_liftoff`` (J, lost with the
+    massless leg) after a successful stance.
+    """
     x0, vx0, y0, vy0, z0 = state
     theta, phi, kc, kd = control
-    m, l0, g = params.mass, params.leg_length, params.gravity
+    m, l0, g, c = params.mass, params.leg_length, params.gravity, params.damping
     nan = np.full(5, np.nan)
     zt = l0 * math.cos(theta)
     if z0 < zt:
@@ -51,8 +57,10 @@ def reference_step(
         def f(t, s):
             r = np.array([s[0] - foot[0], s[1] - foot[1], s[2]])
             n = math.sqrt(r @ r)
-            a = (k / m) * (l0 / n - 1.0) * r
-            return [s[3], s[4], s[5], a[0], a[1], a[2] - g]
+            ldot = (r @ s[3:6]) / n
+            force = k * (l0 - n) - c * ldot  # along the leg, N
+            a = (force / (m * n)) * r
+            return [s[3], s[4], s[5], a[0], a[1], a[2] - g, c * ldot * ldot]
 
         return f
 
@@ -60,7 +68,11 @@ def reference_step(
         return (s[0] - foot[0]) * s[3] + (s[1] - foot[1]) * s[4] + s[2] * s[5]
 
     def liftoff(t, s):
-        return math.sqrt((s[0] - foot[0]) ** 2 + (s[1] - foot[1]) ** 2 + s[2] ** 2) - l0
+        r = np.array([s[0] - foot[0], s[1] - foot[1], s[2]])
+        n = math.sqrt(r @ r)
+        if c == 0.0:
+            return n - l0
+        return c * (r @ s[3:6]) / n - kd * (l0 - n)  # the leg force falls to zero while lengthening
 
     def ground(t, s):
         return s[2]
@@ -69,7 +81,7 @@ def reference_step(
     liftoff.terminal, liftoff.direction = True, 1
     ground.terminal, ground.direction = True, -1
     t_max = 2.0 * 2 * math.pi / math.sqrt(min(kc, kd) / m)  # as dynamics.MAX_STANCE_PERIODS
-    sol = solve_ivp(stance(kc), (0.0, t_max), s_td, events=[bottom, ground], **opts)
+    sol = solve_ivp(stance(kc), (0.0, t_max), np.append(s_td, 0.0), events=[bottom, ground], **opts)
     if sol.t_events[1].size:
         return Failure.BODY_BELOW_GROUND, nan
     if not sol.t_events[0].size:
@@ -81,6 +93,11 @@ def reference_step(
     if not sol.t_events[0].size:
         return Failure.STANCE_TIMEOUT, nan
     s_lo = sol.y_events[0][0]
+    if energy is not None:
+        leg = math.sqrt((s_lo[0] - foot[0]) ** 2 + (s_lo[1] - foot[1]) ** 2 + s_lo[2] ** 2)
+        energy["damper_work"] = float(s_lo[6])
+        energy["spring_energy_at_liftoff"] = 0.5 * kd * (l0 - leg) ** 2
+    s_lo = s_lo[:6]
     if s_lo[3] < 0:
         return Failure.FELL_BACKWARD, nan
     if s_lo[5] < 0:
