@@ -31,6 +31,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from slip_core.physics.maps import step
 from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
+from slip_core.physics.plant import OPTION_FIELDS, Plant
 from slip_core.runtime import topics
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap
@@ -87,7 +88,8 @@ class SlipSim(Node):
             bounds=bounds,
             perturb_every=g("perturb_every"),
             perturb_std=(0.0, g("perturb_std_vx"), 0.0, g("perturb_std_vy"), g("perturb_std_z")),
-            perturb_seed=g("perturb_seed"))
+            perturb_seed=g("perturb_seed"),
+            plant=Plant.from_options({n: g(f"plant.{n}") for n in OPTION_FIELDS}))
         self.sim = Simulator(self.cfg)
         loop_cfg = LoopConfig(real_time_factor=float(g("real_time_factor")), lockstep=bool(g("lockstep")),
                               stall_threshold=float(g("stall_threshold")), max_steps=int(g("steps")))

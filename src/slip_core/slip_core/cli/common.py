@@ -75,6 +75,23 @@ def add_params(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gravity", type=float, help="gravity, m/s^2")
 
 
+def add_plant_option(p: argparse.ArgumentParser) -> None:
+    """Add --plant NAME=VALUE[,...] (the true hopper's deviations from the model; slip_core.physics.plant)."""
+    p.add_argument("--plant", action="append", metavar="NAME=VALUE",
+                   help="a plant that is not the model, e.g. c=40,mass=1.1 (names: c, mass, leg, k, angle_noise, "
+                        "k_noise, delay, sense_x, sense_vx, sense_y, sense_vy, sense_z, ground, seed); default: none")
+
+
+def plant_from(args: argparse.Namespace):
+    """Return the Plant of the --plant options (CliError naming a bad one)."""
+    from ..physics.plant import Plant
+
+    try:
+        return Plant.parse(getattr(args, "plant", None))
+    except ValueError as e:
+        raise CliError(str(e)) from None
+
+
 def add_engine_options(p: argparse.ArgumentParser) -> None:
     """Add --scheduler and --workers (where the verb's parallel work runs: slip_core.sweeps.engine)."""
     p.add_argument("--scheduler", metavar="tcp://HOST:8786",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from .common import CliError, add_engine_options, emit, engine_from
+from .common import CliError, add_engine_options, add_plant_option, emit, engine_from, plant_from
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
@@ -25,7 +25,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     models = args.models_dir or default_models_dir()
     try:
         results = evaluate(names, models, PAPER_2D, progress=not args.json, enforce_touchdown=not args.bounds_only,
-                           presolve=args.presolve, engine=engine_from(args))
+                           presolve=args.presolve, engine=engine_from(args), plant=plant_from(args))
     except ModelFileError as e:
         raise CliError(str(e)) from None
     x_star = paper_regulator(PAPER_2D).x0
@@ -64,6 +64,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "inside a trust region); the table gains presolved_pct")
     p.add_argument("--bounds-only", action="store_true",
                    help="the paper's constraint set: theta in [5, 60] deg only, no touchdown limit")
+    add_plant_option(p)
     add_engine_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_eval)

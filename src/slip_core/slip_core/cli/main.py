@@ -14,7 +14,17 @@ import numpy as np
 
 from ..physics.params import PAPER_THETA0
 from . import animate, bag, deadbeat, eval, models, run, sweep
-from .common import CliError, OneLineParser, add_engine_options, add_params, emit, engine_from, params_from
+from .common import (
+    CliError,
+    OneLineParser,
+    add_engine_options,
+    add_params,
+    add_plant_option,
+    emit,
+    engine_from,
+    params_from,
+    plant_from,
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -81,21 +91,21 @@ def cmd_linearize(args: argparse.Namespace) -> None:
 
 
 def cmd_step(args: argparse.Namespace) -> None:
-    """Print one exact step from an apex state and control."""
-    from ..physics.maps import step
-
+    """Print one exact step from an apex state and control (on the --plant's true hopper when given)."""
     p = params_from(args)
+    plant = plant_from(args)
     kc = p.stiffness if args.stiffness_compression is None else args.stiffness_compression
     kd = p.stiffness if args.stiffness_decompression is None else args.stiffness_decompression
     state = (args.x, args.vx, args.y, args.vy, args.z)
     try:
-        r = step(state, (args.touchdown_angle, args.azimuth, kc, kd), p)
+        r = plant.step(state, (args.touchdown_angle, args.azimuth, kc, kd), p, 0)
     except ValueError as e:
         raise CliError(str(e)) from None
     d = r.to_dict()
     d["input"] = {"x": args.x, "vx": args.vx, "y": args.y, "vy": args.vy, "z": args.z,
                   "touchdown_angle": args.touchdown_angle, "azimuth": args.azimuth,
                   "stiffness_compression": kc, "stiffness_decompression": kd}
+    d["plant"] = plant.options()
 
     def text(d):
         if not d["success"]:
@@ -189,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stiffness-decompression", type=float)
     p.add_argument("--model", choices=("2d", "3d"), default="2d")
     add_params(p)
+    add_plant_option(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_step)
 

@@ -9,8 +9,9 @@ import time
 
 import yaml
 
+from ..physics.plant import Plant
 from ..runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, check_overrides, controller_choices
-from .common import CliError, emit
+from .common import CliError, add_plant_option, emit, plant_from
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -20,6 +21,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     _check_demo_args(args)
     sim_params, ctl_params = _kv(args.sim_param), _kv(args.controller_param)
+    default = Plant().option_values()
+    sim_params.update({f"plant.{n}": v for n, v in plant_from(args).option_values().items() if v != default[n]})
     bad = (check_overrides(SIM_PARAMETERS, sim_params, "slip_sim")
            + check_overrides(CONTROLLER_PARAMETERS, ctl_params, "slip_controller"))
     if bad:
@@ -118,6 +121,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--push", action="append", metavar="STEP:DVY", help="3D: lateral push (m/s) at an apex")
     p.add_argument("--lane-change", action="append", metavar="STEP:Y", help="3D: move the reference lane to Y (m)")
     p.add_argument("--sim-param", action="append", metavar="NAME=VALUE", help="extra simulator parameter")
+    add_plant_option(p)
     p.add_argument("--controller-param", action="append", metavar="NAME=VALUE", help="extra controller parameter")
     p.add_argument("--check", action="store_true", help="validate every option against the nodes' declared "
                                                          "parameters and exit, starting nothing")

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..physics.failures import Failure
-from ..physics.maps import step
 from ..physics.params import SlipParams
+from ..physics.plant import Plant
 
 N_STEPS = 5
 CONVERGED_TOL = 0.01
@@ -57,13 +57,18 @@ class Rollout:
 
 
 def rollout(ctl, x0: tuple[float, float], params: SlipParams, n_steps: int = N_STEPS,
-            budget: float = DEFAULT_BUDGET) -> Rollout:
-    """Return the rollout of n_steps exact steps from x0 with the controller in the loop."""
+            budget: float = DEFAULT_BUDGET, plant: Plant | None = None) -> Rollout:
+    """Return the rollout of n_steps steps from x0 with the controller in the loop.
+
+    The steps are the exact map of ``params``, or (``plant``) the true hopper's, which the controller
+    sees through the plant's sensing noise.  The states recorded are the true ones.
+    """
+    plant = plant or Plant()
     ctl.reset()
     x = np.array(x0, dtype=float)
     r = Rollout(ctl.name, (float(x0[0]), float(x0[1])), [x.tolist()], [], [], [], [], [], Failure.NONE.name)
-    for _ in range(n_steps):
-        cmd = ctl.solve(x, budget)
+    for k in range(n_steps):
+        cmd = ctl.solve(plant.sense(x, k), budget)
         r.presolved.append(cmd.reason.startswith("pre-solved"))
         if hasattr(ctl, "prepare"):  # pre-solving: for the apex this command predicts, before it comes
             ctl.prepare(cmd)
@@ -71,7 +76,7 @@ def rollout(ctl, x0: tuple[float, float], params: SlipParams, n_steps: int = N_S
         r.costs.append(cmd.predicted_cost)
         r.solve_times.append(cmd.solve_time)
         r.fallbacks.append(cmd.fallback)
-        res = step(x, cmd.control(), params)
+        res = plant.step(x, cmd.control(), params, k)
         r.deadlines.append(res.t_touchdown)
         if not res.success:
             r.failure = res.failure.name
@@ -79,5 +84,3 @@ def rollout(ctl, x0: tuple[float, float], params: SlipParams, n_steps: int = N_S
         x = res.apex_2d
         r.states.append(x.tolist())
     return r
-
-

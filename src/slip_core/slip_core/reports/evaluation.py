@@ -15,6 +15,7 @@ from ..artifacts.bundle import ModelBundle
 from ..control.factory import make_controller
 from ..control.rollout import Rollout, rollout
 from ..physics.params import PAPER_2D, PAPER_VX, PAPER_Z, SlipParams
+from ..physics.plant import Plant
 from ..sweeps.engine import Engine, parallel_map
 
 PAPER_STABILISED = {"dlqr": 48.89, "nlqr-p2": 91.11, "nlqr-gp": 82.22, "nlqr-nn": 93.0, "nlqr-exact": 96.67}
@@ -23,8 +24,9 @@ PAPER_STABILISED = {"dlqr": 48.89, "nlqr-p2": 91.11, "nlqr-gp": 82.22, "nlqr-nn"
 _WORKER: dict = {}
 
 
-def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, presolve=False):
+def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, presolve=False, plant_dict=None):
     params = SlipParams.from_dict(params_dict)
+    _WORKER["plant"] = Plant.from_dict(plant_dict or {})
     models_dir = bundle.unpack()
     _WORKER["params"] = params
     _WORKER["ctl"] = {n: make_controller(n, models_dir, params, enforce_touchdown=enforce_touchdown, presolve=presolve)
@@ -33,7 +35,7 @@ def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, pre
 
 def _run_ic(args):
     name, x0 = args
-    return rollout(_WORKER["ctl"][name], x0, _WORKER["params"])
+    return rollout(_WORKER["ctl"][name], x0, _WORKER["params"], plant=_WORKER["plant"])
 
 
 def initial_conditions() -> list[tuple[float, float]]:
@@ -43,14 +45,19 @@ def initial_conditions() -> list[tuple[float, float]]:
 
 def evaluate(names: list[str], models_dir: str, params: SlipParams = PAPER_2D, progress: bool = True,
              workers: int | None = None, enforce_touchdown: bool = True,
-             presolve: bool = False, engine: Engine | None = None) -> dict[str, list[Rollout]]:
-    """Return {controller: rollouts over the 90 initial conditions}, run on the engine's workers."""
+             presolve: bool = False, engine: Engine | None = None,
+             plant: Plant | None = None) -> dict[str, list[Rollout]]:
+    """Return {controller: rollouts over the 90 initial conditions}, run on the engine's workers.
+
+    With ``plant`` the hopper is the true one (slip_core.physics.plant), not the model.
+    """
     for n in names:  # fail fast, in this process, on an unknown name or a bad model file
         make_controller(n, models_dir, params)
     ics = initial_conditions()
     jobs = [(n, x0) for n in names for x0 in ics]
     out: dict[str, list[Rollout]] = {n: [] for n in names}
-    init = (names, ModelBundle.from_dir(models_dir), params.to_dict(), enforce_touchdown, presolve)
+    init = (names, ModelBundle.from_dir(models_dir), params.to_dict(), enforce_touchdown, presolve,
+            (plant or Plant()).to_dict())
     for r in parallel_map(_run_ic, jobs, desc="evaluating", unit="run", progress=progress, workers=workers,
                           engine=engine, initializer=_init_worker, initargs=init, chunksize=5):
         out[r.controller].append(r)

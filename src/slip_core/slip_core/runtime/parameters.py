@@ -129,6 +129,22 @@ SIM_PARAMETERS = (
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before an apex is due until its command arrives)",
       choices=SPIN_MODES),
+    # a plant that is not the model (slip_core.physics.plant); every one off by default
+    P("plant.c", 0.0, "viscous leg damping in stance, N s/m", 0.0, 1000.0),
+    P("plant.mass", 1.0, "true mass / the model's", 0.5, 2.0),
+    P("plant.leg", 1.0, "true leg length / the model's", 0.5, 2.0),
+    P("plant.k", 1.0, "true spring / the commanded stiffness", 0.5, 2.0),
+    P("plant.angle_noise", 0.0, "actuation noise: sigma of the applied touchdown angle, rad", 0.0, 0.2),
+    P("plant.k_noise", 0.0, "actuation noise: relative sigma of the applied stiffnesses", 0.0, 0.5),
+    P("plant.delay", 0.0, "actuation delay: a command counts only before the deadline minus this, s", 0.0, 0.1),
+    P("plant.sense_x", 0.0, "apex sensing noise sigma, x, m", 0.0, 1.0),
+    P("plant.sense_vx", 0.0, "apex sensing noise sigma, vx, m/s", 0.0, 1.0),
+    P("plant.sense_y", 0.0, "apex sensing noise sigma, y, m", 0.0, 1.0),
+    P("plant.sense_vy", 0.0, "apex sensing noise sigma, vy, m/s", 0.0, 1.0),
+    P("plant.sense_z", 0.0, "apex sensing noise sigma, z, m", 0.0, 1.0),
+    P("plant.ground", 0.0, "uneven ground: each step's ground height is uniform in +-this, m", 0.0, 0.1),
+    P("plant.seed", 0, "seed of the plant's noise and ground (draws depend on the seed and the step only)",
+      0, 2**31 - 1, True),
 )
 
 

@@ -163,9 +163,11 @@ class SimLoop:
         if reason:
             self._rejected = True
             return CommandVerdict(False, reason)
-        if now > self._awaiting[1]:
+        delay = self.sim.cfg.plant.delay / self.cfg.real_time_factor  # the leg needs this long to act on it
+        if now > self._awaiting[1] - delay:
             self.late_commands += 1
-            return CommandVerdict(False, f"command for step {step} arrived after its deadline", late=True)
+            why = "its deadline" if delay == 0 else f"its deadline minus the actuation delay ({delay * 1e3:g} ms)"
+            return CommandVerdict(False, f"command for step {step} arrived after {why}", late=True)
         latency = now - self._apex_time
         st = dict(stamps or {}, command_received=now)
         self._received = (tuple(float(v) for v in control), controller, latency, st)

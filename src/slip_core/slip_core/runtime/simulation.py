@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..physics.failures import Failure
-from ..physics.maps import step
 from ..physics.params import PAPER_2D, PAPER_THETA0, ControlBounds, SlipParams
+from ..physics.plant import Plant
 
 FALLBACKS = ("hold_last", "nominal", "lqr")
 ON_FALL = ("stop", "reset")
@@ -40,6 +40,7 @@ class SimConfig:
     perturb_every: int = 0  # steps between random apex perturbations (0 = none)
     perturb_std: tuple[float, float, float, float, float] = (0.0, 0.1, 0.0, 0.0, 0.01)
     perturb_seed: int = 0
+    plant: Plant = field(default_factory=Plant)  # how the true hopper differs from params (default: not at all)
 
     def __post_init__(self) -> None:
         if self.model not in ("2d", "3d"):
@@ -58,7 +59,7 @@ class Apex:
     """An apex to publish: step index, state (x, vx, y, vy, z) and timing (s)."""
 
     step: int
-    state: np.ndarray
+    state: np.ndarray  # as sensed (the true apex plus the plant's sensing noise)
     time_to_touchdown: float  # nominal fall time for the earliest admissible angle
     budget: float  # time from apex to the command deadline (sim time)
 
@@ -92,6 +93,7 @@ class Simulator:
     def __init__(self, config: SimConfig) -> None:
         self.cfg = config
         self.state = np.asarray(config.initial_state, dtype=float).copy()
+        self.sensed = self.state.copy()  # the last published apex, as sensed
         self.step_index = 0
         self.last_control = tuple(float(v) for v in config.nominal_control)
         self.rng = np.random.default_rng(config.perturb_seed)
@@ -110,7 +112,11 @@ class Simulator:
         z_td = min(z, p.leg_length * math.cos(self.cfg.earliest_angle))
         fall = math.sqrt(max(0.0, 2.0 * (z - z_td) / p.gravity))
         budget = max(self.cfg.min_budget, fall - self.cfg.actuation_margin)
-        return Apex(self.step_index, self.state.copy(), fall, budget)
+        sensed = self.cfg.plant.sense(self.state, self.step_index)
+        if self.cfg.model == "2d":
+            sensed[2] = sensed[3] = 0.0
+        self.sensed = sensed
+        return Apex(self.step_index, sensed.copy(), fall, budget)
 
     # ------------------------------------------------------------------ commands
     def check(self, step: int, control: tuple[float, float, float, float]) -> str:
@@ -142,7 +148,7 @@ class Simulator:
                 from ..control.regulator import paper_regulator
 
                 self._lqr = OneStepLQR(paper_regulator(self.cfg.params))
-            return self._lqr.solve(self.state[[1, 4]]).control()
+            return self._lqr.solve(self.sensed[[1, 4]]).control()
         if self.cfg.fallback == "lqr":  # 3D: the reference gait's control
             return tuple(float(v) for v in self.cfg.nominal_control)
         return self.last_control
@@ -173,7 +179,7 @@ class Simulator:
         if rejected:
             self.counts["rejected"] += 1
         control = tuple(float(v) for v in control)
-        r = step(self.state, control, self.cfg.params)
+        r = self.cfg.plant.step(self.state, control, self.cfg.params, self.step_index)
         self.counts["steps"] += 1
         k = self.step_index
         self.step_index += 1
