@@ -34,6 +34,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Float64
 
 from slip_core.control.command import probe
+from slip_core.control.exploration import Exploration
 from slip_core.control.factory import fallback_for, make_controller
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
@@ -126,7 +127,9 @@ class SlipController(LifecycleNode):
         self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
         self.runner = SolveRunner(self.ctl, self.fallback, self._publish, self._arm_watchdog,
                                   TransportMargin(float(g("transport_margin"))), monitor, now=self._now,
-                                  inline=None if self.answer_mode == "auto" else self.answer_mode == "inline")
+                                  inline=None if self.answer_mode == "auto" else self.answer_mode == "inline",
+                                  explore=Exploration(float(g("explore_sigma")), float(g("explore_sigma_k")),
+                                                      int(g("explore_seed"))))
         self.monitor = self.runner.monitor
         self.warm_up = ((bool(g("warm_up")) or self.keep_warm) and self.runner.inline
                         and not hasattr(self.ctl, "prepare"))

@@ -9,9 +9,8 @@ from .common import CliError, emit
 
 def cmd_animate(args: argparse.Namespace) -> None:
     """Render the bag's markers to a GIF or MP4 (and optionally some frames to PNG)."""
-    from ..io.bags import BagError, read_bag
+    from ..io.bags import BagError, read_bag, run_parameters
     from ..reports.animation import animate, marker_frames, render_pngs
-    from ..reports.run_report import run_parameters
     from ..sweeps.progress import progress
 
     if not args.out.lower().endswith((".gif", ".mp4")):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ..artifacts.files import default_models_dir
 from .common import CliError, add_engine_options, emit, engine_from
@@ -22,12 +23,34 @@ def cmd_train(args: argparse.Namespace) -> None:
         bad = [n for n in names if n not in known]
         if bad:
             raise CliError(f"unknown model(s) {bad}; known: {sorted(known)}")
+    given, provenance = {}, None
+    if args.from_bags:
+        if args.deadbeat_only or args.dataset or args.model != "2d":
+            raise CliError("--from-bags fits the 2D surrogates; it does not combine with --deadbeat-only, "
+                           "--dataset or --model 3d")
+        from ..io.step_records import BAG_DESIGN, BAG_DESIGN_KD, read_steps
+        from ..learning.training import ModelSpec
+
+        steps = read_steps(args.from_bags, mix_plants=args.mix_plants)
+        given = {BAG_DESIGN: steps.dataset(kd=False), BAG_DESIGN_KD: steps.dataset(kd=True)}
+        provenance = {"bags": list(steps.run_ids), "plant": steps.plant.options() if not args.mix_plants else "mixed",
+                      "bag_steps": int(steps.codes.size)}
+        known = {s.name: ModelSpec(s.name, s.kind, BAG_DESIGN_KD if s.design == "sobol-kd" else BAG_DESIGN)
+                 for s in DEFAULT_SPECS if s.design != "sobol-3d"}
+        names = args.models.split(",") if args.models else list(known)
+        bad = [n for n in names if n not in known]
+        if bad:
+            raise CliError(f"--from-bags fits the 2D models {sorted(known)}, not {bad}")
+        result["bags"] = provenance
+        for note in steps.notes:
+            print(f"slip train: {note}", file=sys.stderr)
     engine = engine_from(args)
     with engine.session():
         if not args.deadbeat_only:
             try:
                 entries = train(tuple(known[n] for n in names), out, PAPER_2D, seed=args.seed,
-                                progress=not args.json, dataset_path=args.dataset, engine=engine)
+                                progress=not args.json, dataset_path=args.dataset, engine=engine, datasets=given,
+                                provenance=provenance)
             except ModelFileError as e:
                 raise CliError(str(e)) from None
             result["models"] = {n: {"file": e["file"], "sha256": e["sha256"], "metrics_test": e["metrics_test"],
@@ -95,6 +118,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--deadbeat", action="store_true", help="also tabulate the deadbeat law")
     p.add_argument("--deadbeat-only", action="store_true", help="only tabulate the deadbeat law")
     p.add_argument("--model", choices=("2d", "3d"), default="2d", help="deadbeat law for the 2D or 3D model")
+    p.add_argument("--from-bags", nargs="+", metavar="BAG",
+                   help="fit the 2D surrogates (p2, gp, nn and the -kd variants) to the (apex, applied command, next "
+                        "apex) records of these bags instead of simulated data")
+    p.add_argument("--mix-plants", action="store_true", help="--from-bags: fit bags of different plants together")
     add_engine_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_train)

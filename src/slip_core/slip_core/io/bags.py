@@ -14,6 +14,7 @@ recorder node hands over serialized (CDR) messages.
 
 from __future__ import annotations
 
+import json
 import mmap
 import os
 import re
@@ -352,10 +353,17 @@ def read_raw(bag: str, topics: list[str] | None = None):
                     yield topic, type_name, rec.log_time, rec.data
 
 
+def run_parameters(contents: BagContents) -> dict:
+    """Return the run parameters recorded in the bag's slip_run metadata ({} when absent or unreadable)."""
+    try:
+        d = json.loads(contents.metadata.get("slip_run", {}).get("parameters", "{}"))
+    except json.JSONDecodeError:
+        return {}
+    return d if isinstance(d, dict) else {}
+
+
 def bag_info(bag: str) -> dict:
     """Return topics (type, count), duration, start, run parameters and problems of a bag."""
-    import json
-
     c = read_bag(bag)
     t0 = min((v[0] for v in c.log_times.values() if v), default=0)
     t1 = max((v[-1] for v in c.log_times.values() if v), default=0)

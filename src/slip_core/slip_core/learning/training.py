@@ -96,11 +96,17 @@ def train(
     progress: bool = True,
     dataset_path: str | None = None,
     engine: Engine | None = None,
+    datasets: dict[str, Dataset] | None = None,
+    provenance: dict | None = None,
 ) -> dict:
-    """Train the given specs, write their files and the manifest; return {name: manifest entry}."""
+    """Train the given specs, write their files and the manifest; return {name: manifest entry}.
+
+    ``datasets`` are given datasets by design name (e.g. the robot's own steps from its bags), used instead
+    of simulating; ``provenance`` is added to every entry and dataset record (e.g. the bags' run ids).
+    """
     from tqdm import tqdm
 
-    datasets: dict[str, Dataset] = {}
+    datasets = dict(datasets or {})
     if dataset_path is not None:
         ds = Dataset.load(dataset_path)
         if not ds.params.matches(params):
@@ -141,9 +147,10 @@ def train(
                 "fit_seconds": round(fit_s, 3),
                 "metrics_test": met, "metrics_train": met_train,
                 "bytes": os.path.getsize(os.path.join(models_dir, fname)),
+                **(provenance or {}),
             }
             ds_info[spec.design] = {"sha256": ds.sha256(), "inputs": int(ds.codes.size),
-                                    "successes": int(ds.success.sum())}
+                                    "successes": int(ds.success.sum()), **(provenance or {})}
             bar.update(1)
     update_manifest(models_dir, entries, ds_info, seed)
     return entries

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
 
 from ..control.command import Controller
-from ..io.bags import BagContents
+from ..io.bags import BagContents, run_parameters
 from ..physics.maps import step
 from ..physics.params import PAPER_2D, SPRINTER_3D
 from ..runtime.latency import APEX_TO_COMMAND, STAGES, STAMPS, Stamps, time_to_seconds
@@ -37,15 +36,6 @@ def latency_breakdown(outs: list) -> dict:
                        "max": float(a.max()), "n": int(a.size)} if a.size else {"n": 0})
     return {"steps": steps, "series_ms": series, "summary_ms": summary}
 
-
-
-def run_parameters(contents: BagContents) -> dict:
-    """Return the run parameters recorded in the bag's slip_run metadata ({} when absent or unreadable)."""
-    try:
-        d = json.loads(contents.metadata.get("slip_run", {}).get("parameters", "{}"))
-    except json.JSONDecodeError:
-        return {}
-    return d if isinstance(d, dict) else {}
 
 
 #: The 2D stack's target: the fixed point at theta* = 20 deg, z* = 1.038 m (Bhounsule et al.; slip fixed-point).

@@ -170,6 +170,12 @@ CONTROLLER_PARAMETERS = (
     P("answer", "auto", "where the solve runs: 'auto' (in the apex callback for a controller whose solve is "
                              "bounded, else on a worker with a watchdog), 'inline' or 'worker'",
       choices=("auto", "inline", "worker")),
+    P("explore_sigma", 0.0, "exploration for identification: sigma of seeded zero-mean dither on the touchdown "
+                             "angle of every command, rad (the simulator applies and records the dithered command)",
+      0.0, 0.2),
+    P("explore_sigma_k", 0.0, "exploration: relative sigma of the dither on the decompression stiffness", 0.0, 0.5),
+    P("explore_seed", 0, "seed of the exploration dither (draws depend on the seed and the step only)",
+      0, 2**31 - 1, True),
     P("presolve", False, "2D: after each command, solve for the apex it predicts and answer that apex by a "
                               "first-order correction inside a trust region (else solve again)"),
     P("warm_up", False, "busy_poll, inline answers: solve the last apex once more as the poll window opens "

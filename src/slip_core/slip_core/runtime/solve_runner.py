@@ -20,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 from ..control.command import Command, Controller
+from ..control.exploration import Exploration
 from .monitoring import DeadlineMonitor, Rolling
 
 #: An apex delivery delay outside [0, this) s cannot be one (a clock across machines is off): ignored.
@@ -116,6 +117,7 @@ class SolveRunner:
     submit: Submit | None = None  # default: a WorkerThread
     inline: bool | None = None  # answer in the callback; default: the controller's ``bounded``
     pending: Job | None = None
+    explore: Exploration = field(default_factory=Exploration)  # dither on every published command (default none)
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
@@ -214,7 +216,7 @@ class SolveRunner:
     def _emit(self, job: Job, cmd: Command, fallback: bool, missed: bool, reason: str, elapsed: float) -> None:
         latency = self.now() - job.stamp
         self.monitor.record(job.step, elapsed, latency, missed, fallback)
-        self.publish(Answer(job, cmd, fallback, missed, reason, elapsed, latency))
+        self.publish(Answer(job, self.explore.apply(cmd, job.step), fallback, missed, reason, elapsed, latency))
 
     def close(self) -> None:
         """Stop the worker (if the runner made it)."""
