@@ -114,7 +114,7 @@ def simulate(
     nxt = np.full((n, d), np.nan)
     codes = np.empty(n, dtype=np.int64)
     idx = [1, 4] if d == 2 else list(range(5))
-    bounds = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
+    engine = engine or Engine()
 
     def done(i, res):
         a, b = bounds[i]
@@ -122,9 +122,11 @@ def simulate(
         ok = res[0] == 0
         nxt[a:b][ok] = res[1][ok][:, idx]
 
-    (engine or Engine()).run(step_rows, [(states[a:b], full[a:b]) for a, b in bounds], context=params,
-                             sizes=[b - a for a, b in bounds], desc=f"simulating {design}", unit="step",
-                             progress=progress, on_done=done)
+    with engine.session():
+        bounds = engine.split(n, chunk)
+        engine.run(step_rows, [(states[a:b], full[a:b]) for a, b in bounds], context=params,
+                   sizes=[b - a for a, b in bounds], desc=f"simulating {design}", unit="step",
+                   progress=progress, on_done=done)
     names = ("vx", "z") if d == 2 else ("x", "vx", "y", "vy", "z")
     return Dataset(states, controls, nxt, codes, names, tuple(control_names), params, design)
 

@@ -667,6 +667,10 @@ def bench_sweep(args=None) -> dict:
     out["scaling_2_over_1"] = round(rates[2] / rates[1], 3)
     s = out["seconds_for_states"]
     out["us_per_state_at"] = {k: round(1e6 * v / int(k), 2) for k, v in s.items()}
+    ns, ts = np.array([int(k) for k in s], float), np.array(list(s.values()))
+    slope, intercept = np.polyfit(ns, ts, 1)  # time = fixed cost + per-state cost x states
+    out["linear_fit"] = {"fixed_s": round(float(intercept), 4), "us_per_state": round(1e6 * float(slope), 3),
+                         "max_residual_pct": round(float(np.max(np.abs(ts - (intercept + slope * ns)) / ts)) * 100, 1)}
     out["targets"] = {"scaling_2_over_1": ">= 1.8", "engine_overhead_vs_direct_pct": "<= 10",
                       "seconds_for_states": "linear in the states"}
     return out

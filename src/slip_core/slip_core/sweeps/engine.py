@@ -112,6 +112,18 @@ class Engine:
         with self:
             yield self
 
+    def split(self, n: int, target: int) -> list[tuple[int, int]]:
+        """Return [a, b) slices of n items, about ``target`` each, in a multiple of the worker count of tasks.
+
+        Whole rounds keep every worker busy to the end (25 tasks on 2 workers leave one idle for the last).
+        """
+        if n <= 0:
+            return []
+        workers = self.workers if self.scheduler is None else max(1, self.n_workers())
+        tasks = max(1, round(n / max(1, target) / workers)) * workers
+        size = -(-n // tasks)
+        return [(a, min(n, a + size)) for a in range(0, n, size)]
+
     def n_workers(self) -> int:
         """Return the number of workers the scheduler knows now."""
         return len(self.client.scheduler_info(n_workers=-1)["workers"])
@@ -151,6 +163,9 @@ class Engine:
         sizes = list(sizes) if sizes is not None else [1] * len(tasks)
         with self.session():
             ctx = self.client.submit(_identity, context, pure=False)
+            # on every worker before the tasks go out: else the scheduler, keen on data locality, queues
+            # them all on the one worker that holds the context (a task result: Dask can recompute it)
+            self.client.replicate([ctx])
             futures = [self.client.submit(_call, fn, ctx, *t, pure=False) for t in tasks]
             index = {f.key: i for i, f in enumerate(futures)}
             try:
