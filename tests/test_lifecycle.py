@@ -47,7 +47,9 @@ def test_configure_activate_deactivate_and_the_simulators_fallback_takes_over(tm
                             "wait_for_controller": 60.0, "summary_path": str(run / "sim.json")})
         off = wait_progress(progress, 6)
         assert _lifecycle("/slip_controller", "deactivate").returncode == 0
-        on = wait_progress(progress, off + 5)
+        # count from when the transition is done: slip_lifecycle's own start can take several steps on a busy
+        # machine, and counting from the request then left a single inactive step (it failed once so)
+        on = wait_progress(progress, wait_progress(progress, 0) + 3)
         assert _lifecycle("/slip_controller", "activate").returncode == 0
         back = wait_progress(progress, on + 1)
         sim.popen.wait(300)
