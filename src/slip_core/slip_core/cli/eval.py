@@ -13,19 +13,23 @@ def cmd_eval(args: argparse.Namespace) -> None:
     from ..artifacts.files import default_models_dir
     from ..artifacts.manifest import ModelFileError
     from ..control.factory import CONTROLLER_NAMES
+    from ..control.oracle import ORACLE_NAMES
     from ..control.regulator import paper_regulator
     from ..physics.params import PAPER_2D
     from ..reports.evaluation import evaluate, summarise
     from ..reports.plots import plot_results
 
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    bad = [n for n in names if n not in CONTROLLER_NAMES]
+    bad = [n for n in names if n not in ORACLE_NAMES and n.partition("@")[0] not in CONTROLLER_NAMES]
+    if any(n.endswith("@bags") for n in names) and not args.bag_models:
+        raise CliError("NAME@bags controllers need --bag-models DIR (a models directory from slip train --from-bags)")
     if bad:
         raise CliError(f"unknown controller(s) {bad}; known: {', '.join(CONTROLLER_NAMES)}")
     models = args.models_dir or default_models_dir()
     try:
         results = evaluate(names, models, PAPER_2D, progress=not args.json, enforce_touchdown=not args.bounds_only,
-                           presolve=args.presolve, engine=engine_from(args), plant=plant_from(args))
+                           presolve=args.presolve, engine=engine_from(args), plant=plant_from(args),
+                           bag_models_dir=args.bag_models)
     except ModelFileError as e:
         raise CliError(str(e)) from None
     x_star = paper_regulator(PAPER_2D).x0
@@ -37,12 +41,12 @@ def cmd_eval(args: argparse.Namespace) -> None:
             print("wrote " + ", ".join(doc_plots))
 
     def text(d):
-        lines = [f"{'controller':12s} {'stabilised':>10s} {'paper':>7s} {'converged':>9s} {'conv<=2':>7s} "
+        lines = [f"{'controller':20s} {'stabilised':>10s} {'paper':>7s} {'converged':>9s} {'conv<=2':>7s} "
                  f"{'solve p50':>10s} {'solve p99':>10s} {'deadline':>9s} {'fallback':>8s}"]
         for n, s in d.items():
             paper = "" if s["paper_stabilized_pct"] is None else f"{s['paper_stabilized_pct']:.2f}"
             dl = s["deadline_p50_ms"]
-            lines.append(f"{n:12s} {s['stabilized_pct']:9.2f}% {paper:>7s} {s['converged_pct']:8.2f}% "
+            lines.append(f"{n:20s} {s['stabilized_pct']:9.2f}% {paper:>7s} {s['converged_pct']:8.2f}% "
                          f"{s['converged_within_2_steps_pct']:6.1f}% {s['solve_p50_ms']:8.3f}ms "
                          f"{s['solve_p99_ms']:8.3f}ms {dl if math.isfinite(dl) else float('nan'):7.1f}ms "
                          f"{s['fallback_pct']:7.1f}%")
@@ -65,6 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bounds-only", action="store_true",
                    help="the paper's constraint set: theta in [5, 60] deg only, no touchdown limit")
     add_plant_option(p)
+    p.add_argument("--bag-models", metavar="DIR", help="models fitted to bags (slip train --from-bags): evaluate "
+                                                       "them as NAME@bags, e.g. nlqr-p2@bags")
     add_engine_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_eval)

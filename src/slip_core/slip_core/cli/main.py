@@ -13,7 +13,7 @@ import sys
 import numpy as np
 
 from ..physics.params import PAPER_THETA0
-from . import animate, bag, deadbeat, eval, models, run, sweep
+from . import animate, bag, deadbeat, eval, learn, models, run, sweep
 from .common import (
     CliError,
     OneLineParser,
@@ -233,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: The modules that add the other verbs (train, models, eval, demo, run, bag, deadbeat...), in help order.
-VERB_MODULES = (models, eval, sweep, run, bag, animate, deadbeat)
+VERB_MODULES = (models, eval, sweep, learn, run, bag, animate, deadbeat)
 
 
 def main(argv: list[str] | None = None) -> int:

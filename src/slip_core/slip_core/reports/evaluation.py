@@ -13,6 +13,7 @@ import numpy as np
 
 from ..artifacts.bundle import ModelBundle
 from ..control.factory import make_controller
+from ..control.oracle import make_oracle
 from ..control.rollout import Rollout, rollout
 from ..physics.params import PAPER_2D, PAPER_VX, PAPER_Z, SlipParams
 from ..physics.plant import Plant
@@ -24,18 +25,31 @@ PAPER_STABILISED = {"dlqr": 48.89, "nlqr-p2": 91.11, "nlqr-gp": 82.22, "nlqr-nn"
 _WORKER: dict = {}
 
 
-def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, presolve=False, plant_dict=None):
+def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, presolve=False, plant_dict=None,
+                 bag_bundle: ModelBundle | None = None):
     params = SlipParams.from_dict(params_dict)
-    _WORKER["plant"] = Plant.from_dict(plant_dict or {})
-    models_dir = bundle.unpack()
-    _WORKER["params"] = params
-    _WORKER["ctl"] = {n: make_controller(n, models_dir, params, enforce_touchdown=enforce_touchdown, presolve=presolve)
-                      for n in names}
+    plant = Plant.from_dict(plant_dict or {})
+    _WORKER["plant"], _WORKER["params"] = plant, params
+    dirs = {"": bundle.unpack(), "bags": bag_bundle.unpack() if bag_bundle is not None else None}
+    _WORKER["ctl"] = {n: build_labelled(n, dirs, params, plant, enforce_touchdown, presolve) for n in names}
+
+
+def build_labelled(label: str, dirs: dict, params: SlipParams, plant: Plant, enforce_touchdown: bool = True,
+                   presolve: bool = False):
+    """Return the controller a label names: NAME (models/), NAME@bags (the bag-fitted models), NAME@plant (oracle)."""
+    name, _, where = label.partition("@")
+    if where == "plant":
+        return make_oracle(label, params, plant, enforce_touchdown)
+    if where not in ("", "bags") or dirs.get(where) is None:
+        raise ValueError(f"controller {label!r}: expected NAME, NAME@bags (with --bag-models) or NAME@plant")
+    return make_controller(name, dirs[where], params, enforce_touchdown=enforce_touchdown, presolve=presolve)
 
 
 def _run_ic(args):
-    name, x0 = args
-    return rollout(_WORKER["ctl"][name], x0, _WORKER["params"], plant=_WORKER["plant"])
+    label, x0 = args
+    r = rollout(_WORKER["ctl"][label], x0, _WORKER["params"], plant=_WORKER["plant"])
+    r.controller = label
+    return r
 
 
 def initial_conditions() -> list[tuple[float, float]]:
@@ -46,18 +60,21 @@ def initial_conditions() -> list[tuple[float, float]]:
 def evaluate(names: list[str], models_dir: str, params: SlipParams = PAPER_2D, progress: bool = True,
              workers: int | None = None, enforce_touchdown: bool = True,
              presolve: bool = False, engine: Engine | None = None,
-             plant: Plant | None = None) -> dict[str, list[Rollout]]:
+             plant: Plant | None = None, bag_models_dir: str | None = None) -> dict[str, list[Rollout]]:
     """Return {controller: rollouts over the 90 initial conditions}, run on the engine's workers.
 
-    With ``plant`` the hopper is the true one (slip_core.physics.plant), not the model.
+    With ``plant`` the hopper is the true one (slip_core.physics.plant), not the model.  Names may be
+    NAME@bags (the same controller on the models in ``bag_models_dir``) or NAME@plant (an oracle).
     """
+    plant = plant or Plant()
+    dirs = {"": models_dir, "bags": bag_models_dir}
     for n in names:  # fail fast, in this process, on an unknown name or a bad model file
-        make_controller(n, models_dir, params)
+        build_labelled(n, dirs, params, plant)
     ics = initial_conditions()
     jobs = [(n, x0) for n in names for x0 in ics]
     out: dict[str, list[Rollout]] = {n: [] for n in names}
     init = (names, ModelBundle.from_dir(models_dir), params.to_dict(), enforce_touchdown, presolve,
-            (plant or Plant()).to_dict())
+            plant.to_dict(), ModelBundle.from_dir(bag_models_dir) if bag_models_dir else None)
     for r in parallel_map(_run_ic, jobs, desc="evaluating", unit="run", progress=progress, workers=workers,
                           engine=engine, initializer=_init_worker, initargs=init, chunksize=5):
         out[r.controller].append(r)
