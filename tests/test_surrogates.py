@@ -228,3 +228,31 @@ def test_manifest_file_outside_the_models_directory_is_refused(models_dir, tmp_p
     (d / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ModelFileError, match="inside its directory|outside the models directory"):
         load_model("p2", str(d), paper)
+
+
+def test_gp_with_an_explicit_constant_basis_by_gls(tmp_path, paper):
+    """Issue 14: fitrgp's form. Far from the data the mean reverts to the GLS constant beta, which is the
+    K^-1-weighted mean of the targets; the file round-trips through the checked loader."""
+    from slip_core.artifacts.surrogate import load_surrogate
+    from slip_core.learning.estimators import fit_surrogate
+
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(1, 3, 40), rng.uniform(0.95, 1.1, 40), rng.uniform(0.2, 0.5, 40)])
+    y = np.column_stack([2.0 + 0.3 * np.sin(3 * x[:, 0]) + x[:, 2], 1.0 + 0.05 * np.cos(4 * x[:, 1])])
+    s = fit_surrogate("gp", x, y, ("vx", "z"), ("touchdown_angle",), ("vx", "z"), paper, basis="gls")
+    assert s.info["settings"]["basis"] == "gls" and "GLS" in s.info["estimator"]
+    beta = s.arrays["beta"]
+    assert beta.shape == (2,) and np.all(s.arrays["constant"] == 0.0)
+    far = s.predict(np.array([[100.0, 50.0, 40.0]]))[0]  # no kernel weight left: the mean is beta
+    np.testing.assert_allclose(far, beta * s.arrays["y_scale"] + s.arrays["y_mean"], rtol=1e-9)
+    for o in range(2):  # beta = (1' K^-1 t) / (1' K^-1 1) at the fitted hyper-parameters
+        gp = s.estimators[o]
+        z = (x - s.arrays["x_mean"]) / s.arrays["x_scale"]
+        t = (y[:, o] - s.arrays["y_mean"][o]) / s.arrays["y_scale"][o]
+        k_inv = np.linalg.solve(gp.kernel_(z), np.column_stack([np.ones(len(z)), t]))
+        assert beta[o] == pytest.approx(k_inv[:, 1].sum() / k_inv[:, 0].sum(), abs=1e-5)
+    np.testing.assert_allclose(s.predict(x), y, atol=0.02)
+    path = str(tmp_path / "gp.npz")
+    s.save(path)
+    back = load_surrogate(path, params=paper)
+    np.testing.assert_array_equal(back.predict(x[:5]), s.predict(x[:5]))

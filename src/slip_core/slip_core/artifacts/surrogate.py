@@ -148,9 +148,12 @@ class Surrogate:
         if self.kind == "nn":
             return _nn_kernel(z, a["w1"], a["b1"], a["w2"], a["b2"], a["y_mean"], a["y_scale"])
         y = np.empty((z.shape[0], len(self.output_names)))
+        beta = a.get("beta")  # an explicit constant basis (MATLAB fitrgp's), absent in the kernel-constant form
         for o in range(len(self.output_names)):
             y[:, o] = _gp_mean(z, a["x_train"], a["alpha"][o], a["inv_length_scale"][o], float(a["amplitude"][o]),
                                float(a["constant"][o]))
+            if beta is not None:
+                y[:, o] += float(beta[o])
         return y * a["y_scale"] + a["y_mean"]
 
     def in_domain(self, state: np.ndarray, control: np.ndarray | None = None, margin: float = 0.0) -> bool:
@@ -242,7 +245,7 @@ def _surrogate(name: str, header: dict, raw: dict, params: SlipParams | None) ->
                   file_params, np.asarray(header["domain"], dtype=float), arrays, header.get("info", {}))
     n_in, n_out = len(s.input_names), len(s.output_names)
     shapes_ok = (s.domain.shape == (n_in, 2) and arrays["x_mean"].shape == (n_in,)
-                 and arrays["y_mean"].shape == (n_out,))
+                 and arrays["y_mean"].shape == (n_out,) and arrays.get("beta", np.zeros(n_out)).shape == (n_out,))
     if not shapes_ok:
         raise ModelFileError(f"model file {name}: array shapes do not match its {n_in} inputs / {n_out} outputs")
     return s

@@ -50,7 +50,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             try:
                 entries = train(tuple(known[n] for n in names), out, PAPER_2D, seed=args.seed,
                                 progress=not args.json, dataset_path=args.dataset, engine=engine, datasets=given,
-                                provenance=provenance)
+                                provenance=provenance, settings={"gp": {"basis": args.gp_basis}})
             except ModelFileError as e:
                 raise CliError(str(e)) from None
             result["models"] = {n: {"file": e["file"], "sha256": e["sha256"], "metrics_test": e["metrics_test"],
@@ -122,6 +122,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="fit the 2D surrogates (p2, gp, nn and the -kd variants) to the (apex, applied command, next "
                         "apex) records of these bags instead of simulated data")
     p.add_argument("--mix-plants", action="store_true", help="--from-bags: fit bags of different plants together")
+    p.add_argument("--gp-basis", choices=("kernel", "gls"), default="kernel",
+                   help="the GP's constant: a kernel term (default, the committed models) or an explicit basis "
+                        "estimated by generalised least squares (MATLAB fitrgp's BasisFunction 'constant')")
     add_engine_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_train)

@@ -65,11 +65,22 @@ class P2Estimator:
         return "PolynomialFeatures(degree=2) + LinearRegression (least squares)"
 
 
+#: The GLS constant basis: alternations of the hyper-parameter fit and beta, and when beta has settled.
+GLS_ITERATIONS, GLS_TOL = 5, 1e-6
+
+
 @dataclass
 class GPEstimator:
-    """Gaussian process per output: C * RBF (isotropic, as MATLAB's fitrgp, or ARD) + C + White noise."""
+    """Gaussian process per output: C * RBF (isotropic, as MATLAB's fitrgp, or ARD) + White noise, and a constant.
+
+    ``basis="kernel"``: the constant is a kernel term C (a Gaussian prior on it, scikit-learn's usual form).
+    ``basis="gls"``: the constant is an explicit basis beta estimated by generalised least squares,
+    beta = (1' K^-1 y) / (1' K^-1 1), alternated with the hyper-parameter fit until beta settles
+    (MATLAB fitrgp's BasisFunction 'constant', the paper's tool); the mean is beta + k(x)' K^-1 (y - beta).
+    """
 
     ard: bool = False
+    basis: str = "kernel"
     n_restarts: int | None = None  # None: 2 up to 300 training points, else 0 (O(n^3) per restart)
     random_state: int = 0
     estimators_: list = field(default_factory=list, repr=False)
@@ -77,22 +88,49 @@ class GPEstimator:
 
     def settings(self) -> dict:
         """Return every setting that changes the fit (restarts resolved once fitted)."""
-        return {"ard": self.ard, "n_restarts": getattr(self, "n_restarts_", self.n_restarts),
-                "random_state": self.random_state}
+        out = {"ard": self.ard, "n_restarts": getattr(self, "n_restarts_", self.n_restarts),
+               "random_state": self.random_state}
+        if self.basis != "kernel":
+            out["basis"] = self.basis
+        return out
 
     def fit(self, z: np.ndarray, t: np.ndarray, output_names: tuple[str, ...] = ()) -> GPEstimator:
         """Fit one GP per output on standardised data; return self."""
         d = z.shape[1]
+        if self.basis not in ("kernel", "gls"):
+            raise ValueError(f"GP basis must be 'kernel' or 'gls', got {self.basis!r}")
         self.n_restarts_ = (2 if z.shape[0] <= 300 else 0) if self.n_restarts is None else int(self.n_restarts)
-        self.estimators_ = []
+        self.estimators_, self.beta_ = [], []
         for o in range(t.shape[1]):
             length = np.ones(d) if self.ard else 1.0
-            kernel = (C(1.0, (1e-3, 1e3)) * RBF(length, (1e-2, 1e3)) + C(0.1, (1e-8, 1e3))
-                      + WhiteKernel(1e-6, (1e-12, 1e-1)))
-            gp = GaussianProcessRegressor(kernel, normalize_y=False, n_restarts_optimizer=self.n_restarts_,
-                                          random_state=self.random_state)
             label = output_names[o] if o < len(output_names) else str(o)
-            self.estimators_.append(_fit_quietly(gp, z, t[:, o], label, self.notes_))
+            if self.basis == "kernel":
+                kernel = (C(1.0, (1e-3, 1e3)) * RBF(length, (1e-2, 1e3)) + C(0.1, (1e-8, 1e3))
+                          + WhiteKernel(1e-6, (1e-12, 1e-1)))
+                gp = GaussianProcessRegressor(kernel, normalize_y=False, n_restarts_optimizer=self.n_restarts_,
+                                              random_state=self.random_state)
+                self.estimators_.append(_fit_quietly(gp, z, t[:, o], label, self.notes_))
+                self.beta_.append(0.0)
+                continue
+            beta = float(np.mean(t[:, o]))
+            for _ in range(GLS_ITERATIONS):
+                kernel = C(1.0, (1e-3, 1e3)) * RBF(length, (1e-2, 1e3)) + WhiteKernel(1e-6, (1e-12, 1e-1))
+                gp = _fit_quietly(GaussianProcessRegressor(kernel, normalize_y=False,
+                                                           n_restarts_optimizer=self.n_restarts_,
+                                                           random_state=self.random_state),
+                                  z, t[:, o] - beta, label, self.notes_)
+                k_inv = np.linalg.solve(gp.kernel_(z), np.column_stack([np.ones(len(z)), t[:, o]]))
+                new = float(k_inv[:, 1].sum() / k_inv[:, 0].sum())  # (1' K^-1 y) / (1' K^-1 1)
+                if abs(new - beta) < GLS_TOL:
+                    break
+                beta = new
+            # at the final hyper-parameters: beta exactly by GLS, and the weights that go with it
+            k = gp.kernel_(z)
+            k_inv = np.linalg.solve(k, np.column_stack([np.ones(len(z)), t[:, o]]))
+            beta = float(k_inv[:, 1].sum() / k_inv[:, 0].sum())
+            gp.alpha_ = np.linalg.solve(k, t[:, o] - beta)
+            self.estimators_.append(gp)
+            self.beta_.append(beta)
         self.x_train_ = z.copy()
         self.d_ = d
         return self
@@ -102,15 +140,22 @@ class GPEstimator:
         alphas, inv_ls, amps, consts = [], [], [], []
         for gp in self.estimators_:
             k = gp.kernel_
-            amps.append(float(k.k1.k1.k1.constant_value))
-            inv_ls.append(1.0 / np.atleast_1d(k.k1.k1.k2.length_scale).astype(float) * np.ones(self.d_))
-            consts.append(float(k.k1.k2.constant_value))
+            scaled = k.k1.k1 if self.basis == "kernel" else k.k1  # C * RBF
+            amps.append(float(scaled.k1.constant_value))
+            inv_ls.append(1.0 / np.atleast_1d(scaled.k2.length_scale).astype(float) * np.ones(self.d_))
+            consts.append(float(k.k1.k2.constant_value) if self.basis == "kernel" else 0.0)
             alphas.append(gp.alpha_.ravel())
-        return {"x_train": self.x_train_, "alpha": np.array(alphas), "inv_length_scale": np.array(inv_ls),
-                "amplitude": np.array(amps), "constant": np.array(consts)}
+        out = {"x_train": self.x_train_, "alpha": np.array(alphas), "inv_length_scale": np.array(inv_ls),
+               "amplitude": np.array(amps), "constant": np.array(consts)}
+        if self.basis == "gls":
+            out["beta"] = np.array(self.beta_)
+        return out
 
     def describe(self) -> str:
         """Return the estimator's one-line description for the manifest."""
+        if self.basis == "gls":
+            return (f"GaussianProcessRegressor(C*RBF({'ARD' if self.ard else 'isotropic'}) + White) + constant "
+                    "basis by GLS (fitrgp's BasisFunction 'constant')")
         return f"GaussianProcessRegressor(C*RBF({'ARD' if self.ard else 'isotropic'}) + C + White)"
 
     def kernels(self) -> list[str]:

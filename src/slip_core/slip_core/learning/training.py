@@ -98,11 +98,13 @@ def train(
     engine: Engine | None = None,
     datasets: dict[str, Dataset] | None = None,
     provenance: dict | None = None,
+    settings: dict[str, dict] | None = None,
 ) -> dict:
     """Train the given specs, write their files and the manifest; return {name: manifest entry}.
 
     ``datasets`` are given datasets by design name (e.g. the robot's own steps from its bags), used instead
-    of simulating; ``provenance`` is added to every entry and dataset record (e.g. the bags' run ids).
+    of simulating; ``provenance`` is added to every entry and dataset record (e.g. the bags' run ids);
+    ``settings`` are estimator settings per surrogate kind (e.g. ``{"gp": {"basis": "gls"}}``).
     """
     from tqdm import tqdm
 
@@ -130,7 +132,7 @@ def train(
             bar.set_postfix_str(f"{spec.name} on {tr.size} steps")
             t0 = time.perf_counter()
             model = fit_surrogate(spec.kind, x[tr], y[tr], ds.state_names, ds.control_names, ds.output_names,
-                                  ds.params, seed=seed)
+                                  ds.params, seed=seed, **(settings or {}).get(spec.kind, {}))
             fit_s = time.perf_counter() - t0
             met = metrics(y[te], model.predict(x[te]), ds.output_names)
             met_train = metrics(y[tr], model.predict(x[tr]), ds.output_names)
