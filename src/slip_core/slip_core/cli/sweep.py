@@ -15,7 +15,6 @@ def cmd_basin(args: argparse.Namespace) -> None:
     from ..artifacts.files import default_models_dir
     from ..reports.basin import plot_basins
     from ..sweeps.basin import Axis, BasinSpec, run_basin
-    from ..sweeps.engine import EngineError
     from ..sweeps.store import SweepStore
 
     try:
@@ -24,12 +23,9 @@ def cmd_basin(args: argparse.Namespace) -> None:
                          enforce_touchdown=not args.bounds_only)
     except ValueError as e:
         raise CliError(str(e)) from None
-    engine = engine_from(args)
-    try:
-        doc = run_basin(spec, args.models_dir or default_models_dir(), args.out, engine=engine, resume=args.resume,
-                        progress=not args.json)
-    except EngineError as e:
-        raise CliError(str(e)) from None
+    # an EngineError (no cluster, other code on the workers) is a ConnectionError: main() prints it in one line
+    doc = run_basin(spec, args.models_dir or default_models_dir(), args.out, engine=engine_from(args),
+                    resume=args.resume, progress=not args.json)
     if args.plot:
         doc["plots"] = plot_basins(SweepStore.read(args.out), args.plot)
 
@@ -55,7 +51,6 @@ def cmd_domain(args: argparse.Namespace) -> None:
     """Run or resume an N-D domain sweep of the 3D two-step deadbeat law; --plot writes the 2D slices."""
     from ..reports.domain import plot_domain_slices
     from ..sweeps.domain import DEFAULT_RANGES, DomainSpec, run_domain
-    from ..sweeps.engine import EngineError
     from ..sweeps.store import SweepStore
 
     if args.model != "3d":
@@ -80,10 +75,7 @@ def cmd_domain(args: argparse.Namespace) -> None:
                           chunk=args.chunk)
     except ValueError as e:
         raise CliError(str(e)) from None
-    try:
-        doc = run_domain(spec, args.out, engine=engine_from(args), resume=args.resume, progress=not args.json)
-    except EngineError as e:
-        raise CliError(str(e)) from None
+    doc = run_domain(spec, args.out, engine=engine_from(args), resume=args.resume, progress=not args.json)
     if args.plot:
         doc["plots"] = plot_domain_slices(SweepStore.read(args.out), args.plot)
 
