@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
+from ..control.rollout import DEFAULT_BUDGET
 from .common import CliError, add_engine_options, add_plant_option, emit, engine_from, plant_from
 
 
@@ -29,7 +30,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     try:
         results = evaluate(names, models, PAPER_2D, progress=not args.json, enforce_touchdown=not args.bounds_only,
                            presolve=args.presolve, engine=engine_from(args), plant=plant_from(args),
-                           bag_models_dir=args.bag_models)
+                           bag_models_dir=args.bag_models, budget=args.budget)
     except ModelFileError as e:
         raise CliError(str(e)) from None
     x_star = paper_regulator(PAPER_2D).x0
@@ -68,6 +69,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "inside a trust region); the table gains presolved_pct")
     p.add_argument("--bounds-only", action="store_true",
                    help="the paper's constraint set: theta in [5, 60] deg only, no touchdown limit")
+    p.add_argument("--budget", type=float, default=DEFAULT_BUDGET, metavar="S",
+                   help="wall-clock limit of each solve, s (default: the paper's apex-to-touchdown time, "
+                        f"{DEFAULT_BUDGET}); inf: only the solvers' iteration limits, the same answer under any load")
     add_plant_option(p)
     p.add_argument("--bag-models", metavar="DIR", help="models fitted to bags (slip train --from-bags): evaluate "
                                                        "them as NAME@bags, e.g. nlqr-p2@bags")

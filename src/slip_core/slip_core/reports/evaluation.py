@@ -14,7 +14,7 @@ import numpy as np
 from ..artifacts.bundle import ModelBundle
 from ..control.factory import make_controller
 from ..control.oracle import make_oracle
-from ..control.rollout import Rollout, rollout
+from ..control.rollout import DEFAULT_BUDGET, Rollout, rollout
 from ..physics.params import PAPER_2D, PAPER_VX, PAPER_Z, SlipParams
 from ..physics.plant import Plant
 from ..sweeps.engine import Engine, parallel_map
@@ -26,10 +26,10 @@ _WORKER: dict = {}
 
 
 def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, presolve=False, plant_dict=None,
-                 bag_bundle: ModelBundle | None = None):
+                 bag_bundle: ModelBundle | None = None, budget: float = DEFAULT_BUDGET):
     params = SlipParams.from_dict(params_dict)
     plant = Plant.from_dict(plant_dict or {})
-    _WORKER["plant"], _WORKER["params"] = plant, params
+    _WORKER["plant"], _WORKER["params"], _WORKER["budget"] = plant, params, budget
     dirs = {"": bundle.unpack(), "bags": bag_bundle.unpack() if bag_bundle is not None else None}
     _WORKER["ctl"] = {n: build_labelled(n, dirs, params, plant, enforce_touchdown, presolve) for n in names}
 
@@ -47,7 +47,7 @@ def build_labelled(label: str, dirs: dict, params: SlipParams, plant: Plant, enf
 
 def _run_ic(args):
     label, x0 = args
-    r = rollout(_WORKER["ctl"][label], x0, _WORKER["params"], plant=_WORKER["plant"])
+    r = rollout(_WORKER["ctl"][label], x0, _WORKER["params"], plant=_WORKER["plant"], budget=_WORKER["budget"])
     r.controller = label
     return r
 
@@ -60,8 +60,13 @@ def initial_conditions() -> list[tuple[float, float]]:
 def evaluate(names: list[str], models_dir: str, params: SlipParams = PAPER_2D, progress: bool = True,
              workers: int | None = None, enforce_touchdown: bool = True,
              presolve: bool = False, engine: Engine | None = None,
-             plant: Plant | None = None, bag_models_dir: str | None = None) -> dict[str, list[Rollout]]:
+             plant: Plant | None = None, bag_models_dir: str | None = None,
+             budget: float = DEFAULT_BUDGET) -> dict[str, list[Rollout]]:
     """Return {controller: rollouts over the 90 initial conditions}, run on the engine's workers.
+
+    ``budget`` (s) is each solve's wall-clock limit: the paper's apex-to-touchdown time by default, so a
+    slow solver is cut short as on the robot; ``math.inf`` leaves only the solvers' iteration limits
+    (the same answer on any machine load).
 
     With ``plant`` the hopper is the true one (slip_core.physics.plant), not the model.  Names may be
     NAME@bags (the same controller on the models in ``bag_models_dir``) or NAME@plant (an oracle).
@@ -74,7 +79,7 @@ def evaluate(names: list[str], models_dir: str, params: SlipParams = PAPER_2D, p
     jobs = [(n, x0) for n in names for x0 in ics]
     out: dict[str, list[Rollout]] = {n: [] for n in names}
     init = (names, ModelBundle.from_dir(models_dir), params.to_dict(), enforce_touchdown, presolve,
-            plant.to_dict(), ModelBundle.from_dir(bag_models_dir) if bag_models_dir else None)
+            plant.to_dict(), ModelBundle.from_dir(bag_models_dir) if bag_models_dir else None, budget)
     for r in parallel_map(_run_ic, jobs, desc="evaluating", unit="run", progress=progress, workers=workers,
                           engine=engine, initializer=_init_worker, initargs=init, chunksize=5):
         out[r.controller].append(r)

@@ -12,6 +12,7 @@ throughout: the task is to hop there, whatever the hopper really is.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -38,7 +39,8 @@ class LearnConfig:
     steps_per_round: int = 500
     explore_sigma: float = 0.02
     explore_sigma_k: float = 0.05
-    perturb_every: int = 5
+    perturb_every: int = 3  # random apex pushes while recording: the data must cover more than the gait
+    perturb_std: tuple[float, float] = (0.4, 0.03)  # vx (m/s), z (m)
     oracle: str = "nlqr-exact-kd@plant"
     seed: int = 0
 
@@ -58,17 +60,22 @@ def run_learning(cfg: LearnConfig, models_dir: str, out: str, engine: Engine | N
     """Run the loop into ``out`` (bags/, round-N/models, curve.json); return the learning curve."""
     engine = engine or Engine()
     sim_params = {f"plant.{k}": v for k, v in cfg.plant.option_values().items() if v != Plant().option_values()[k]}
-    sim_params["perturb_every"] = cfg.perturb_every
+    sim_params.update(perturb_every=cfg.perturb_every, perturb_std_vx=cfg.perturb_std[0],
+                      perturb_std_z=cfg.perturb_std[1])
     specs = {s.name: ModelSpec(s.name, s.kind, BAG_DESIGN_KD if s.design == "sobol-kd" else BAG_DESIGN)
              for s in DEFAULT_SPECS}
     x_star = paper_regulator(PAPER_2D).x0
     bags: list[str] = []
     current = models_dir
     curve: dict = {"plant": cfg.plant.options(), "controller": cfg.controller, "target": x_star.tolist(),
-                   "rounds": []}
+                   "models_fitted": list(cfg.models), "steps_per_round": cfg.steps_per_round,
+                   "exploration": {"explore_sigma": cfg.explore_sigma, "explore_sigma_k": cfg.explore_sigma_k},
+                   "pushes": {"every": cfg.perturb_every, "std_vx": cfg.perturb_std[0], "std_z": cfg.perturb_std[1]},
+                   "budget": "iteration limits only (no wall clock)", "rounds": []}
     with engine.session():
+        # solves bounded by their iteration limits only: the curve must not depend on the machine's load
         base = summarise(evaluate([cfg.controller, cfg.oracle], models_dir, progress=False, engine=engine,
-                                  plant=cfg.plant), x_star)
+                                  plant=cfg.plant, budget=math.inf), x_star)
         curve["paper_models"] = _shares(base[cfg.controller])
         curve["oracle"] = {"name": cfg.oracle, **_shares(base[cfg.oracle])}
         recorded = 0
@@ -92,7 +99,7 @@ def run_learning(cfg: LearnConfig, models_dir: str, out: str, engine: Engine | N
                   provenance={"bags": list(steps.run_ids), "plant": steps.plant.options(),
                               "bag_steps": recorded})
             ev = summarise(evaluate([f"{cfg.controller}@bags"], models_dir, progress=False, engine=engine,
-                                    plant=cfg.plant, bag_models_dir=current), x_star)
+                                    plant=cfg.plant, bag_models_dir=current, budget=math.inf), x_star)
             row = {"round": r, "recorded_steps": recorded, "falls_while_recording": s["falls"],
                    "models": current, **_shares(ev[f"{cfg.controller}@bags"]),
                    "seconds": round(time.perf_counter() - t0, 1)}
