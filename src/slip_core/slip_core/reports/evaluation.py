@@ -36,13 +36,20 @@ def _init_worker(names, bundle: ModelBundle, params_dict, enforce_touchdown, pre
 
 def build_labelled(label: str, dirs: dict, params: SlipParams, plant: Plant, enforce_touchdown: bool = True,
                    presolve: bool = False):
-    """Return the controller a label names: NAME (models/), NAME@bags (the bag-fitted models), NAME@plant (oracle)."""
+    """Return the controller a label names: NAME (models/), NAME@bags (the bag-fitted models), NAME@plant (oracle).
+
+    NAME@bags falls back to NAME on models/ where the bags' data do not reach (their training domain is
+    what the robot visited), and that one to its own declared fallback.
+    """
     name, _, where = label.partition("@")
     if where == "plant":
         return make_oracle(label, params, plant, enforce_touchdown)
     if where not in ("", "bags") or dirs.get(where) is None:
         raise ValueError(f"controller {label!r}: expected NAME, NAME@bags (with --bag-models) or NAME@plant")
-    return make_controller(name, dirs[where], params, enforce_touchdown=enforce_touchdown, presolve=presolve)
+    ctl = make_controller(name, dirs[where], params, enforce_touchdown=enforce_touchdown, presolve=presolve)
+    if where == "bags" and hasattr(ctl, "fallback"):
+        ctl.fallback = make_controller(name, dirs[""], params, enforce_touchdown=enforce_touchdown)
+    return ctl
 
 
 def _run_ic(args):
