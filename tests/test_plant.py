@@ -108,3 +108,29 @@ def test_slip_step_takes_a_plant_and_refuses_a_bad_one_in_one_line():
     assert b["plant"] == "c=40" and b["next_apex"]["vx"] < a["next_apex"]["vx"]
     r = subprocess.run(base + ["--plant", "c=40,mass=9"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "mass=9" in r.stderr
+
+
+def test_the_oracle_predicts_the_plant_and_is_the_exact_nlqr_on_the_model(models_dir):
+    from slip_core.control.factory import make_controller
+    from slip_core.control.oracle import make_oracle
+
+    x = np.array([2.3, 1.06])
+    a = make_oracle("nlqr-exact@plant", PAPER_2D, Plant()).solve(x)
+    b = make_controller("nlqr-exact", models_dir, PAPER_2D).solve(x)
+    assert a.control() == b.control()  # on the model itself the oracle is nlqr-exact
+    plant = Plant(mass_scale=1.1, damping=30.0)
+    c = make_oracle("nlqr-exact-kd@plant", PAPER_2D, plant).solve(x)
+    true = plant.step(x, c.control(), PAPER_2D, 0)
+    np.testing.assert_allclose(c.predicted_state, true.apex_2d, rtol=1e-9)  # it knows the true map
+    d = make_oracle("deadbeat@plant", PAPER_2D, plant).solve(x)
+    x_star = np.array([2.040249, 1.038])
+    np.testing.assert_allclose(plant.step(x, d.control(), PAPER_2D, 0).apex_2d, x_star, rtol=1e-4)
+
+
+def test_bag_fitted_controllers_fall_back_to_the_paper_models(models_dir, paper):
+    from slip_core.reports.evaluation import build_labelled
+
+    ctl = build_labelled("nlqr-p2-kd@bags", {"": models_dir, "bags": models_dir}, paper, Plant())
+    assert ctl.name == "nlqr-p2-kd" and ctl.fallback.name == "nlqr-p2-kd" and ctl.fallback is not ctl
+    with pytest.raises(ValueError, match="NAME@bags"):
+        build_labelled("nlqr-p2@bags", {"": models_dir, "bags": None}, paper, Plant())
