@@ -140,7 +140,7 @@ class Engine:
                               f"({first}); install ros2_ws/requirements.lock on every worker") from None
         mine = code_version()
         try:
-            theirs = self.client.run(_worker_code_version)
+            theirs = self.client.run(code_version)
         except Exception as e:  # noqa: BLE001 - a worker without slip_core fails the import
             raise EngineError(f"a worker of {self.scheduler} cannot import slip_core ({type(e).__name__}: {e}); "
                               "install the package on every worker") from None
@@ -205,7 +205,6 @@ def parallel_map(fn: Callable[[Any], Any], items: Sequence, *, desc: str, unit: 
 # ---------------------------------------------------------------------------------------------
 # run in the workers
 
-_INITIALISED: set[str] = set()
 _CACHE: dict = {}
 
 
@@ -230,12 +229,6 @@ def _call(fn: Callable, context: Any, *args: Any) -> Any:
 def _map_batch(context: tuple, fn: Callable, batch: list) -> list:
     """Return [fn(item) for item in batch], running the context's initializer once per worker process."""
     initializer, initargs, token = context
-    if initializer is not None and token not in _INITIALISED:
-        initializer(*initargs)
-        _INITIALISED.add(token)
+    if initializer is not None:
+        worker_cached(("initializer", token), lambda: initializer(*initargs) or True)
     return [fn(item) for item in batch]
-
-
-def _worker_code_version() -> str:
-    """Return code_version() as a worker sees it."""
-    return code_version()
