@@ -17,7 +17,8 @@ def cmd_learn(args: argparse.Namespace) -> None:
         cfg = LearnConfig(plant_from(args), controller=args.controller,
                           models=tuple(m.strip() for m in args.models.split(",") if m.strip()), rounds=args.rounds,
                           steps_per_round=args.steps_per_round, explore_sigma=args.explore_sigma,
-                          explore_sigma_k=args.explore_sigma_k, seed=args.seed)
+                          explore_sigma_k=args.explore_sigma_k, seed=args.seed,
+                          initial_vx=tuple(float(v) for v in args.initial_vx.split(",") if v.strip()))
     except ValueError as e:
         raise CliError(str(e)) from None
     curve = run_learning(cfg, args.models_dir or default_models_dir(), args.out, engine=engine_from(args),
@@ -52,6 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--explore-sigma", type=float, default=0.02, help="dither on the touchdown angle, rad")
     p.add_argument("--explore-sigma-k", type=float, default=0.05, help="relative dither on k_d")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--initial-vx", default="2.5", metavar="V[,V...]",
+                   help="initial apex speed of each round, in turn (m/s): spread them to record the whole range")
     p.add_argument("--models-dir", help="the models of round 1 (default: $SLIP_MODELS or ./models)")
     p.add_argument("--out", default="out/learn", help="bags, per-round models, curve.json and curve.png")
     add_engine_options(p)

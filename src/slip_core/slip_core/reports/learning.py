@@ -43,10 +43,13 @@ class LearnConfig:
     perturb_std: tuple[float, float] = (0.4, 0.03)  # vx (m/s), z (m)
     oracle: str = "nlqr-exact-kd@plant"
     seed: int = 0
+    initial_vx: tuple[float, ...] = (2.5,)  # round r starts at initial_vx[(r - 1) % len]: coverage across speeds
 
     def __post_init__(self) -> None:
         if not 1 <= self.rounds <= 100 or not 10 <= self.steps_per_round <= 100_000:
             raise ValueError("--rounds must be in 1..100 and --steps-per-round in 10..100000")
+        if not self.initial_vx or any(not 0.3 <= v <= 6.0 for v in self.initial_vx):
+            raise ValueError("--initial-vx: speeds in 0.3..6 m/s")
         fitted = {s.name for s in DEFAULT_SPECS if s.design != "sobol-3d"}
         if not self.models or set(self.models) - fitted:
             raise ValueError(f"--models: the 2D surrogates {sorted(fitted)}")
@@ -70,6 +73,7 @@ def run_learning(cfg: LearnConfig, models_dir: str, out: str, engine: Engine | N
     curve: dict = {"plant": cfg.plant.options(), "controller": cfg.controller, "target": x_star.tolist(),
                    "models_fitted": list(cfg.models), "steps_per_round": cfg.steps_per_round,
                    "exploration": {"explore_sigma": cfg.explore_sigma, "explore_sigma_k": cfg.explore_sigma_k},
+                   "initial_vx": list(cfg.initial_vx),
                    "pushes": {"every": cfg.perturb_every, "std_vx": cfg.perturb_std[0], "std_z": cfg.perturb_std[1]},
                    "budget": "iteration limits only (no wall clock)", "rounds": []}
     with engine.session():
@@ -82,8 +86,9 @@ def run_learning(cfg: LearnConfig, models_dir: str, out: str, engine: Engine | N
         for r in range(1, cfg.rounds + 1):
             t0 = time.perf_counter()
             run_id = f"learn-r{r}-{time.strftime('%H%M%S')}"
+            vx0 = cfg.initial_vx[(r - 1) % len(cfg.initial_vx)]
             s = run_demo({"run_id": run_id, "controller": cfg.controller, "model": "2d", "steps": cfg.steps_per_round,
-                          "initial_vx": 2.5, "initial_z": 1.075, "models_dir": current, "record": True,
+                          "initial_vx": vx0, "initial_z": 1.075, "models_dir": current, "record": True,
                           "lockstep": True, "bags_dir": os.path.join(out, "bags"),
                           "run_dir": os.path.join(out, "runs", run_id), "sim_params": dict(sim_params),
                           "controller_params": {"explore_sigma": cfg.explore_sigma,
