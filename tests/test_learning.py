@@ -94,8 +94,8 @@ def test_slip_learn_one_short_round_in_lockstep(tmp_path):
     """One round: a recorded, explored lockstep run on a damped plant, p2-kd fitted to it, evaluated on the plant."""
     out = tmp_path / "learn"
     r = subprocess.run([sys.executable, "-m", "slip_core", "learn", "--plant", "c=40", "--rounds", "1",
-                        "--steps-per-round", "40", "--initial-vx", "2.2", "--out", str(out), "--json"], capture_output=True, text=True,
-                       timeout=600)
+                        "--steps-per-round", "40", "--initial-vx", "2.2", "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     c = json.loads(r.stdout)
     assert c["plant"] == "c=40" and len(c["rounds"]) == 1 and c["initial_vx"] == [2.2]
