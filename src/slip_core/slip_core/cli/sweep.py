@@ -98,7 +98,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sweep", help="basins of attraction and deadbeat domains on Dask (Zarr results, --resume)")
     ss = p.add_subparsers(dest="sweep", metavar="SWEEP", required=True)
     b = ss.add_parser("basin", help="which initial apexes (vx, z) each 2D controller recovers from")
-    b.add_argument("--controllers", default=DEFAULT_BASIN_CONTROLLERS)
+    b.add_argument("--controllers", default=DEFAULT_BASIN_CONTROLLERS,
+                   help=f"comma-separated 2D controllers (default {DEFAULT_BASIN_CONTROLLERS})")
     b.add_argument("--vx", default="0.5:5:200", metavar="LO:HI:N", help="initial apex speeds, m/s")
     b.add_argument("--z", default="0.95:1.15:200", metavar="LO:HI:N", help="initial apex heights, m")
     b.add_argument("--steps", type=int, default=10, help="steps per initial state")
