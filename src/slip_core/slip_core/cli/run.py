@@ -9,7 +9,6 @@ import time
 
 import yaml
 
-from ..physics.plant import Plant
 from ..runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, check_overrides, controller_choices
 from .common import CliError, add_plant_option, emit, plant_from
 
@@ -21,8 +20,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     _check_demo_args(args)
     sim_params, ctl_params = _kv(args.sim_param), _kv(args.controller_param)
-    default = Plant().option_values()
-    sim_params.update({f"plant.{n}": v for n, v in plant_from(args).option_values().items() if v != default[n]})
+    sim_params.update(plant_from(args).sim_parameters())
     bad = (check_overrides(SIM_PARAMETERS, sim_params, "slip_sim")
            + check_overrides(CONTROLLER_PARAMETERS, ctl_params, "slip_controller"))
     if bad:

@@ -45,7 +45,7 @@ class BagSteps:
 def bag_plant(params: dict) -> Plant:
     """Return the plant a run's recorded parameters name (the model itself when there are none)."""
     sim = params.get("sim_params", {}) if isinstance(params, dict) else {}
-    return Plant.from_options({k[len("plant."):]: v for k, v in sim.items() if k.startswith("plant.")})
+    return Plant.from_sim(sim)
 
 
 def read_steps(bags: list[str], mix_plants: bool = False) -> BagSteps:

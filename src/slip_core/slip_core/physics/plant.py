@@ -103,6 +103,16 @@ class Plant:
         """Return {NAME: value} of every option (the inverse of from_options)."""
         return {n: getattr(self, f) for n, f in OPTION_FIELDS.items()}
 
+    def sim_parameters(self) -> dict:
+        """Return the simulator's ``plant.NAME`` parameters that differ from the model (the inverse of from_sim)."""
+        default = Plant().option_values()
+        return {f"plant.{n}": v for n, v in self.option_values().items() if v != default[n]}
+
+    @classmethod
+    def from_sim(cls, sim_params: dict) -> Plant:
+        """Return the plant of a set of simulator parameters (its ``plant.NAME`` entries; others ignored)."""
+        return cls.from_options({k[len("plant."):]: v for k, v in sim_params.items() if k.startswith("plant.")})
+
     @classmethod
     def from_dict(cls, d: dict) -> Plant:
         """Return the plant of a dict written by :meth:`to_dict` (unknown keys are an error)."""

@@ -62,7 +62,7 @@ def run_learning(cfg: LearnConfig, models_dir: str, out: str, engine: Engine | N
                  progress: bool = True) -> dict:
     """Run the loop into ``out`` (bags/, round-N/models, curve.json); return the learning curve."""
     engine = engine or Engine()
-    sim_params = {f"plant.{k}": v for k, v in cfg.plant.option_values().items() if v != Plant().option_values()[k]}
+    sim_params = cfg.plant.sim_parameters()
     sim_params.update(perturb_every=cfg.perturb_every, perturb_std_vx=cfg.perturb_std[0],
                       perturb_std_z=cfg.perturb_std[1])
     specs = {s.name: ModelSpec(s.name, s.kind, BAG_DESIGN_KD if s.design == "sobol-kd" else BAG_DESIGN)
