@@ -41,7 +41,10 @@ def bags(tmp_path_factory):
     out = {}
     for name, seed, plant in (("a", 5, {"plant.c": 20.0}), ("b", 5, {"plant.c": 20.0}), ("c", 6, {"plant.c": 40.0})):
         tmp = tmp_path_factory.mktemp(name)
+        # a slow real-time factor gives each solve 4x the budget: on a busy machine a budget-cut search
+        # would make two alike runs differ (lockstep still steps as soon as each command arrives)
         s = demo(tmp, steps=60, controller="nlqr-p2-kd", record=True, lockstep=True, run_id=f"learn-{name}",
+                 real_time_factor=0.25,
                  controller_params=dict(EXPLORE, explore_seed=seed), sim_params=dict(plant, perturb_every=5))
         assert s["steps"] == 60 and s["bag"], s
         out[name] = s["bag"]
