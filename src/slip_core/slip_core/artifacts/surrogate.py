@@ -80,20 +80,45 @@ def _p2_kernel(z, coef, intercept, y_mean, y_scale):
 
 
 @njit(cache=True, nogil=True)
-def _nn_kernel(z, w1, b1, w2, b2, y_mean, y_scale):
+def _nn_hidden(z, w, b):
+    """Return the hidden pre-activations (N, n_out * h) of every output's network, one row per input."""
     n, d = z.shape
-    n_out, _, h = w1.shape
+    m = w.shape[1]
+    out = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            out[i, j] = b[j]
+        for k in range(d):
+            zk = z[i, k]
+            for j in range(m):  # contiguous: vectorised
+                out[i, j] += zk * w[k, j]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _nn_output(t, w2, b2, y_mean, y_scale):
+    """Return the outputs (N, n_out) in SI units from the hidden activations t (N, n_out * h)."""
+    n = t.shape[0]
+    n_out, h = w2.shape
     out = np.empty((n, n_out))
     for i in range(n):
         for o in range(n_out):
             acc = b2[o]
             for j in range(h):
-                a = b1[o, j]
-                for k in range(d):
-                    a += z[i, k] * w1[o, k, j]
-                acc += math.tanh(a) * w2[o, j]
+                acc += t[i, o * h + j] * w2[o, j]
             out[i, o] = acc * y_scale[o] + y_mean[o]
     return out
+
+
+def _nn_evaluate(z: np.ndarray, packed: tuple[np.ndarray, np.ndarray], a: dict[str, np.ndarray]) -> np.ndarray:
+    """Return the one-hidden-layer tanh networks' outputs (N, n_out) for standardised inputs z.
+
+    numpy's tanh is vectorised (SIMD) where numba's is a scalar libm call: 286,720 of them for the 3D
+    NLQR's first stage took 4.1 of its 6.3 ms.
+    """
+    hidden = _nn_hidden(z, packed[0], packed[1])
+    np.tanh(hidden, out=hidden)
+    return _nn_output(hidden, a["w2"], a["b2"], a["y_mean"], a["y_scale"])
 
 
 @dataclass
@@ -109,6 +134,7 @@ class Surrogate:
     arrays: dict[str, np.ndarray]
     info: dict = field(default_factory=dict)
     estimators: list = field(default_factory=list, repr=False, compare=False)  # sklearn objects, never saved
+    _nn_packed: tuple | None = field(default=None, init=False, repr=False, compare=False)  # derived, never saved
 
     def __post_init__(self) -> None:
         self.arrays = {k: np.ascontiguousarray(v, dtype=float) for k, v in self.arrays.items()}
@@ -146,7 +172,11 @@ class Surrogate:
         if self.kind == "p2":
             return _p2_kernel(z, a["coef"], a["intercept"], a["y_mean"], a["y_scale"])
         if self.kind == "nn":
-            return _nn_kernel(z, a["w1"], a["b1"], a["w2"], a["b2"], a["y_mean"], a["y_scale"])
+            if self._nn_packed is None:  # every output's first layer side by side: (d, n_out * h)
+                n_out, d, h = a["w1"].shape
+                self._nn_packed = (np.ascontiguousarray(a["w1"].transpose(1, 0, 2).reshape(d, n_out * h)),
+                                   np.ascontiguousarray(a["b1"].reshape(-1)))
+            return _nn_evaluate(z, self._nn_packed, a)
         y = np.empty((z.shape[0], len(self.output_names)))
         beta = a.get("beta")  # an explicit constant basis (MATLAB fitrgp's), absent in the kernel-constant form
         for o in range(len(self.output_names)):
