@@ -119,6 +119,48 @@ def test_runtime_law_is_exact_after_polish(models_dir):
     assert law_only is not None and abs(law_only[0] - ctl.db.u_star[0]) < 1e-2  # the cubic alone: ~5 mrad
 
 
+def test_predicted_apex_takes_the_plan_and_low_apexes_skip_the_continuation(models_dir):
+    """An apex the last exact schedule predicted is answered by its next control, with no Newton; under a
+    real-time budget an apex below the law's box (no two-step law there) never gets the 40-60 ms continuation."""
+    from slip_core.control.deadbeat3d import DeadbeatController3D
+    from slip_core.control.factory import make_controller
+    from slip_core.physics.maps import step
+    from slip_core.physics.params import SPRINTER_3D
+
+    class Recording(Deadbeat3D):
+        def solve(self, x0, *a, **kw):
+            self.calls.append(kw.get("guess") is not None)
+            return super().solve(x0, *a, **kw)
+
+    ctl = DeadbeatController3D.from_dir(models_dir, nlqr=make_controller("nlqr-nn-3d", models_dir, SPRINTER_3D,
+                                                                         model="3d"))
+    ctl.db = Recording()
+    ctl.db.calls = []
+    x = ctl.db.x_star.copy()
+    x[[1, 3]] += (0.05, 0.1)  # in the box
+    first = ctl.solve(x, 0.0145)
+    assert not first.fallback and ctl.db.calls == [True]  # the law, polished
+    plan = ctl._plan
+    x = step(x, first.control(), ctl.db.params).apex
+    second = ctl.solve(x, 0.0145)
+    assert ctl.db.calls == [True] and second.control() == tuple(float(v) for v in plan.control)  # no solve
+    x = step(x, second.control(), ctl.db.params).apex
+    assert np.linalg.norm((x - ctl.db.x_star)[1:]) < 1e-9
+    third = ctl.solve(x, 0.0145)
+    assert ctl.db.calls == [True] and third.control() == tuple(float(v) for v in ctl.db.u_star)  # on the gait
+
+    low = ctl.db.x_star.copy()
+    low[4] -= 0.008  # 8 mm below the reference apex: below the box
+    ctl.reset()
+    ctl.db.calls = []
+    c = ctl.solve(low, 0.0145)
+    assert ctl.db.calls == [True] and c.fallback and "NLQR" in c.reason  # warm-started Newton only, then NLQR
+    ctl.reset()
+    ctl.db.calls = []
+    ctl.solve(low, math.inf)
+    assert ctl.db.calls[0] is False  # with time to spare: the full continuation first
+
+
 def test_3d_law_file_is_verified(models_dir, tmp_path):
     import shutil
 

@@ -95,13 +95,19 @@ class DeadbeatLaw3D:
     box: np.ndarray
     x_star: np.ndarray
 
-    def schedule(self, state: np.ndarray, lane_y: float = 0.0) -> np.ndarray | None:
-        """Return the fitted two-step schedule (2, 4) for the apex (x, vx, y, vy, z), None outside the box."""
+    def schedule(self, state: np.ndarray, lane_y: float = 0.0, clamp: bool = False) -> np.ndarray | None:
+        """Return the fitted two-step schedule (2, 4) for the apex (x, vx, y, vy, z), None outside the box.
+
+        With ``clamp`` an apex outside the box gets the schedule of the nearest point of the box (a
+        starting guess for Newton, not a law).
+        """
         s = np.asarray(state, dtype=float).ravel()
         if s.size != 5 or not np.all(np.isfinite(s)):
             return None
         d = np.array([s[1] - self.x_star[1], s[2] - lane_y, s[3], s[4] - self.x_star[4]])
-        if np.any(d < self.box[:, 0]) or np.any(d > self.box[:, 1]):
+        if clamp:
+            d = np.clip(d, self.box[:, 0], self.box[:, 1])
+        elif np.any(d < self.box[:, 0]) or np.any(d > self.box[:, 1]):
             return None
         z = d / self.span
         phi = np.prod(z[None, :] ** self.powers, axis=1)

@@ -263,8 +263,24 @@ def apply_first_step_policy(db: Deadbeat3D, x0: np.ndarray, n_iter: int, synergy
     return np.array(xs)
 
 
+@dataclass(frozen=True)
+class Plan:
+    """What the last exact schedule predicts: the next apex, the control there, and the apex after it."""
+
+    apex: np.ndarray
+    control: np.ndarray
+    then: np.ndarray
+
+
 class DeadbeatController3D:
-    """3D stack controller: the fitted law; outside its box the online Newton solve; then the reference."""
+    """3D stack controller: the fitted law polished by Newton; outside its box a bounded Newton, then NLQR.
+
+    Every branch fits the budget it is given: an apex the last exact schedule predicted takes that
+    schedule's next control (no solve); an apex in the law's box takes the law, polished by at most 8
+    Newton iterations; any other apex is warm-started from the law at the nearest point of its box
+    (the full continuation from the reference only when the budget allows it: it takes 40-60 ms
+    where it fails), and where that fails too, the NLQR on the 3D surrogate gets the rest.
+    """
 
     name = "deadbeat"
     bounded = False  # the Newton polish and the online solve can take tens of ms: worker and watchdog
@@ -275,8 +291,14 @@ class DeadbeatController3D:
         self.nlqr = nlqr  # outside the law: NLQR on a 3D surrogate
         self.lane_y = 0.0
         self.polish = True  # refine the law's answer by Newton (exact deadbeat) when the budget allows
-        self._prev: tuple[np.ndarray, np.ndarray] | None = None  # (predicted next apex, its step-2 controls)
+        self._plan: Plan | None = None
         self.polish_min_budget = 0.010  # s
+        #: an apex this close (2-norm over vx, y, vy, z) to the plan's is the one it predicted: its control is exact
+        self.plan_match = 1e-9
+        #: budget (s) from which an apex outside the box gets the full continuation from the reference
+        self.continuation_min_budget = 0.100
+        #: share of the budget for the warm-started Newton outside the box (the NLQR gets the rest)
+        self.outside_share = 0.2
 
     @classmethod
     def from_dir(cls, models_dir: str, nlqr: Controller | None = None) -> DeadbeatController3D:
@@ -285,48 +307,60 @@ class DeadbeatController3D:
 
     def reset(self) -> None:
         """Forget the previous schedule (the warm start)."""
-        self._prev = None
+        self._plan = None
 
     def set_lane(self, y: float) -> None:
         """Change the reference lane y* (m); the law is invariant to a lateral shift."""
         self.lane_y = float(y)
         self.db = Deadbeat3D(self.db.gait, lane_y=self.lane_y)
+        self._plan = None
         if self.nlqr is not None:
             self.nlqr.set_lane(self.lane_y)
+
+    def _solved(self, sch: Schedule) -> np.ndarray:
+        """Keep the plan of an exact schedule; return its first control."""
+        self._plan = Plan(sch.apexes[0], sch.controls[1], sch.apexes[1])
+        return sch.controls[0]
 
     def solve(self, state, budget: float = math.inf):
         """Return the Command for the apex (x, vx, y, vy, z)."""
         t0 = time.perf_counter()
         s = np.asarray(state, dtype=float).ravel().copy()
-        table = self.law.schedule(s, self.lane_y)
-        u = None if table is None else table[0]
-        fallback, reason = False, ""
-        guesses = []
-        if self._prev is not None and s.size == 5 and np.all(np.isfinite(s)):
-            predicted, tail = self._prev
-            if np.linalg.norm((s - predicted)[1:]) < 1e-3:  # the apex the last schedule predicted
-                guesses.append(np.concatenate([tail, self.db.u_star]))  # finish it: one more step
-        if table is not None:
+        valid = s.size == 5 and bool(np.all(np.isfinite(s)))
+        plan, self._plan = self._plan, None
+        u, fallback, reason = None, False, ""
+        if plan is not None and valid:
+            gap = float(np.linalg.norm((s - plan.apex)[1:]))
+            if gap < self.plan_match:  # the schedule's next step is exact here; then the gait's control holds it
+                u = plan.control
+                self._plan = Plan(plan.then, self.db.u_star.copy(), plan.then)
+            elif gap >= 1e-3:
+                plan = None
+        table = self.law.schedule(s, self.lane_y) if u is None else None
+        if u is None and table is not None:
+            u = table[0]
+            guesses = [np.concatenate([plan.control, self.db.u_star])] if plan is not None else []
             guesses.append(table.ravel())
-        self._prev = None
-        if guesses and self.polish and budget > self.polish_min_budget:
-            s[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
-            for g in guesses:
-                sch = self.db.solve(s, self.synergy, "path", guess=g, budget=0.5 * budget)
-                if sch.ok:
-                    u = sch.controls[0]
-                    self._prev = (sch.apexes[0], sch.controls[1])  # x is not compared (path criteria)
-                    break
+            if self.polish and budget > self.polish_min_budget:
+                s[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
+                for g in guesses:
+                    sch = self.db.solve(s, self.synergy, "path", guess=g, budget=0.5 * budget)
+                    if sch.ok:
+                        u = self._solved(sch)
+                        break
         if u is None:
             fallback, reason = True, "state outside the law's box: online Newton solve"
-            s = np.asarray(state, dtype=float).ravel()
             sch = None
-            if s.size == 5 and np.all(np.isfinite(s)):
+            if valid:
                 x0 = s.copy()
                 x0[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
-                sch = self.db.solve(x0, self.synergy, "path", budget=0.5 * budget)
+                if budget >= self.continuation_min_budget:
+                    sch = self.db.solve(x0, self.synergy, "path", budget=0.5 * budget)
+                else:
+                    guess = self.law.schedule(x0, self.lane_y, clamp=True)
+                    sch = self.db.solve(x0, self.synergy, "path", guess=guess.ravel(), budget=self.outside_share * budget)
             if sch is not None and sch.ok:
-                u = sch.controls[0]
+                u = self._solved(sch)
             elif self.nlqr is not None:
                 c = self.nlqr.solve(state, max(0.0, budget - (time.perf_counter() - t0)))
                 u = np.array(c.control())
