@@ -359,6 +359,23 @@ def test_busy_poll_window_and_period_estimate():
     assert pe.period == pytest.approx(0.3)
 
 
+def test_arrival_estimate_opens_the_command_window_at_the_earliest_recent_answer():
+    from slip_core.runtime.spin import ArrivalEstimate, BusyPoll
+
+    est = ArrivalEstimate(window=3)
+    assert est.earliest() == 0.0  # nothing yet: the window opens with the apex
+    for d in (0.009, 0.008, 0.011, -1.0, 5.0):  # the last two are not delays
+        est.add(d)
+    assert est.earliest() == 0.008
+    est.add(0.010)  # 0.009 leaves the window, 0.008 is still in it
+    assert est.earliest() == 0.008
+    est.add(0.012)
+    assert est.earliest() == 0.010
+    bp = BusyPoll(lead=0.002)
+    bp.expect(at=1.0 + est.earliest(), until=1.02)  # apex published at 1.0
+    assert bp.timeout(1.001) == pytest.approx(0.007) and bp.timeout(1.0085) == 0.0
+
+
 @pytest.mark.parametrize("fallback", ["lqr", "nominal", "hold_last"])
 def test_simulator_fallback_after_the_controller_is_gone(fallback):
     """100 steps, the controller answers the first 10 only. The one-step LQR fallback keeps the hopper

@@ -35,7 +35,7 @@ from std_msgs.msg import Float64
 
 from slip_core.control.command import probe
 from slip_core.control.exploration import Exploration
-from slip_core.control.factory import fallback_for, make_controller
+from slip_core.control.factory import fallback_for, make_controller, warm_up
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import set_time
@@ -118,10 +118,8 @@ class SlipController(LifecycleNode):
                                              g("error_solve_p99")))
         # warm up (numba compiles on a fresh checkout) before any endpoint exists: a matched
         # subscription must mean a controller that can answer at once
-        warm = [0.0, 8.2215, 0.0, 0.0, 0.886] if self.model == "3d" else [2.04, 1.038]
-        self.ctl.solve(warm, math.inf)
-        self.ctl.reset()
-        self.fallback.solve(warm, math.inf)
+        warm_up(self.ctl, self.model)
+        warm_up(self.fallback, self.model)
         self.pub_cmd = self.create_publisher(TouchdownCommand, topics.TOUCHDOWN_COMMAND, QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
         self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
@@ -133,7 +131,7 @@ class SlipController(LifecycleNode):
         self.monitor = self.runner.monitor
         self.warm_up = ((bool(g("warm_up")) or self.keep_warm) and self.runner.inline
                         and not hasattr(self.ctl, "prepare"))
-        self.switch = ControllerSwitch(self._build, warm_state=warm)
+        self.switch = ControllerSwitch(self._build, model=self.model)
         self._endpoints = [
             self.pub_cmd, self.pub_diag, self._watchdog,
             self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS),

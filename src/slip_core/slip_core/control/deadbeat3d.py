@@ -357,8 +357,8 @@ class DeadbeatController3D:
                 if budget >= self.continuation_min_budget:
                     sch = self.db.solve(x0, self.synergy, "path", budget=0.5 * budget)
                 else:
-                    guess = self.law.schedule(x0, self.lane_y, clamp=True)
-                    sch = self.db.solve(x0, self.synergy, "path", guess=guess.ravel(), budget=self.outside_share * budget)
+                    guess = self.law.schedule(x0, self.lane_y, clamp=True).ravel()
+                    sch = self.db.solve(x0, self.synergy, "path", guess=guess, budget=self.outside_share * budget)
             if sch is not None and sch.ok:
                 u = self._solved(sch)
             elif self.nlqr is not None:

@@ -47,6 +47,18 @@ FALLBACKS = {"dlqr": None, "dlqr-dare": None, "deadbeat": "nlqr-nn-kd",
              **{n: "dlqr" for n in CONTROLLER_NAMES if n.startswith("nlqr-")}}
 
 
+#: Apexes whose solves reach every branch a controller takes in a run: at the gait and, in 3D, 1 cm below
+#: it, where no deadbeat law exists and the NLQR on the surrogate answers (compiling it there, not at step 10).
+WARM_STATES = {"2d": ((2.04, 1.038),), "3d": ((0.0, 8.2215, 0.0, 0.0, 0.886), (0.0, 8.2215, 0.0, 0.0, 0.876))}
+
+
+def warm_up(ctl: Controller, model: str = "2d") -> None:
+    """Solve each warm-up apex of the model with no budget (numba compiles, caches fill); then reset."""
+    for state in WARM_STATES[model]:
+        ctl.solve(list(state), math.inf)
+    ctl.reset()
+
+
 def make_controller(name: str, models_dir: str, params: SlipParams, stall: float = 0.0,
                     enforce_touchdown: bool = True, model: str = "2d", presolve: bool = False) -> Controller:
     """Return the named controller with its fallbacks, loading (and verifying) its models from models_dir.

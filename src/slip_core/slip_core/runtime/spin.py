@@ -10,6 +10,7 @@ fake clock.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 SPIN_MODES = ("blocking", "busy_poll")
@@ -57,3 +58,28 @@ class PeriodEstimate:
         if 0.0 < gap < self.max_gap:
             self.period = gap if math.isnan(self.period) else (1 - self.alpha) * self.period + self.alpha * gap
         return self.period
+
+
+@dataclass
+class ArrivalEstimate:
+    """When an answer tends to come after its request: the shortest of the last ``window`` delays (s).
+
+    The simulator opens its command window that long after the apex instead of at once, so while a
+    slow solve runs (exact NLQR: 7-9 ms) its core is free for the solver; an earlier answer still
+    wakes the blocking wait.
+    """
+
+    window: int = 16
+    max_delay: float = 1.0
+    _recent: deque = field(default_factory=deque, init=False)
+
+    def add(self, delay: float) -> None:
+        """Record one request-to-answer delay (s); implausible ones are ignored."""
+        if 0.0 <= delay < self.max_delay:
+            self._recent.append(delay)
+            if len(self._recent) > self.window:
+                self._recent.popleft()
+
+    def earliest(self) -> float:
+        """Return the shortest recent delay (s), 0 before the first."""
+        return min(self._recent) if self._recent else 0.0

@@ -13,9 +13,10 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from ..control.command import Controller
+from ..control.factory import warm_up
 
 
 @dataclass
@@ -33,7 +34,7 @@ class ControllerSwitch:
     """One pending controller switch at a time; the latest request wins."""
 
     build: Callable[[str], Controller]  # name -> controller (loads and verifies its models)
-    warm_state: list[float] = field(default_factory=lambda: [2.04, 1.038])
+    model: str = "2d"  # which warm-up apexes (control.factory.WARM_STATES) the new controller solves
     clock: Callable[[], float] = time.perf_counter
 
     def __post_init__(self) -> None:
@@ -54,8 +55,7 @@ class ControllerSwitch:
             t0 = self.clock()
             try:
                 ctl = self.build(name)
-                ctl.solve(list(self.warm_state), math.inf)  # warm: compile, fill the caches
-                ctl.reset()
+                warm_up(ctl, self.model)  # compile, fill the caches
                 out = Switch(name, ctl, build_seconds=self.clock() - t0)
             except Exception as e:  # noqa: BLE001 - any build failure is reported, the current controller stays
                 out = Switch(name, error=f"{type(e).__name__}: {e}", build_seconds=self.clock() - t0)
