@@ -86,6 +86,24 @@ def test_exact_nlqr_finds_the_narrow_window(ctls):
     assert step([1.0, 0.95], cmd.control(), PAPER_2D).success
 
 
+@pytest.mark.parametrize("name", ["nlqr-exact", "nlqr-exact-kd", "deadbeat"])
+def test_exact_search_on_two_threads_gives_the_serial_answers(name, models_dir):
+    """solver_threads: rows interleaved over two threads are each computed as serially, so every command
+    (the narrow window at (1.0, 0.95) and the deadbeat's exact fallback included) is the same bits."""
+    from slip_core.physics.maps import RowThreads
+
+    serial = make_controller(name, models_dir, PAPER_2D)
+    threaded = make_controller(name, models_dir, PAPER_2D, threads=2)
+    states = [(1.0, 0.95), (2.5, 1.075), (0.6, 1.12), (4.5, 0.96), (3.3, 1.01)]
+    for s in states:
+        a, b = serial.solve(s, math.inf), threaded.solve(s, math.inf)
+        assert a.control() == b.control() and a.fallback == b.fallback
+    rows = RowThreads(3, min_rows=4)
+    seen = []
+    rows.map_rows(lambda r: seen.extend(range(10)[r]), 10)
+    assert sorted(seen) == list(range(10))  # a partition: every row once
+
+
 def test_two_paper_conditions_admit_no_step_at_all():
     """(0.5, 0.95) and (0.5, 0.975): no theta in 1..75 deg and no k_c, k_d in 2.5..40 kN/m works."""
     import itertools

@@ -102,7 +102,7 @@ class SlipController(LifecycleNode):
     def _build(self, name: str):
         g = lambda n: self.get_parameter(n).value  # noqa: E731
         return make_controller(name, g("models_dir"), self.params, stall=g("test_solve_delay"), model=self.model,
-                               presolve=bool(g("presolve")))
+                               presolve=bool(g("presolve")), threads=int(g("solver_threads")))
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Load and verify the model, warm it up, create the endpoints (FAILURE, with the reason, if it cannot)."""

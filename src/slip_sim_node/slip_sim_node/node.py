@@ -127,6 +127,7 @@ class SlipSim(Node):
             raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
         self.poll = BusyPoll()
         self.answer_time = ArrivalEstimate()  # when commands tend to come after their apex
+        self.command_window = g("command_window")
         self._apex_stamp = math.nan
         self.changes = ParameterChanges(SIM_PARAMETERS)
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -198,7 +199,8 @@ class SlipSim(Node):
         self.pub_apex.publish(msg)
         self._apex_stamp = p.stamp
         # the command is due: stay awake from when commands tend to come until it does (block before)
-        self.poll.expect(p.stamp + self.answer_time.earliest(), p.deadline)
+        opens = self.answer_time.earliest() if self.command_window == "earliest" else 0.0
+        self.poll.expect(p.stamp + opens, p.deadline)
         self._one_shot(p.delay, self.on_deadline)
 
     def on_command(self, msg: TouchdownCommand) -> None:

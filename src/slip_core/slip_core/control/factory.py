@@ -23,6 +23,7 @@ from dataclasses import replace
 
 from ..artifacts.laws import LAW_NAME_2D, load_law
 from ..artifacts.surrogate import load_model
+from ..physics.maps import RowThreads
 from ..physics.params import SPRINTER_3D, SlipParams
 from .command import Command, Controller
 from .lqr import InfiniteHorizonLQR, OneStepLQR
@@ -60,14 +61,18 @@ def warm_up(ctl: Controller, model: str = "2d") -> None:
 
 
 def make_controller(name: str, models_dir: str, params: SlipParams, stall: float = 0.0,
-                    enforce_touchdown: bool = True, model: str = "2d", presolve: bool = False) -> Controller:
+                    enforce_touchdown: bool = True, model: str = "2d", presolve: bool = False,
+                    threads: int = 1) -> Controller:
     """Return the named controller with its fallbacks, loading (and verifying) its models from models_dir.
 
     ``stall`` (s) is a test hook: the controller sleeps that long in every solve.
     ``enforce_touchdown=False`` gives the paper's box-only constraint set.
     ``presolve=True`` wraps a 2D controller in :class:`~slip_core.control.presolve.PreSolving`.
+    ``threads`` > 1 spreads the exact map's candidates over that many threads (same answers, sooner).
     """
-    ctl = _make_3d(name, models_dir) if model == "3d" else _make_2d(name, models_dir, params, enforce_touchdown)
+    rows = RowThreads(threads) if threads > 1 else None
+    ctl = (_make_3d(name, models_dir) if model == "3d"
+           else _make_2d(name, models_dir, params, enforce_touchdown, rows))
     if presolve and model == "2d":
         from .presolve import PreSolving
 
@@ -75,7 +80,8 @@ def make_controller(name: str, models_dir: str, params: SlipParams, stall: float
     return Stalling(ctl, stall) if stall > 0 else ctl
 
 
-def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: bool) -> Controller:
+def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: bool,
+             rows: RowThreads | None = None) -> Controller:
     def reg_for(names=("touchdown_angle",)):
         return paper_regulator(params, names, enforce_touchdown=enforce_touchdown)
 
@@ -89,14 +95,14 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
 
         surrogate = _make_2d(FALLBACKS["deadbeat"], models_dir, params, enforce_touchdown)
         law = load_law(LAW_NAME_2D, models_dir, params)
-        fallback = ExactChecked(surrogate, _make_2d("nlqr-exact", models_dir, params, enforce_touchdown), params,
+        fallback = ExactChecked(surrogate, _make_2d("nlqr-exact", models_dir, params, enforce_touchdown, rows), params,
                                 trusted=lambda x: law(x) is not None or surrogate.model.in_domain(x))
         return DeadbeatController(law, fallback, params)
     if name in ("nlqr-exact", "nlqr-exact-kd"):
         kd = name.endswith("-kd")
         reg = reg_for(("touchdown_angle", "stiffness_decompression") if kd else ("touchdown_angle",))
         search = EXACT_SEARCH_2U if kd else EXACT_SEARCH
-        return NLQR(reg, name, exact_predictor(reg), lambda s: True, search, fallback=OneStepLQR(reg_for()),
+        return NLQR(reg, name, exact_predictor(reg, rows), lambda s: True, search, fallback=OneStepLQR(reg_for()),
                     bounded=False)
     if name in CONTROLLER_NAMES and name.startswith("nlqr-"):
         model_name = name[len("nlqr-"):]

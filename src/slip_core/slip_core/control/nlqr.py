@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..physics.maps import CONTROL_NAMES, step_batch
+from ..physics.maps import CONTROL_NAMES, RowThreads, step_batch
 from ..physics.params import RegulatorWeights
 from .command import Command, Controller, as_fallback
 from .reference import ConstantControl
@@ -124,14 +124,18 @@ def surrogate_predictor(model):
     return predict
 
 
-def exact_predictor(reg: Regulator):
-    """Return predict(state, controls) -> (x_next, success) on the exact map (serial batch, any controls)."""
+def exact_predictor(reg: Regulator, threads: RowThreads | None = None):
+    """Return predict(state, controls) -> (x_next, success) on the exact map (any controls).
+
+    ``threads`` splits each batch over a :class:`~slip_core.physics.maps.RowThreads` (the controller
+    node: 161 candidates in 3.2 instead of 5.5 ms on two cores); otherwise it runs serially.
+    """
     params = reg.params
 
     def predict(state, controls):
         n = controls.shape[0]
         states = np.broadcast_to(state, (n, 2))
-        res = step_batch(states, reg.full(controls), params, parallel=False)
+        res = step_batch(states, reg.full(controls), params, parallel=False, threads=threads)
         return res.apex_2d, res.codes == 0
 
     return predict

@@ -8,6 +8,8 @@ the 2D model uses azimuth 0 and, unless commanded, k_c = k_d = params.stiffness.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -181,11 +183,40 @@ def expand_controls(controls: np.ndarray, names: tuple[str, ...], params: SlipPa
     return full
 
 
-def step_batch(states, controls, params: SlipParams, parallel: bool | None = None) -> BatchResult:
+class RowThreads:
+    """A few threads that run a serial kernel (one that releases the GIL) on interleaved rows at once.
+
+    For a latency-bound caller on a small machine (the controller node's exact search): unlike numba's
+    parallel layer (OpenMP here), an idle thread sleeps instead of spinning, and calls from several
+    threads are safe. Thread i takes rows i, i + k, ... (neighbouring candidates cost alike, so the
+    shares balance); the caller's thread takes the first share, and each row is computed as serially.
+    """
+
+    def __init__(self, threads: int, min_rows: int = 32) -> None:
+        self.threads = max(1, int(threads))
+        self.min_rows = min_rows  # fewer rows than this run on the caller's thread alone
+        self._pool = (ThreadPoolExecutor(self.threads - 1, thread_name_prefix="rows") if self.threads > 1
+                      else None)
+
+    def map_rows(self, kernel: Callable[[slice], None], n: int) -> None:
+        """Call kernel(rows) for the slices rows = i::k of range(n) (all rows at once below min_rows)."""
+        if self._pool is None or n < self.min_rows:
+            kernel(slice(0, n))
+            return
+        k = self.threads
+        futures = [self._pool.submit(kernel, slice(i, n, k)) for i in range(1, k)]
+        kernel(slice(0, n, k))
+        for f in futures:
+            f.result()
+
+
+def step_batch(states, controls, params: SlipParams, parallel: bool | None = None,
+               threads: RowThreads | None = None) -> BatchResult:
     """Return the outcomes of many steps at once; never raises per row (bad rows get a code).
 
     ``states`` is (N, 2) or (N, 5); ``controls`` is (N,), (N, 1) theta or (N, 4) full controls.
-    ``parallel`` (default: N >= 256) spreads rows over all cores.
+    ``parallel`` (default: N >= 256) spreads rows over all cores with numba; ``threads`` instead splits
+    them over a :class:`RowThreads` (the results are the same bits either way).
     """
     s = np.atleast_2d(np.asarray(states, dtype=float))
     if s.shape[1] == 2:
@@ -208,11 +239,14 @@ def step_batch(states, controls, params: SlipParams, parallel: bool | None = Non
     n = s.shape[0]
     out = np.empty((n, dyn.N_OUT))
     codes = np.empty(n, dtype=np.int64)
-    if parallel is None:
-        parallel = n >= 256
-    fn = dyn.step_batch if parallel else dyn.step_serial
-    fn(s, c, params.mass, params.leg_length, params.gravity, params.damping,
-       params.min_apex_height_ratio * params.leg_length, params.collapse_ratio, out, codes)
+    args = (params.mass, params.leg_length, params.gravity, params.damping,
+            params.min_apex_height_ratio * params.leg_length, params.collapse_ratio)
+    if threads is not None:
+        threads.map_rows(lambda r: dyn.step_serial(s[r], c[r], *args, out[r], codes[r]), n)
+    else:
+        if parallel is None:
+            parallel = n >= 256
+        (dyn.step_batch if parallel else dyn.step_serial)(s, c, *args, out, codes)
     bad = ~((np.abs(c[:, 0]) < math.pi / 2) & (c[:, 2] > 0) & (c[:, 3] > 0)) & (codes != Failure.NON_FINITE)
     codes[bad] = Failure.NON_FINITE
     times = out[:, [dyn.OUT_T_TOUCHDOWN, dyn.OUT_T_BOTTOM, dyn.OUT_T_LIFTOFF, dyn.OUT_T_APEX]]

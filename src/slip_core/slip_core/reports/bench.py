@@ -336,7 +336,7 @@ def bench_ros(args=None) -> dict:
                 "run_dir": os.path.join(tmp, key.replace("/", "_")), "real_time_factor": rtf, "timeout": 7200.0,
                 "controller_params": dict(ctl_params),
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
-                               "perturb_std_vx": 0.05, "perturb_std_z": 0.005}}
+                               "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **SIM_OVERRIDES.get(key, {})}}
         s = run_demo(opts, progress=True)
         row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
                                  "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
@@ -365,7 +365,9 @@ def bench_ros(args=None) -> dict:
 
 #: The real-time runs of the ros section: key, controller, model, controller parameters, record.
 #: The first five are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
-#: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording.
+#: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording; the
+#: simulator's command window (at the earliest recent answer, the default, vs at the apex) and the exact search
+#: on two threads (the default) vs one, with nlqr-exact.
 ROS_RUNS = (
     ("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, True),
     ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
@@ -377,7 +379,13 @@ ROS_RUNS = (
     ("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}, True),
     ("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}, True),
     ("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-exact/window-at-apex/record", "nlqr-exact", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}, True),
     ("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}, True))
+
+
+#: Simulator parameters of the runs that A/B a simulator setting against its default.
+SIM_OVERRIDES = {"nlqr-exact/window-at-apex/record": {"command_window": "apex"}}
 
 
 def _floor_verdict(out: dict) -> dict:

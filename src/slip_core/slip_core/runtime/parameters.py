@@ -129,6 +129,10 @@ SIM_PARAMETERS = (
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before an apex is due until its command arrives)",
       choices=SPIN_MODES),
+    P("command_window", "earliest", "busy_poll: when the wait for a command turns hot: 'earliest' (at the "
+                                    "earliest of the last 16 answers' delays, so a slow solve has the core to "
+                                    "itself until then) or 'apex' (as soon as the apex is out)",
+      choices=("earliest", "apex")),
     # a plant that is not the model (slip_core.physics.plant); every one off by default
     P("plant.c", 0.0, "viscous leg damping in stance, N s/m", 0.0, 1000.0),
     P("plant.mass", 1.0, "true mass / the model's", 0.5, 2.0),
@@ -187,6 +191,9 @@ CONTROLLER_PARAMETERS = (
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before the next apex is due until it arrives)",
       choices=SPIN_MODES),
+    P("solver_threads", 2, "threads over which the exact map's candidates are spread (nlqr-exact, nlqr-exact-kd "
+                           "and the 2D deadbeat's exact fallback; the same answers, sooner: 161 exact steps in "
+                           "2.9 instead of 5.5 ms on 2 cores); 1 = serial", 1, 64, True),
     P("test_stall", 0.0, "TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0),
     P("test_solve_delay", 0.0, "TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0),
 )
