@@ -159,7 +159,12 @@ def test_the_controllers_stamps_fill_the_breakdown():
     for k, v in {"dds_in": 0.0005, "queue": 0.0001, "solve": 0.001, "publish": 0.0002, "dds_out": 0.0003}.items():
         assert st[k] == pytest.approx(v, abs=1e-9), k
     assert st["apply"] == pytest.approx(p.deadline - 10.0021)
+    # the controller node's own share and the rest (the simulator's timer, DDS both ways)
+    assert st["in_controller"] == pytest.approx(0.0013, abs=1e-9)
+    assert st["timer_and_dds"] == pytest.approx(st["apex_to_command"] - 0.0013, abs=1e-9)
+    assert st["timer_and_dds"] == pytest.approx(st["sim_timer"] + st["dds_in"] + st["dds_out"], abs=1e-9)
     stages = loop.summary()["stages"]
+    assert stages["in_controller"]["n"] == 1 and stages["in_controller"]["p50"] == pytest.approx(1.3, rel=1e-3)
     assert stages["solve"]["n"] == 1 and stages["solve"]["p50"] == pytest.approx(1.0, rel=1e-3)
 
 

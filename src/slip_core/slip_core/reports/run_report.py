@@ -10,7 +10,7 @@ from ..control.command import Controller
 from ..io.bags import BagContents, run_parameters
 from ..physics.maps import step
 from ..physics.params import PAPER_2D, SPRINTER_3D
-from ..runtime.latency import APEX_TO_COMMAND, STAGES, STAMPS, Stamps, time_to_seconds
+from ..runtime.latency import STAMPS, SUMMARISED, Stamps, time_to_seconds
 from ..runtime.topics import TOPICS
 
 
@@ -21,7 +21,7 @@ def latency_breakdown(outs: list) -> dict:
     Bags recorded before the stamps existed give empty series.
     """
     steps: list[int] = []
-    series: dict[str, list[float]] = {k: [] for k in (*STAGES, APEX_TO_COMMAND)}
+    series: dict[str, list[float]] = {k: [] for k in SUMMARISED}
     for o in outs:
         st = Stamps(**{k: time_to_seconds(getattr(o, k, None)) for k in STAMPS})
         if not (math.isfinite(st.apex_time) and math.isfinite(st.command_received)):

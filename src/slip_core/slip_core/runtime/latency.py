@@ -22,6 +22,12 @@ STAMPS = ("apex_time", "apex_published", "apex_received", "solve_started", "solv
 STAGES = ("sim_timer", "dds_in", "queue", "solve", "publish", "dds_out", "apply")
 #: apex (physical time) -> command received by the simulator: the latency the deadline is about.
 APEX_TO_COMMAND = "apex_to_command"
+#: apex_to_command split in two per step: the controller node's own share (queue + solve + publish, from
+#: the apex reaching its callback to the command leaving) and the rest (the simulator's timer and DDS both
+#: ways), the share that the floor's round trip and timer lateness measure.
+IN_CONTROLLER, TIMER_AND_DDS = "in_controller", "timer_and_dds"
+#: Everything a breakdown summarises, in this order.
+SUMMARISED = (*STAGES, APEX_TO_COMMAND, IN_CONTROLLER, TIMER_AND_DDS)
 
 _LOWEST_US, _HIGHEST_US, _DIGITS = 1, 600_000_000, 3
 
@@ -40,10 +46,12 @@ class Stamps:
     applied: float = math.nan
 
     def stages(self) -> dict[str, float]:
-        """Return each stage's duration (s) and apex_to_command; NaN where a stamp is missing."""
+        """Return each stage's duration (s), apex_to_command and its two shares; NaN where a stamp is missing."""
         v = [getattr(self, f.name) for f in fields(self)]
         out = {s: v[i + 1] - v[i] for i, s in enumerate(STAGES)}
         out[APEX_TO_COMMAND] = self.command_received - self.apex_time
+        out[IN_CONTROLLER] = self.command_published - self.apex_received
+        out[TIMER_AND_DDS] = out[APEX_TO_COMMAND] - out[IN_CONTROLLER]
         return out
 
 
@@ -92,10 +100,10 @@ class LatencyHistogram:
 
 
 class Breakdown:
-    """One histogram per stage and one for apex_to_command."""
+    """One histogram per stage, one for apex_to_command and one for each of its two shares."""
 
     def __init__(self) -> None:
-        self.hist = {s: LatencyHistogram() for s in (*STAGES, APEX_TO_COMMAND)}
+        self.hist = {s: LatencyHistogram() for s in SUMMARISED}
 
     def add(self, stamps: Stamps) -> dict[str, float]:
         """Record a step's stages; return them (s)."""
@@ -105,5 +113,5 @@ class Breakdown:
         return st
 
     def summary_ms(self) -> dict:
-        """Return {stage: {p50, p99, max (ms), n}} for every stage and apex_to_command."""
+        """Return {stage: {p50, p99, max (ms), n}} for every stage, apex_to_command and its shares."""
         return {k: h.summary_ms() for k, h in self.hist.items()}
