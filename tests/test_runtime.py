@@ -404,3 +404,33 @@ def test_simulator_fallback_after_the_controller_is_gone(fallback):
         assert falls == 0
     else:
         assert falls > 10  # the constant angle falls from the reset state at once, again and again
+
+
+def test_freeze_probe_sees_a_stopped_machine_and_misses_are_attributed_by_it(tmp_path):
+    """The probe is SIGSTOPped for 80 ms (as a frozen machine stops every process): it records a freeze
+    covering that window; a miss whose step window overlaps it is the machine's, any other the stack's."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from slip_core.reports.freeze_probe import Freeze, attribute_misses, read_freezes
+
+    out = tmp_path / "freezes.json"
+    p = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", str(out)])
+    time.sleep(1.0)  # imported and probing
+    t_stop = time.time()
+    p.send_signal(signal.SIGSTOP)
+    time.sleep(0.08)
+    p.send_signal(signal.SIGCONT)
+    t_cont = time.time()
+    time.sleep(0.2)
+    p.terminate()
+    assert p.wait(timeout=10) == 0
+    freezes = read_freezes(str(out))
+    assert any(f.start <= t_stop + 0.002 and f.end >= t_cont - 0.002 and f.end - f.start >= 0.07 for f in freezes)
+    assert json.loads(out.read_text())["wakeups"] > 100
+    fz = [Freeze(10.0, 10.03)]
+    att = attribute_misses([(9.99, 10.2), (10.5, 10.7), (9.8, 10.0)], fz)
+    assert att == {"misses": 3, "machine": 1, "stack": 2}  # touching the window's edge is not overlapping

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable
 
@@ -174,10 +175,25 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
     return out
 
 
-def _busy(seconds: float) -> None:
-    end = time.perf_counter() + seconds
-    while time.perf_counter() < end:
-        pass
+def _fixed_work(data: np.ndarray) -> float:
+    """A fixed amount of work touching memory (sort 20,000 numbers) and the interpreter (5,000 additions)."""
+    acc = 0
+    for i in range(5000):
+        acc += i
+    return float(np.sort(data)[0]) + acc
+
+
+def after_idle(fn: Callable[[], object], n: int, gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return the durations (s) of fn() back to back and after ``gap`` s of sleep each, n of each."""
+    fn()
+    hot = timings(fn, n)
+    cold = np.empty(n)
+    for i in range(n):
+        time.sleep(gap)
+        t = time.perf_counter()
+        fn()
+        cold[i] = time.perf_counter() - t
+    return hot, cold
 
 
 def _udp_echo(sock) -> None:
@@ -190,8 +206,8 @@ def _udp_echo(sock) -> None:
 
 def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> dict:
     """Return this machine's real-time floor without ROS: scheduler freezes seen by a busy loop
-    (count per minute above 5/20/50/100 ms), the wall time of a 1 ms CPU task started after a
-    gait-like idle gap, and a raw UDP loopback round trip after the same gap (all ms)."""
+    (count per minute above 5/20/50/100 ms), a fixed piece of work back to back and after a gait-like
+    idle gap (and the slowdown), and a raw UDP loopback round trip after the same gap (all ms)."""
     import multiprocessing
     import socket
 
@@ -210,13 +226,12 @@ def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> 
                  "freezes_per_minute": {f">{b}ms": float((g > b).sum() * per_min) for b in (5, 20, 50, 100)},
                  "freeze_max_ms": float(g.max()) if g.size else 0.0,
                  "frozen_share": float(g.sum() / (seconds * 1e3))}
-    task = np.empty(tasks)
-    for i in tqdm(range(tasks), desc="1 ms task after idle", unit="task"):
-        time.sleep(gap)
-        t = time.perf_counter()
-        _busy(0.001)
-        task[i] = time.perf_counter() - t
-    out[f"cpu_task_1ms_after_idle_{gap}s"] = summary(task, 1e3, "ms")
+    # the same work back to back and after the gait's idle gap: caches and the CPU go cold while it sleeps
+    data = np.random.default_rng(0).random(20_000)
+    hot, cold = after_idle(lambda: _fixed_work(data), tasks, gap)
+    out["fixed_work_back_to_back"] = summary(hot, 1e3, "ms")
+    out[f"fixed_work_after_idle_{gap}s"] = summary(cold, 1e3, "ms")
+    out["after_idle_slowdown_p50"] = float(np.median(cold) / np.median(hot))
     srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     srv.bind(("127.0.0.1", 0))
     echo = multiprocessing.get_context("fork").Process(target=_udp_echo, args=(srv,), daemon=True)
@@ -337,21 +352,32 @@ def bench_ros(args=None) -> dict:
                 "controller_params": dict(ctl_params),
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
                                "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **SIM_OVERRIDES.get(key, {})}}
-        s = run_demo(opts, progress=True)
+        freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
+        probe = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", freezes_file])
+        try:
+            s = run_demo(opts, progress=True)
+        finally:
+            probe.terminate()
+            probe.wait(timeout=30)
         row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
                                  "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
                                  "timer_lateness_max_ms", "transport_margin_ms")}
         row["stages_ms"] = s.get("stages", {})
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
+        row["during_the_run"] = _misses_against_freezes(s.get("bag"), freezes_file)
         out[key] = row
-    # the same solves outside ROS, in this invocation: the in-node solve against the bench's
+    # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
+    # and against the same solve after the gait's idle gap (what the machine alone does to it)
     bench_solve = bench_controller(repeat=300)
+    idle = {name: _solve_after_idle(name, models) for name in sorted({r[1] for r in runs if r[2] == "2d"})}
+    out["solve_after_idle_0.3s"] = idle
     rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
     for key, ctl, model, _, _ in runs:
         row = out[key]
         b = bench_solve.get(ctl, {}).get("p50") if model == "2d" else None
         if b and row.get("in_node_solve_p50_ms"):
             row["in_node_over_bench_solve_p50"] = row["in_node_solve_p50_ms"] / b
+            row["in_node_over_solve_after_idle_p50"] = row["in_node_solve_p50_ms"] / idle[ctl]["after_idle"]["p50"]
         if rtt_idle and row.get("latency_p99_ms"):
             row["latency_p99_over_idle_round_trip_p99"] = row["latency_p99_ms"] / rtt_idle
     if "nlqr-p2/busy_poll/record" in out and "nlqr-p2/busy_poll/no-record" in out:
@@ -360,6 +386,37 @@ def bench_ros(args=None) -> dict:
     out["targets"] = {"latency_p99_ms": {"nlqr-p2": 2.0, "nlqr-nn": 2.0, "deadbeat": 2.0, "nlqr-exact": 15.0},
                       "in_node_over_bench_solve_p50": 1.5, "nlqr-p2 latency_p99_over_idle_round_trip_p99": 3.0,
                       "controller_misses": 0}
+    return out
+
+
+def _solve_after_idle(name: str, models: str, n: int = 40, gap: float = 0.3) -> dict:
+    """Return a controller's solve times (ms) back to back and after ``gap`` s of sleep, on the paper's conditions."""
+    from ..control.factory import make_controller
+    from .evaluation import initial_conditions
+
+    ctl = make_controller(name, models, PAPER_2D)
+    ics = initial_conditions()
+    states = iter([np.array(ics[i % len(ics)]) for i in range(3 * n + 10)])
+    hot, cold = after_idle(lambda: ctl.solve(next(states), 0.14), n, gap)
+    return {"back_to_back": summary(hot, 1e3, "ms"), "after_idle": summary(cold, 1e3, "ms"),
+            "slowdown_p50": float(np.median(cold) / np.median(hot))}
+
+
+def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
+    """Return the freeze probe's view of a run and whose each deadline miss was (the machine's or the stack's)."""
+    from ..io.bags import read_bag
+    from ..runtime.latency import time_to_seconds
+    from ..runtime.topics import STEP_OUTCOME
+    from .freeze_probe import FREEZE_THRESHOLD, attribute_misses, read_freezes
+
+    freezes = read_freezes(freezes_file)
+    out = {"probe_freezes": len(freezes), "probe_freeze_max_ms": max(((f.end - f.start) * 1e3 for f in freezes),
+                                                                     default=0.0),
+           "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
+    if bag:
+        outcomes = read_bag(bag).messages.get(STEP_OUTCOME, [])
+        windows = [(time_to_seconds(o.apex_time), time_to_seconds(o.applied)) for o in outcomes if o.deadline_missed]
+        out["misses"] = attribute_misses(windows, freezes)
     return out
 
 
