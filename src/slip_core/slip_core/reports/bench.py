@@ -406,7 +406,7 @@ def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
     """Return the freeze probe's view of a run and whose each deadline miss was (the machine's or the stack's)."""
     from ..io.bags import read_bag
     from ..runtime.latency import time_to_seconds
-    from ..runtime.topics import STEP_OUTCOME
+    from ..runtime.topics import APEX_STATE, STEP_OUTCOME
     from .freeze_probe import FREEZE_THRESHOLD, attribute_misses, read_freezes
 
     freezes = read_freezes(freezes_file)
@@ -414,9 +414,14 @@ def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
                                                                      default=0.0),
            "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
     if bag:
-        outcomes = read_bag(bag).messages.get(STEP_OUTCOME, [])
-        windows = [(time_to_seconds(o.apex_time), time_to_seconds(o.applied)) for o in outcomes if o.deadline_missed]
+        msgs = read_bag(bag).messages
+        apexes = {int(a.step): a for a in msgs.get(APEX_STATE, [])}
+        missed = [int(o.step) for o in msgs.get(STEP_OUTCOME, []) if o.deadline_missed]
+        # a missed step's outcome carries no stamps: its window is the apex's, physical time to deadline
+        windows = [(time_to_seconds(apexes[k].apex_time), time_to_seconds(apexes[k].deadline)) for k in missed
+                   if k in apexes]
         out["misses"] = attribute_misses(windows, freezes)
+        out["missed_steps"] = missed
     return out
 
 
