@@ -409,7 +409,10 @@ def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
     from ..runtime.topics import APEX_STATE, STEP_OUTCOME
     from .freeze_probe import FREEZE_THRESHOLD, attribute_misses, read_freezes
 
-    freezes = read_freezes(freezes_file)
+    try:
+        freezes = read_freezes(freezes_file)
+    except (OSError, ValueError, KeyError) as e:  # the probe died: say so, keep the run's figures
+        return {"probe": f"no probe output ({type(e).__name__}: {e})"}
     out = {"probe_freezes": len(freezes), "probe_freeze_max_ms": max(((f.end - f.start) * 1e3 for f in freezes),
                                                                      default=0.0),
            "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
