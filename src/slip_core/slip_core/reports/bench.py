@@ -158,6 +158,12 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
         ctl.solve(states[0])
         t = timings(lambda ctl=ctl, it=it: ctl.solve(next(it), 0.14), n - 3)
         out[name] = summary(t, 1e3, "ms")
+    # the exact search as the controller node runs it (solver_threads:=2): the like-for-like row for its ratio
+    ctl = make_controller("nlqr-exact", models, PAPER_2D, threads=2)
+    states = [np.array(ics[i]) for i in rng.integers(0, len(ics), exact_repeat)]
+    it = iter(states * 2)
+    ctl.solve(states[0])
+    out["nlqr-exact/2-threads"] = summary(timings(lambda: ctl.solve(next(it), 0.14), exact_repeat - 3), 1e3, "ms")
     law = built["deadbeat"].law
     out["deadbeat_law_read"] = summary(timings(lambda: law([2.5, 1.075]), 2000), 1e3, "ms")
     from ..learning.baselines import sklearn_p2_nlqr
@@ -372,9 +378,12 @@ def bench_ros(args=None) -> dict:
     idle = {name: _solve_after_idle(name, models) for name in sorted({r[1] for r in runs if r[2] == "2d"})}
     out["solve_after_idle_0.3s"] = idle
     rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
+    runs_params = {r[0]: r[3] for r in runs}
     for key, ctl, model, _, _ in runs:
         row = out[key]
-        b = bench_solve.get(ctl, {}).get("p50") if model == "2d" else None
+        threads = int(dict(runs_params.get(key, {})).get("solver_threads", 2))
+        bench_key = "nlqr-exact/2-threads" if ctl == "nlqr-exact" and threads == 2 else ctl
+        b = bench_solve.get(bench_key, {}).get("p50") if model == "2d" else None
         if b and row.get("in_node_solve_p50_ms"):
             row["in_node_over_bench_solve_p50"] = row["in_node_solve_p50_ms"] / b
             row["in_node_over_solve_after_idle_p50"] = row["in_node_solve_p50_ms"] / idle[ctl]["after_idle"]["p50"]
