@@ -379,6 +379,19 @@ def test_arrival_estimate_opens_the_command_window_at_the_earliest_recent_answer
     bp = BusyPoll(lead=0.002)
     bp.expect(at=1.0 + est.earliest(), until=1.02)  # apex published at 1.0
     assert bp.timeout(1.001) == pytest.approx(0.007) and bp.timeout(1.0085) == 0.0
+    # the simulator loop keeps it: a command accepted 9 ms after its apex went out makes the next one due then
+    loop = make_loop()
+    p = loop.publish_apex(10.0)
+    assert p.command_due == 10.0  # no answer yet: due at once
+    loop.on_command(10.009, 0, NOMINAL, "nlqr-exact")
+    r = loop.on_deadline(p.deadline)
+    p2 = loop.publish_apex(r.next_due)
+    assert p2.command_due == pytest.approx(p2.stamp + 0.009)
+    at_apex = SimLoop(Simulator(SimConfig()), LoopConfig(command_window="apex"))
+    p = at_apex.publish_apex(10.0)
+    at_apex.on_command(10.009, 0, NOMINAL, "nlqr-exact")
+    p2 = at_apex.publish_apex(at_apex.on_deadline(p.deadline).next_due)
+    assert p2.command_due == p2.stamp
 
 
 @pytest.mark.parametrize("fallback", ["lqr", "nominal", "hold_last"])

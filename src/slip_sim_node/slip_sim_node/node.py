@@ -39,7 +39,7 @@ from slip_core.runtime.parameters import SIM_PARAMETERS, ParameterChanges, ros_d
 from slip_core.runtime.schedules import parse_perturb_schedule
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
-from slip_core.runtime.spin import SPIN_MODES, ArrivalEstimate, BusyPoll
+from slip_core.runtime.spin import SPIN_MODES, BusyPoll
 from slip_core.runtime.visual import FrameQueue, leg_direction, step_frames
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 from slip_msgs.srv import Perturb
@@ -92,7 +92,8 @@ class SlipSim(Node):
             plant=Plant.from_options({n: g(f"plant.{n}") for n in OPTION_FIELDS}))
         self.sim = Simulator(self.cfg)
         loop_cfg = LoopConfig(real_time_factor=float(g("real_time_factor")), lockstep=bool(g("lockstep")),
-                              stall_threshold=float(g("stall_threshold")), max_steps=int(g("steps")))
+                              stall_threshold=float(g("stall_threshold")), max_steps=int(g("steps")),
+                              command_window=g("command_window"))
         self.loop = SimLoop(self.sim, loop_cfg, parse_perturb_schedule(g("perturb_schedule")))
         self.run_id = g("run_id") or time.strftime("run-%Y%m%d-%H%M%S")
         self.summary_path = g("summary_path")
@@ -126,9 +127,6 @@ class SlipSim(Node):
         if self.spin_mode not in SPIN_MODES:
             raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
         self.poll = BusyPoll()
-        self.answer_time = ArrivalEstimate()  # when commands tend to come after their apex
-        self.command_window = g("command_window")
-        self._apex_stamp = math.nan
         self.changes = ParameterChanges(SIM_PARAMETERS)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         c = self.loop.cfg
@@ -197,10 +195,7 @@ class SlipSim(Node):
         self._viz_apex = (a.state.copy(), p.apex_time)
         msg.time_to_touchdown = a.time_to_touchdown
         self.pub_apex.publish(msg)
-        self._apex_stamp = p.stamp
-        # the command is due: stay awake from when commands tend to come until it does (block before)
-        opens = self.answer_time.earliest() if self.command_window == "earliest" else 0.0
-        self.poll.expect(p.stamp + opens, p.deadline)
+        self.poll.expect(p.command_due, p.deadline)  # block until commands tend to come, then stay awake for it
         self._one_shot(p.delay, self.on_deadline)
 
     def on_command(self, msg: TouchdownCommand) -> None:
@@ -220,7 +215,6 @@ class SlipSim(Node):
         v = self.loop.on_command(now, step_k, control, msg.controller, stamps)
         if v.accepted:
             self.poll.clear()
-            self.answer_time.add(now - self._apex_stamp)
         if v.reason and v.late:
             self.get_logger().warn(f"{v.reason}: ignored")
         elif v.reason:

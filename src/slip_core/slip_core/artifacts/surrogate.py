@@ -134,10 +134,14 @@ class Surrogate:
     arrays: dict[str, np.ndarray]
     info: dict = field(default_factory=dict)
     estimators: list = field(default_factory=list, repr=False, compare=False)  # sklearn objects, never saved
-    _nn_packed: tuple | None = field(default=None, init=False, repr=False, compare=False)  # derived, never saved
+    _nn_packed: tuple | None = field(default=None, init=False, repr=False, compare=False)  # from arrays, never saved
 
     def __post_init__(self) -> None:
         self.arrays = {k: np.ascontiguousarray(v, dtype=float) for k, v in self.arrays.items()}
+        if self.kind == "nn" and "w1" in self.arrays:  # every output's first layer side by side: (d, n_out * h)
+            n_out, d, h = self.arrays["w1"].shape
+            self._nn_packed = (np.ascontiguousarray(self.arrays["w1"].transpose(1, 0, 2).reshape(d, n_out * h)),
+                               np.ascontiguousarray(self.arrays["b1"].reshape(-1)))
 
     # ------------------------------------------------------------------ prediction
     @property
@@ -172,10 +176,6 @@ class Surrogate:
         if self.kind == "p2":
             return _p2_kernel(z, a["coef"], a["intercept"], a["y_mean"], a["y_scale"])
         if self.kind == "nn":
-            if self._nn_packed is None:  # every output's first layer side by side: (d, n_out * h)
-                n_out, d, h = a["w1"].shape
-                self._nn_packed = (np.ascontiguousarray(a["w1"].transpose(1, 0, 2).reshape(d, n_out * h)),
-                                   np.ascontiguousarray(a["b1"].reshape(-1)))
             return _nn_evaluate(z, self._nn_packed, a)
         y = np.empty((z.shape[0], len(self.output_names)))
         beta = a.get("beta")  # an explicit constant basis (MATLAB fitrgp's), absent in the kernel-constant form

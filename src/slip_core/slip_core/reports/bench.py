@@ -150,20 +150,16 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
     rng = np.random.default_rng(0)
     out: dict = {}
     built = {}
-    for name in CONTROLLER_NAMES:
-        ctl = built[name] = make_controller(name, models, PAPER_2D)
+    # every controller, and the exact search as the controller node runs it (solver_threads:=2)
+    rows = [(n, n, 1) for n in CONTROLLER_NAMES] + [("nlqr-exact/2-threads", "nlqr-exact", 2)]
+    for label, name, threads in rows:
+        ctl = built[label] = make_controller(name, models, PAPER_2D, threads=threads)
         n = exact_repeat if name.startswith("nlqr-exact") or name == "nlqr-gp-kd" else repeat
         states = [np.array(ics[i]) for i in rng.integers(0, len(ics), n)]
         it = iter(states * 2)
         ctl.solve(states[0])
         t = timings(lambda ctl=ctl, it=it: ctl.solve(next(it), 0.14), n - 3)
-        out[name] = summary(t, 1e3, "ms")
-    # the exact search as the controller node runs it (solver_threads:=2): the like-for-like row for its ratio
-    ctl = make_controller("nlqr-exact", models, PAPER_2D, threads=2)
-    states = [np.array(ics[i]) for i in rng.integers(0, len(ics), exact_repeat)]
-    it = iter(states * 2)
-    ctl.solve(states[0])
-    out["nlqr-exact/2-threads"] = summary(timings(lambda: ctl.solve(next(it), 0.14), exact_repeat - 3), 1e3, "ms")
+        out[label] = summary(t, 1e3, "ms")
     law = built["deadbeat"].law
     out["deadbeat_law_read"] = summary(timings(lambda: law([2.5, 1.075]), 2000), 1e3, "ms")
     from ..learning.baselines import sklearn_p2_nlqr
@@ -378,10 +374,9 @@ def bench_ros(args=None) -> dict:
     idle = {name: _solve_after_idle(name, models) for name in sorted({r[1] for r in runs if r[2] == "2d"})}
     out["solve_after_idle_0.3s"] = idle
     rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
-    runs_params = {r[0]: r[3] for r in runs}
-    for key, ctl, model, _, _ in runs:
+    for key, ctl, model, ctl_params, _ in runs:
         row = out[key]
-        threads = int(dict(runs_params.get(key, {})).get("solver_threads", 2))
+        threads = int(ctl_params.get("solver_threads", 2))
         bench_key = "nlqr-exact/2-threads" if ctl == "nlqr-exact" and threads == 2 else ctl
         b = bench_solve.get(bench_key, {}).get("p50") if model == "2d" else None
         if b and row.get("in_node_solve_p50_ms"):

@@ -18,6 +18,7 @@ import numpy as np
 from .latency import Breakdown, LatencyHistogram, Stamps
 from .monitoring import ERROR, OK, WARN
 from .simulation import Apex, Outcome, Simulator
+from .spin import ArrivalEstimate
 
 #: Share of missed deadlines at which the simulator's diagnostics turn ERROR (any miss is a WARN).
 ERROR_MISS_RATIO = 0.05
@@ -31,12 +32,15 @@ class LoopConfig:
     lockstep: bool = False  # step as soon as the command arrives instead of at the deadline
     stall_threshold: float = 0.020  # a deadline timer this late means the machine froze
     max_steps: int = 0  # 0 = unlimited
+    command_window: str = "earliest"  # when a command is due: 'earliest' recent answer delay, or 'apex' (at once)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.real_time_factor) and self.real_time_factor > 0):
             raise ValueError(f"real_time_factor must be a positive finite number, got {self.real_time_factor!r}")
         if self.max_steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.max_steps!r}")
+        if self.command_window not in ("earliest", "apex"):
+            raise ValueError(f"command_window must be 'earliest' or 'apex', got {self.command_window!r}")
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,7 @@ class PublishedApex:
     stamp: float  # now: when the message goes out
     deadline: float  # apex_time + the step's budget (a late timer shortens the time left, as in physics)
     delay: float  # s from now until the deadline (0 when it has passed)
+    command_due: float  # when its command tends to come: stamp + the earliest recent answer delay (or stamp)
 
 
 @dataclass(frozen=True)
@@ -86,6 +91,7 @@ class SimLoop:
         self.latency_last: deque[float] = deque(maxlen=1000)  # the raw last values, for benches
         self.timer_lateness = LatencyHistogram()  # how late our own timers fire: the machine's floor
         self.breakdown = Breakdown()
+        self.answer_delay = ArrivalEstimate()  # apex published -> its command accepted, the recent ones
         self.machine_stall_misses = 0
         self.late_commands = 0
         self.deadline_lateness_max = 0.0  # s: how late the step was taken after its deadline, at most
@@ -145,7 +151,8 @@ class SimLoop:
         self._apex_time, self._published = apex_time, now
         self._awaiting = (a.step, deadline)
         self._received, self._rejected = None, False
-        return PublishedApex(a, apex_time, now, deadline, max(0.0, deadline - now))
+        due = now + (self.answer_delay.earliest() if self.cfg.command_window == "earliest" else 0.0)
+        return PublishedApex(a, apex_time, now, deadline, max(0.0, deadline - now), due)
 
     # ------------------------------------------------------------------ commands
     def on_command(self, now: float, step: int, control: tuple[float, float, float, float],
@@ -173,6 +180,7 @@ class SimLoop:
         self._received = (tuple(float(v) for v in control), controller, latency, st)
         self.latency.add(latency)
         self.latency_last.append(latency)
+        self.answer_delay.add(now - self._published)
         return CommandVerdict(True, step_now=self.cfg.lockstep)
 
     def on_malformed_command(self) -> None:
