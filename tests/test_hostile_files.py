@@ -1,4 +1,4 @@
-"""Issue 16: every file a user hands the stack is checked once, at the edge; damaged bags are recovered.
+"""Every file a user hands the stack is checked once, at the edge; damaged bags are recovered and say so.
 
 Real files throughout: bags written by the stack's own BagWriter with real CDR messages, the committed
 models directory with its manifest, and the CLI run in-process through its entry point.  The
@@ -204,6 +204,84 @@ def test_any_overwrite_or_truncation_gives_a_clean_partial_result(bags, tmp_path
     assert rc in (0, 2) and "Traceback" not in err
     if rc == 2:
         assert err.count("\n") == 1
+
+
+def _summary_start(bag: str) -> int | None:
+    """Return where the intact file's summary section starts (None for a file without a footer)."""
+    data = open(_mcap(bag), "rb").read()
+    if data[-8:] != b"\x89MCAP0\r\n":
+        return None
+    return struct.unpack_from("<Q", data, len(data) - 8 - 20)[0]
+
+
+@pytest.mark.fuzz
+@FUZZ
+@given(kind=st.sampled_from(["closed", "killed"]), data=st.data())
+def test_every_chunk_no_damage_touches_is_read_and_every_damage_is_said(bags, tmp_path, kind, data):
+    """Overwrites (4 to 256 bytes, one to four of them) and a cut, anywhere: every chunk that no damaged byte
+    touches is read, when its channel's definition survives (the first chunk, or an intact summary), each
+    message as written; and a changed or cut file always says so."""
+    original = open(_mcap(bags[kind]), "rb").read()
+    size = len(original)
+    writes = data.draw(st.lists(st.tuples(st.integers(0, size - 1), st.binary(min_size=4, max_size=256)),
+                                min_size=0, max_size=4), label="overwrites")
+    cut = data.draw(st.one_of(st.none(), st.integers(0, size - 1)), label="cut")
+
+    def mutate(b):
+        for at, junk in writes:
+            b[at:at + len(junk)] = junk[:max(0, len(b) - at)]
+        if cut is not None:
+            del b[cut:]
+
+    d = _damaged_copy(bags[kind], tmp_path, mutate)
+    damaged = bytearray(open(_mcap(d), "rb").read())
+    changed = [i for i in range(min(size, len(damaged))) if damaged[i] != original[i]]
+    end = len(damaged) if cut is not None else size
+
+    def untouched(lo, hi):
+        return hi <= end and not any(lo <= i < hi for i in changed)
+
+    chunks = _chunks(bags[kind])
+    summary = _summary_start(bags[kind])
+    definitions = untouched(*chunks[0][:1], chunks[0][0] + chunks[0][1]) or (
+        summary is not None and untouched(summary, size))
+    expected = {k for i, (off, n) in enumerate(chunks) if untouched(off, off + n) and definitions
+                for k in range(i * PER_CHUNK, (i + 1) * PER_CHUNK)}
+    try:
+        c = read_bag(d)
+    except BagError as e:  # not an MCAP file any more (its magic was hit): one line, and nothing to read
+        assert "\n" not in str(e) and any(i < 8 for i in changed) or len(damaged) < 8
+        return
+    steps = _steps(c)
+    assert expected <= set(steps), sorted(expected - set(steps))
+    for m in c.messages.get(TOPIC, []):  # what is read is what was written
+        assert m.next_vx == pytest.approx(0.1 * m.step) and m.next_z == pytest.approx(1.0 + 0.001 * m.step)
+    if changed or cut is not None:
+        assert c.problems, "a changed or cut file read without a note"
+    if cut is not None:
+        assert c.truncated and any(p.startswith("truncated:") for p in c.problems)
+
+
+@pytest.mark.parametrize("keep", [8, 9, 100, -12, -30, -1])
+def test_a_cut_anywhere_says_truncated_even_inside_the_summary_or_after_the_magic(bags, tmp_path, keep):
+    size = os.path.getsize(_mcap(bags["closed"]))
+    n = keep if keep > 0 else size + keep
+    c = read_bag(_damaged_copy(bags["closed"], tmp_path, lambda b: b.__delitem__(slice(n, None))))
+    assert c.truncated and any(p.startswith("truncated: the file ends early") for p in c.problems), c.problems
+    rc, out, err = _cli("bag", "info", _damaged_copy(bags["closed"], tmp_path,
+                                                     lambda b: b.__delitem__(slice(n, None))), "--json")
+    assert rc == 0 and json.loads(out)["truncated"] is True
+
+
+def test_an_overwrite_outside_every_chunk_is_said_by_the_data_sections_crc(bags, tmp_path):
+    def mutate(b):  # a byte of the slip_run metadata record's value: no CRC of its own
+        hdr_len = struct.unpack_from("<Q", b, 9)[0]
+        first = 8 + 9 + hdr_len
+        b[first + 40] ^= 0x01
+
+    c = read_bag(_damaged_copy(bags["closed"], tmp_path, mutate))
+    assert _steps(c) == list(range(N_MESSAGES))
+    assert any("data section's CRC does not match" in p for p in c.problems), c.problems
 
 
 # ------------------------------------------------------------------------------ models directories

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import CliError, emit
+from .common import CliError, add_json_option, emit
 
 
 def cmd_animate(args: argparse.Namespace) -> None:
@@ -36,10 +36,10 @@ def cmd_animate(args: argparse.Namespace) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the animate verb."""
     p = sub.add_parser("animate", help="render a bag's /slip/markers as a GIF or MP4 (no Foxglove needed)")
-    p.add_argument("bag")
+    p.add_argument("bag", help="a bag recorded with markers (/slip/markers)")
     p.add_argument("--out", default="run.gif", help="run.gif (Pillow) or run.mp4 (ffmpeg)")
     p.add_argument("--fps", type=float, default=60.0, help="frames per second (60 = real time at 60 Hz markers)")
     p.add_argument("--max-frames", type=int, help="render at most this many frames")
     p.add_argument("--png-dir", help="also write four frames as PNGs here")
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_animate)

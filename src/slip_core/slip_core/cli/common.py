@@ -75,6 +75,11 @@ def add_params(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gravity", type=float, help="gravity, m/s^2")
 
 
+def add_json_option(p: argparse.ArgumentParser) -> None:
+    """Add --json: the verb's result as one JSON document on stdout (for scripts) instead of text."""
+    p.add_argument("--json", action="store_true", help="print the result as JSON instead of text (default: text)")
+
+
 def add_plant_option(p: argparse.ArgumentParser) -> None:
     """Add --plant NAME=VALUE[,...] (the true hopper's deviations from the model; slip_core.physics.plant)."""
     p.add_argument("--plant", action="append", metavar="NAME=VALUE",

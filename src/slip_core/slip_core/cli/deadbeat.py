@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 
-from .common import CliError, add_engine_options, emit, engine_from
+from .common import CliError, add_engine_options, add_json_option, emit, engine_from
 
 NAMES = ("x", "vx", "y", "vy", "z")
 
@@ -109,24 +109,30 @@ def cmd_domain(args: argparse.Namespace) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the deadbeat verbs."""
     p = sub.add_parser("deadbeat", help="solve a 3D two-step deadbeat schedule (Carver et al.)")
-    p.add_argument("--model", choices=("2d", "3d"), default="3d")
-    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1")
-    p.add_argument("--criteria", choices=("trajectory", "path", "compass"), default="trajectory")
+    p.add_argument("--model", choices=("2d", "3d"), default="3d", help="3d (default: the sprinter) or 2d")
+    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1",
+                   help="which controls the two steps use (Carver et al.'s synergies; default E1)")
+    p.add_argument("--criteria", choices=("trajectory", "path", "compass"), default="trajectory",
+                   help="what is corrected: the whole apex, the path or the heading (default trajectory)")
     p.add_argument("--perturb", action="append", metavar="NAME=VALUE", help="apex perturbation, e.g. vy=0.05")
     p.add_argument("--lane-y", type=float, default=0.0, help="reference lane y* (a lane change), m")
     p.add_argument("--rank", action="store_true", help="also report the rank argument (Appendix B)")
     p.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT, metavar="S",
                    help=f"wall-time bound of the Newton continuation, s (default {DEFAULT_TIME_LIMIT:g})")
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_deadbeat)
 
     p = sub.add_parser("deadbeat-domain", help="domain map of a 3D deadbeat law over an (x, y) slice (Fig. 7/9)")
-    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1")
-    p.add_argument("--criteria", choices=("trajectory", "path"), default="trajectory")
-    p.add_argument("--x-range", type=float, nargs=2, default=(-1.0, 1.0), metavar=("LO", "HI"))
-    p.add_argument("--y-range", type=float, nargs=2, default=(-0.6, 0.6), metavar=("LO", "HI"))
+    p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1",
+                   help="which controls the two steps use (default E1)")
+    p.add_argument("--criteria", choices=("trajectory", "path"), default="trajectory",
+                   help="what is corrected (default trajectory)")
+    p.add_argument("--x-range", type=float, nargs=2, default=(-1.0, 1.0), metavar=("LO", "HI"),
+                   help="initial forward offset range, m (default -1 1)")
+    p.add_argument("--y-range", type=float, nargs=2, default=(-0.6, 0.6), metavar=("LO", "HI"),
+                   help="initial lateral offset range, m (default -0.6 0.6)")
     p.add_argument("--n", type=int, default=41, help="grid points per axis")
-    p.add_argument("--out", default="out/deadbeat")
+    p.add_argument("--out", default="out/deadbeat", help="directory for the PNG and data (default out/deadbeat)")
     add_engine_options(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_domain)

@@ -6,7 +6,7 @@ import argparse
 import math
 
 from ..control.rollout import DEFAULT_BUDGET
-from .common import CliError, add_engine_options, add_plant_option, emit, engine_from, plant_from
+from .common import CliError, add_engine_options, add_json_option, add_plant_option, emit, engine_from, plant_from
 
 
 def cmd_eval(args: argparse.Namespace) -> None:
@@ -61,7 +61,8 @@ def cmd_eval(args: argparse.Namespace) -> None:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the eval verb."""
     p = sub.add_parser("eval", help="evaluate controllers on the paper's 90 initial conditions")
-    p.add_argument("--controllers", default="dlqr,nlqr-p2,nlqr-gp,nlqr-nn,nlqr-exact,deadbeat")
+    p.add_argument("--controllers", default="dlqr,nlqr-p2,nlqr-gp,nlqr-nn,nlqr-exact,deadbeat",
+                   help="comma-separated controller names (default: the paper's table and deadbeat)")
     p.add_argument("--models-dir", help="models directory (default: $SLIP_MODELS or ./models)")
     p.add_argument("--plot", metavar="DIR", help="write Fig. 5 / Fig. 6 style PNGs into DIR")
     p.add_argument("--presolve", action="store_true",
@@ -76,5 +77,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bag-models", metavar="DIR", help="models fitted to bags (slip train --from-bags): evaluate "
                                                        "them as NAME@bags, e.g. nlqr-p2@bags")
     add_engine_options(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_eval)

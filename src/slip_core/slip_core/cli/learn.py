@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from .common import CliError, add_engine_options, add_plant_option, emit, engine_from, plant_from
+from .common import CliError, add_engine_options, add_json_option, add_plant_option, emit, engine_from, plant_from
 
 
 def cmd_learn(args: argparse.Namespace) -> None:
@@ -48,15 +48,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_plant_option(p)
     p.add_argument("--controller", default="nlqr-p2-kd", help="the NLQR run and evaluated (default nlqr-p2-kd)")
     p.add_argument("--models", default="p2-kd", help="the surrogates fitted each round (default p2-kd)")
-    p.add_argument("--rounds", type=int, default=4)
-    p.add_argument("--steps-per-round", type=int, default=500)
+    p.add_argument("--rounds", type=int, default=4, help="record-fit-evaluate rounds (default 4)")
+    p.add_argument("--steps-per-round", type=int, default=500, help="steps recorded per round (default 500)")
     p.add_argument("--explore-sigma", type=float, default=0.02, help="dither on the touchdown angle, rad")
     p.add_argument("--explore-sigma-k", type=float, default=0.05, help="relative dither on k_d")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the exploration and the fits (default 0)")
     p.add_argument("--initial-vx", default="2.5", metavar="V[,V...]",
                    help="initial apex speed of each round, in turn (m/s): spread them to record the whole range")
     p.add_argument("--models-dir", help="the models of round 1 (default: $SLIP_MODELS or ./models)")
     p.add_argument("--out", default="out/learn", help="bags, per-round models, curve.json and curve.png")
     add_engine_options(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_learn)

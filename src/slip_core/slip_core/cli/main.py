@@ -18,6 +18,7 @@ from .common import (
     CliError,
     OneLineParser,
     add_engine_options,
+    add_json_option,
     add_params,
     add_plant_option,
     emit,
@@ -168,23 +169,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     p = sub.add_parser("fixed-point", help="fixed point (2D) or reference gait (3D)")
-    p.add_argument("--model", choices=("2d", "3d"), default="2d")
-    p.add_argument("--touchdown-angle-deg", type=float, default=math.degrees(PAPER_THETA0))
+    p.add_argument("--model", choices=("2d", "3d"), default="2d",
+                   help="2d (the paper's hopper, default) or 3d (the sprinter gait of Carver et al.)")
+    p.add_argument("--touchdown-angle-deg", type=float, default=math.degrees(PAPER_THETA0),
+                   help="touchdown angle of the gait, degrees (default 20, the paper's)")
     p.add_argument("--touchdown-angle", type=float, help="rad (overrides --touchdown-angle-deg)")
     p.add_argument("--z", type=float, help="hold this apex height, m (default 1.038)")
     p.add_argument("--vx", type=float, help="hold this apex speed, m/s instead of the height")
     add_params(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_fixed_point)
 
     p = sub.add_parser("linearize", help="A, B of the 2D map at the fixed point")
-    p.add_argument("--touchdown-angle-deg", type=float, default=math.degrees(PAPER_THETA0))
-    p.add_argument("--vx", type=float)
-    p.add_argument("--z", type=float)
+    p.add_argument("--touchdown-angle-deg", type=float, default=math.degrees(PAPER_THETA0),
+                   help="touchdown angle, degrees (default 20, the paper's)")
+    p.add_argument("--vx", type=float, help="apex speed to linearise at, m/s (default: the fixed point's)")
+    p.add_argument("--z", type=float, help="apex height to linearise at, m (default: the fixed point's)")
     p.add_argument("--step", type=float, help="central-difference step (default 1e-4)")
     p.add_argument("--with-stiffness", action="store_true", help="also differentiate w.r.t. k_d")
     add_params(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_linearize, model="2d")
 
     p = sub.add_parser("step", help="one exact apex-to-apex step")
@@ -192,21 +196,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--z", type=float, required=True, help="apex height, m")
     p.add_argument("--touchdown-angle", type=float, required=True, help="theta from downward vertical, rad")
     p.add_argument("--azimuth", type=float, default=0.0, help="phi, rad (3D)")
-    p.add_argument("--x", type=float, default=0.0)
-    p.add_argument("--y", type=float, default=0.0)
-    p.add_argument("--vy", type=float, default=0.0)
-    p.add_argument("--stiffness-compression", type=float)
-    p.add_argument("--stiffness-decompression", type=float)
-    p.add_argument("--model", choices=("2d", "3d"), default="2d")
+    p.add_argument("--x", type=float, default=0.0, help="apex forward position, m (default 0)")
+    p.add_argument("--y", type=float, default=0.0, help="apex lateral position, m (3D; default 0)")
+    p.add_argument("--vy", type=float, default=0.0, help="apex lateral speed, m/s (3D; default 0)")
+    p.add_argument("--stiffness-compression", type=float,
+                   help="leg stiffness in compression, N/m (default: the model's)")
+    p.add_argument("--stiffness-decompression", type=float,
+                   help="leg stiffness after the bottom, N/m (default: the compression stiffness)")
+    p.add_argument("--model", choices=("2d", "3d"), default="2d", help="2d (default) or 3d")
     add_params(p)
     add_plant_option(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_step)
 
     p = sub.add_parser("dataset", help="simulate the paper's 1080-point grid to an .npz")
-    p.add_argument("--out", default="out/paper_grid.npz")
+    p.add_argument("--out", default="out/paper_grid.npz", help="the .npz to write (default out/paper_grid.npz)")
     add_params(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     add_engine_options(p)
     p.set_defaults(fn=cmd_dataset, model="2d")
 
@@ -224,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--startup-baseline", metavar="TREE",
                    help="startup section: also time the controller node of this source tree (another commit's "
                         "checkout), alternating, and give the ratio")
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_bench)
 
     for module in VERB_MODULES:

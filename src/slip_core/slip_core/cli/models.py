@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from ..artifacts.files import default_models_dir
-from .common import CliError, add_engine_options, emit, engine_from
+from .common import CliError, add_engine_options, add_json_option, emit, engine_from
 
 
 def cmd_train(args: argparse.Namespace) -> None:
@@ -113,7 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="fit surrogate models (and deadbeat laws) into models/")
     p.add_argument("--models", help="comma-separated names (default: all)")
     p.add_argument("--out", help="models directory (default: $SLIP_MODELS or ./models)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the GP restarts and the NN fit (default 0)")
     p.add_argument("--dataset", help="train the paper-grid models on this .npz from `slip dataset`")
     p.add_argument("--deadbeat", action="store_true", help="also tabulate the deadbeat law")
     p.add_argument("--deadbeat-only", action="store_true", help="only tabulate the deadbeat law")
@@ -126,10 +126,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the GP's constant: a kernel term (default, the committed models) or an explicit basis "
                         "estimated by generalised least squares (MATLAB fitrgp's BasisFunction 'constant')")
     add_engine_options(p)
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_train)
 
     p = sub.add_parser("models", help="list and verify the artefacts in models/")
     p.add_argument("--dir", help="models directory (default: $SLIP_MODELS or ./models)")
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_models)

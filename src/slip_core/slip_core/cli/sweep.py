@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from .common import CliError, add_engine_options, emit, engine_from
+from .common import CliError, add_engine_options, add_json_option, emit, engine_from
 
 DEFAULT_BASIN_CONTROLLERS = "dlqr,nlqr-p2,nlqr-exact,deadbeat"
 
@@ -110,13 +110,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--resume", action="store_true", help="compute only the tasks missing from --out")
     b.add_argument("--plot", metavar="DIR", help="write basin-<controller>.png into DIR")
     add_engine_options(b)
-    b.add_argument("--json", action="store_true")
+    add_json_option(b)
     b.set_defaults(fn=cmd_basin)
 
     d = ss.add_parser("domain", help="where the 3D two-step deadbeat law exists, in N dimensions (Figs. 7, 9)")
-    d.add_argument("--model", choices=("2d", "3d"), default="3d")
-    d.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1s")
-    d.add_argument("--criteria", choices=("trajectory", "path", "compass"), default="trajectory")
+    d.add_argument("--model", choices=("2d", "3d"), default="3d", help="3d (default: the sprinter) or 2d")
+    d.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1s",
+                   help="which controls the two steps use (default E1s)")
+    d.add_argument("--criteria", choices=("trajectory", "path", "compass"), default="trajectory",
+                   help="what is corrected (default trajectory)")
     d.add_argument("--axes", default="x,y", help="perturbed apex components, comma-separated (x, vx, y, vy, z)")
     d.add_argument("--grid", default="31x31", help="points per axis, e.g. 31x31x11")
     d.add_argument("--range", action="append", metavar="NAME=LO:HI",
@@ -127,5 +129,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--resume", action="store_true", help="compute only what is missing from --out")
     d.add_argument("--plot", metavar="DIR", help="write one PNG per pair of axes into DIR")
     add_engine_options(d)
-    d.add_argument("--json", action="store_true")
+    add_json_option(d)
     d.set_defaults(fn=cmd_domain)

@@ -5,13 +5,20 @@
 fails, a field that overruns its record) is recorded as a :class:`Damage` and skipped.  Reading
 resumes at the next intact record: from the summary's chunk and metadata indexes when the file
 still has a valid summary, else by scanning forward for a record that frames and parses (a chunk
-must also pass its CRC).  Messages lost in a damaged chunk are counted from the message-index
-records that follow it, or from the summary's statistics.  The parse uses the ``mcap`` library's
-record classes; only the walking and resynchronising is here.
+must also pass its CRC).  Two paths reach every chunk, and each covers for the other: the summary's
+chunk index (CRC-checked) when the framing is broken, and a scan for chunks that parse and pass their
+CRC when the summary is damaged or missing.  The walk never steps over a chunk that one of them
+vouches for, so a damaged or forged record length cannot hide an intact chunk; chunks the walk did
+not reach are read at the end.  Messages lost in a damaged chunk are counted from the message-index
+records that follow it, or from the summary's statistics.  Whatever the file lacks or fails is said:
+a cut anywhere (inside a chunk, the summary, the footer, or after the magic), a summary that does not
+verify, and a data section whose CRC does not match.  The parse uses the ``mcap`` library's record
+classes; only the walking and resynchronising is here.
 """
 
 from __future__ import annotations
 
+import bisect
 import struct
 import zlib
 from collections.abc import Iterator
@@ -85,6 +92,7 @@ class Summary:
     statistics: Statistics | None = None
     resume_offsets: list[int] = field(default_factory=list)  # chunk and metadata starts, sorted
     metadata_names: list[str] = field(default_factory=list)
+    chunk_offsets: list[int] = field(default_factory=list)  # the chunk index's starts, sorted
 
 
 def _parse(op: int, body: bytes | memoryview) -> McapRecord:
@@ -116,21 +124,34 @@ class RecoveringReader:
         self.data = data
         self.damage: list[Damage] = []
         self.truncated_at: int | None = None  # byte where the file ends early (inside a record, before the footer)
-        self.summary = self._read_summary()
         self.problems: list[str] = []
+        self.summary = self._read_summary()
+        self._good: list[int] | None = None  # offsets of the chunks an intact path vouches for (lazy)
+        self._visited: set[int] = set()  # chunk offsets the walk has read
+        self.data_end: int | None = None  # offset of the DataEnd record, where the walk found one
 
     # -------------------------------------------------------------- summary
     def _read_summary(self) -> Summary | None:
+        """Return the summary when the file ends in a footer whose CRC verifies it, else None (and say why)."""
         d, n = self.data, len(self.data)
         foot = n - len(MAGIC) - _FRAME - _FOOTER_BODY
-        if foot < len(MAGIC) or d[n - 8:] != MAGIC or d[foot] != Opcode.FOOTER:
-            return None
+        self.footer_at = foot if foot >= len(MAGIC) and d[foot] == Opcode.FOOTER else None
+        if self.footer_at is None:
+            return None  # no footer where one belongs: cut short, or a recorder killed before closing (the walk says)
+        if d[n - 8:] != MAGIC:
+            self.problems.append(f"damaged: the closing magic (bytes {n - 8}-{n - 1}) is overwritten")
         try:
             footer = _parse(Opcode.FOOTER, d[foot + _FRAME:foot + _FRAME + _FOOTER_BODY])
+            if footer.summary_start == 0:
+                return None  # a file written without a summary
             if not (len(MAGIC) < footer.summary_start <= foot):
+                self.problems.append(f"damaged: the footer at byte {foot} points outside the file; "
+                                     "read by record framing and a scan for intact chunks")
                 return None
             # the footer's CRC covers the summary section and the footer up to its CRC field
             if footer.summary_crc and zlib.crc32(d[footer.summary_start:foot + _FRAME + 16]) != footer.summary_crc:
+                self.problems.append(f"damaged: the summary section (bytes {footer.summary_start}-{foot - 1}) fails "
+                                     "its CRC; read by record framing and a scan for intact chunks")
                 return None
             s = Summary(start=footer.summary_start)
             pos = footer.summary_start
@@ -152,8 +173,11 @@ class RecoveringReader:
                     s.metadata_names.append(rec.name)
                 pos += _FRAME + length
         except (RecordError, struct.error):
+            self.problems.append(f"damaged: the summary section at byte {footer.summary_start} does not parse; "
+                                 "read by record framing and a scan for intact chunks")
             return None
         s.resume_offsets.sort()
+        s.chunk_offsets = sorted(o for o in s.resume_offsets if o < s.start and d[o] == Opcode.CHUNK)
         return s
 
     # -------------------------------------------------------------- walking
@@ -181,8 +205,43 @@ class RecoveringReader:
         inner = _chunk_records(rec) if isinstance(rec, Chunk) else []
         return rec, inner, end
 
+    def good_chunks(self) -> list[int]:
+        """Return the sorted offsets of the chunks an intact path vouches for.
+
+        With a verified summary, its chunk index; without one, every offset where a chunk frames, parses
+        and passes its CRC (a scan of the data section: a forged chunk would need a matching CRC).
+        """
+        if self._good is None:
+            if self.summary is not None:
+                self._good = list(self.summary.chunk_offsets)
+            else:
+                d, end, found = self.data, self._end(), []
+                q = d.find(bytes([Opcode.CHUNK]), len(MAGIC), end)
+                while q != -1:
+                    try:
+                        rec, _, rec_end = self._read_at(q)
+                        if isinstance(rec, Chunk) and rec.uncompressed_crc:
+                            found.append(q)
+                    except (RecordError, struct.error):
+                        pass
+                    q = d.find(bytes([Opcode.CHUNK]), q + 1, end)
+                self._good = found
+        return self._good
+
+    def _next_good(self, start: int) -> int | None:
+        """Return the first vouched-for chunk at or after start that the walk has not read, None if none."""
+        good = self.good_chunks()
+        i = bisect.bisect_left(good, start)
+        while i < len(good) and good[i] in self._visited:
+            i += 1
+        return good[i] if i < len(good) else None
+
     def _resume(self, start: int) -> int | None:
         """Return the offset of the next intact record at or after start, None if there is none."""
+        if self.summary is None:
+            good = self._next_good(start)
+            other = self._scan(start, good if good is not None else self._end())
+            return other if other is not None else good
         if self.summary is not None:
             for off in self.summary.resume_offsets:
                 if off >= start:
@@ -192,14 +251,21 @@ class RecoveringReader:
                     except RecordError:
                         continue
             return self.summary.start if start <= self.summary.start else None
+        return None
+
+    def _scan(self, start: int, limit: int) -> int | None:
+        """Return the first offset in [start, limit) where a record frames and parses, ends by limit, and is
+        followed by a record that frames (a chunk must pass its CRC); None if there is none."""
         d, end = self.data, self._end()
-        for q in range(start, end - _FRAME + 1):
+        for q in range(start, min(limit, end - _FRAME + 1)):
             if d[q] not in _KNOWN or d[q] in (Opcode.HEADER, Opcode.FOOTER):
                 continue
             try:
                 _, _, rec_end = self._read_at(q)
             except RecordError:
                 continue
+            if rec_end > limit:
+                continue  # it would step over a chunk an intact path vouches for
             # a chunk's CRC vouches for it; any other record must be followed by one that frames
             if d[q] == Opcode.CHUNK or rec_end == end or self._frame(rec_end) is not None:
                 return q
@@ -220,10 +286,42 @@ class RecoveringReader:
                 self.problems.append(f"damaged: metadata records lost: {', '.join(lost)}")
 
     def _walk(self, pos: int, end: int, seen_metadata: set[str]) -> Iterator[McapRecord]:
+        yield from self._walk_framing(pos, end, seen_metadata)
+        # chunks an intact path vouches for that the walk did not reach (it stopped, or resumed past them)
+        for off in self.good_chunks():
+            if off in self._visited:
+                continue
+            self._visited.add(off)
+            try:
+                _, inner, _ = self._read_at(off)
+            except RecordError:
+                continue  # in the summary's index but damaged itself: the walk has said so
+            yield from inner
+        if self.footer_at is None and self.truncated_at is None:
+            self.truncated_at = len(self.data)  # no footer: cut short (or a recorder killed before it closed)
+        self._check_data_crc()
+
+    def _check_data_crc(self) -> None:
+        """Say so when the data section's CRC (DataEnd) does not match: a record without a CRC of its own changed."""
+        if self.data_end is None or self.damage:
+            return
+        try:
+            crc = _parse(Opcode.DATA_END, self.data[self.data_end + _FRAME:self.data_end + _FRAME + 4]).data_section_crc
+        except RecordError:
+            return
+        if crc and zlib.crc32(self.data[:self.data_end]) != crc:
+            self.problems.append("damaged: the data section's CRC does not match: a record without a CRC of its "
+                                 "own (the header, a metadata record or a message index) was overwritten; every "
+                                 "chunk passed its CRC")
+
+    def _walk_framing(self, pos: int, end: int, seen_metadata: set[str]) -> Iterator[McapRecord]:
         open_damage: Damage | None = None  # a damaged chunk whose message indexes may follow
         while pos < end:
             try:
                 rec, inner, rec_end = self._read_at(pos)
+                guard = self._next_good(pos + 1)  # no record may run over an intact chunk
+                if guard is not None and rec_end > guard:
+                    raise RecordError(f"record runs over the intact chunk at byte {guard}")
             except RecordError as e:
                 op = self.data[pos]
                 framed = self._frame(pos)
@@ -252,16 +350,17 @@ class RecoveringReader:
                     open_damage.lost_messages = None  # no index followed it: the loss is not known
                 open_damage = None
             if isinstance(rec, Chunk):
+                self._visited.add(pos)
                 yield from inner
             elif isinstance(rec, (Schema, Channel, Message, Metadata)):
                 if isinstance(rec, Metadata):
                     seen_metadata.add(rec.name)
                 yield rec
             elif isinstance(rec, (DataEnd, Footer)):
+                if isinstance(rec, DataEnd):
+                    self.data_end = pos
                 return
             pos = rec_end
-        if self.summary is None and self.truncated_at is None and self.data[-8:] != MAGIC:
-            self.truncated_at = end
 
     def expected_messages(self) -> int | None:
         """Return the message count the summary's statistics give, None without a summary."""
