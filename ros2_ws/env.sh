@@ -11,6 +11,11 @@ export AMENT_PREFIX_PATH="$VIRTUAL_ENV${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
 export CMAKE_PREFIX_PATH="$VIRTUAL_ENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
 # shellcheck disable=SC1091
 source "$_slip_ws/install/local_setup.bash"
+# the real ros2 tools' composition_interfaces, when SLIP_ROS2_TOOLS=DIR ros2_ws/bootstrap added them
+if [ -f "$_slip_ws/ros2-tools/install/local_setup.bash" ]; then
+  # shellcheck disable=SC1091
+  source "$_slip_ws/ros2-tools/install/local_setup.bash"
+fi
 export LD_LIBRARY_PATH="$_slip_ws/install/slip_msgs/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 export SLIP_WS="$_slip_ws"
 export SLIP_ROOT="$(cd "$_slip_ws/.." && pwd)"

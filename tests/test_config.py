@@ -2,7 +2,6 @@
 
 import os
 
-import pytest
 import yaml
 
 from conftest import ROOT
@@ -14,9 +13,9 @@ def test_yaml_keys_are_declared_parameters():
     from slip_sim_node.node import PARAMETERS as SIM
 
     cfg = yaml.safe_load(open(os.path.join(ROOT, "src", "slip_bringup", "config", "slip.yaml")))
-    assert set(cfg["slip_sim"]["ros__parameters"]) <= {p[0] for p in SIM}
-    assert set(cfg["slip_controller"]["ros__parameters"]) <= {p[0] for p in CTL}
-    assert set(cfg["slip_recorder"]["ros__parameters"]) <= {p[0] for p in REC}
+    assert set(cfg["/**/slip_sim"]["ros__parameters"]) <= {p[0] for p in SIM}
+    assert set(cfg["/**/slip_controller"]["ros__parameters"]) <= {p[0] for p in CTL}
+    assert set(cfg["/**/slip_recorder"]["ros__parameters"]) <= {p[0] for p in REC}
 
 
 def test_every_declared_parameter_has_a_description():
@@ -53,19 +52,24 @@ def test_launch_file_is_valid_python_naming_installed_executables_and_describing
         assert needle in src, needle
 
 
-def test_the_launch_file_runs_when_ros2launch_is_installed(tmp_path):
-    """On a full ROS 2 install (launch, launch_ros, ros2launch): 5 steps, then the launch shuts itself down."""
-    pytest.importorskip("launch_ros", reason="launch_ros is not a wheel: the static check above runs instead")
-    from launch import LaunchService
-    from launch.actions import IncludeLaunchDescription
-    from launch.launch_description_sources import PythonLaunchDescriptionSource
+# The launch file's event flow runs for real, with `ros2 launch`, in tests/test_ros2_tools.py.
 
-    from slip_core.io.bags import read_bag
 
-    ls = LaunchService()
-    ls.include_launch_description(IncludeLaunchDescription(
-        PythonLaunchDescriptionSource(LAUNCH_FILE),
-        launch_arguments={"steps": "5", "bags_dir": str(tmp_path), "real_time_factor": "4.0"}.items()))
-    assert ls.run() == 0
-    (bag,) = os.listdir(tmp_path)
-    assert len(read_bag(os.path.join(tmp_path, bag)).messages["/slip/step_outcome"]) == 5
+def test_every_option_of_every_verb_says_what_it_does():
+    """`slip VERB --help` describes each option (its unit and default where it has them): none is left bare."""
+    import argparse
+
+    from slip_core.cli.main import build_parser
+
+    bare = []
+
+    def walk(parser, path):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sub in a.choices.items():
+                    walk(sub, [*path, name])
+            elif not isinstance(a, argparse._HelpAction) and not (a.help or "").strip():
+                bare.append(f"{' '.join(path)} {'/'.join(a.option_strings) or a.dest}")
+
+    walk(build_parser(), ["slip"])
+    assert bare == []

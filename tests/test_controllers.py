@@ -44,12 +44,23 @@ def test_dare_lqr_solves_the_riccati_equation():
     one, dare = OneStepLQR(reg), InfiniteHorizonLQR(reg)
     a, b, q, r, p = dare.A, dare.B, dare.Q, dare.R, dare.P
     riccati = a.T @ p @ a - p - a.T @ p @ b @ np.linalg.solve(r + b.T @ p @ b, b.T @ p @ a) + q
-    assert np.max(np.abs(riccati)) <= 1e-8 * np.max(np.abs(p))
-    assert np.max(np.abs(np.linalg.eigvals(a - b @ dare.K))) <= 1.0 + 1e-9
+    eps = np.finfo(float).eps
+    rho = np.max(np.abs(np.linalg.eigvals(a - b @ dare.K)))
+    assert rho <= 1.0 + 1e-9
+    # Tolerances from error bounds, not from one machine's bits (LAPACK's kernels differ between machines).
+    # A backward-stable solver leaves a residual of order eps ||P|| times the conditioning of the Riccati
+    # operator, 1 / (1 - rho^2) for the closed loop's slowest mode: here the energy mode, rho = 1 - 2.5e-7,
+    # so the residual is ~2e-2 on ||P|| ~ 4e7, six orders of magnitude above eps ||P||.
+    res = np.linalg.norm(riccati, 2)
+    assert res <= 16 * eps * np.linalg.norm(p, 2) / (1.0 - min(rho, 1.0 - eps) ** 2)
     for x in (np.array([0.1, -0.01]), np.array([-0.2, 0.0])):
         u = -dare.K @ x
         xn = a @ x + b @ u
-        assert x @ p @ x == pytest.approx(x @ q @ x + u @ r @ u + xn @ p @ xn, rel=1e-9)
+        terms = (x @ p @ x, x @ q @ x, u @ r @ u, xn @ p @ xn)
+        # x'Px - (x'Qx + u'Ru + x+'Px+) = -x' Ric(P) x (K's own error enters at second order only), plus the
+        # rounding of four 2x2 quadratic forms
+        bound = (x @ x) * res + 32 * eps * sum(abs(t) for t in terms)
+        assert abs(terms[0] - (terms[1] + terms[2] + terms[3])) <= bound
     assert not np.allclose(one.K, dare.K, rtol=1e-3)  # two different laws
     assert dare.solve(reg.x0).touchdown_angle == pytest.approx(math.radians(20))
 

@@ -84,6 +84,7 @@ def test_the_foxglove_layout_shows_the_stacks_own_topics():
     assert set(leaves(layout["layout"])) == panels  # every configured panel is placed, and only those
     assert {p.split("!")[0] for p in panels} >= {"3D", "Plot", "DiagnosticSummary"}
     used = set(re.findall(r'"(/[a-z_/]+)', json.dumps(layout["configById"])))
-    stack = {topics.MARKERS, topics.APEX_STATE, topics.STEP_OUTCOME, topics.TOUCHDOWN_COMMAND, topics.DIAGNOSTICS}
+    stack = {topics.absolute(t) for t in (topics.MARKERS, topics.APEX_STATE, topics.STEP_OUTCOME,
+                                          topics.TOUCHDOWN_COMMAND, topics.DIAGNOSTICS)}
     assert stack <= used | {p.split(".")[0] for p in used}
-    assert layout["configById"]["3D!slip"]["topics"] == {topics.MARKERS: {"visible": True}}
+    assert layout["configById"]["3D!slip"]["topics"] == {topics.absolute(topics.MARKERS): {"visible": True}}

@@ -141,7 +141,17 @@ def test_controller_refuses_to_start_on_a_tampered_model(tmp_path):
     r = subprocess.run([exe, "--ros-args", "-p", "controller:=nlqr-p2", "-p", f"models_dir:={d}"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1
-    assert "refusing to start" in r.stderr and "p2.npz" in r.stderr and "Traceback" not in r.stderr
+    said = [ln for ln in (r.stdout + r.stderr).splitlines() if "p2.npz" in ln]
+    assert len(said) == 1 and "refusing to configure: model file p2.npz" in said[0], r.stdout + r.stderr  # once
+    assert "Traceback" not in r.stderr
+
+
+def test_controller_refuses_a_bad_start_up_value_once_naming_it():
+    exe = os.path.join(WS, "install", "slip_controller_node", "lib", "slip_controller_node", "slip_controller")
+    r = subprocess.run([exe, "--ros-args", "-p", "model:=foo"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    said = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert len(said) == 1 and "refusing to start: model='foo': expected one of 2d, 3d" in said[0], said
 
 
 def test_demo_cli_json(tmp_path):
@@ -156,3 +166,36 @@ def test_demo_cli_json(tmp_path):
               "latency_max_ms", "bag"):
         assert k in s
     assert s["steps"] == 5 and os.path.isdir(s["bag"])
+
+
+def test_the_controller_runs_under_sched_fifo_on_its_cpu_or_refuses_an_affinity_the_machine_lacks(tmp_path):
+    """As root (here and in CI) the OS allows SCHED_FIFO and mlockall; a CPU the machine lacks is refused."""
+    import signal
+    import time
+
+    exe = os.path.join(WS, "install", "slip_controller_node", "lib", "slip_controller_node", "slip_controller")
+    r = subprocess.run([exe, "--ros-args", "-p", f"cpu_affinity:={os.cpu_count()}"], capture_output=True, text=True,
+                       timeout=120)
+    said = [ln for ln in (r.stdout + r.stderr).splitlines() if "refusing" in ln]
+    assert r.returncode == 1 and len(said) == 1 and f"cpu_affinity='{os.cpu_count()}': this machine has" in said[0]
+    if os.geteuid() != 0:
+        pytest.skip("SCHED_FIFO needs CAP_SYS_NICE: checked where the tests run as root (CI)")
+    log = open(tmp_path / "ctl.log", "w")
+    p = subprocess.Popen([exe, "--ros-args", "-p", "sched_priority:=10", "-p", "lock_memory:=true",
+                          "-p", "cpu_affinity:=0", "-p", f"models_dir:={MODELS}"], stdout=log, stderr=subprocess.STDOUT,
+                         start_new_session=True)
+    try:
+        end = time.monotonic() + 120
+        while "real-time: CPUs [0], memory locked, SCHED_FIFO 10" not in (tmp_path / "ctl.log").read_text():
+            assert p.poll() is None and time.monotonic() < end, (tmp_path / "ctl.log").read_text()
+            time.sleep(0.2)
+        tids = os.listdir(f"/proc/{p.pid}/task")
+        assert all(os.sched_getscheduler(int(t)) == os.SCHED_FIFO for t in tids)
+        assert all(os.sched_getaffinity(int(t)) == {0} for t in tids)
+        assert "VmLck:" in open(f"/proc/{p.pid}/status").read()
+        locked = next(int(ln.split()[1]) for ln in open(f"/proc/{p.pid}/status") if ln.startswith("VmLck:"))
+        assert locked > 0
+    finally:
+        os.killpg(p.pid, signal.SIGINT)
+        p.wait(30)
+        log.close()

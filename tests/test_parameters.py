@@ -1,4 +1,5 @@
-"""Issue 15: parameters that mean what they say, validated on every change and applied at a step boundary."""
+"""Parameters that mean what they say: validated at start-up and on every change (all or nothing), applied at a
+step boundary."""
 
 import json
 import subprocess
@@ -16,13 +17,51 @@ from slip_core.runtime.switching import ControllerSwitch
 
 
 # ---------------------------------------------------------------------------------------- without ROS
+def test_a_set_with_one_bad_value_applies_nothing():
+    ch = ParameterChanges(SIM_PARAMETERS)
+    why = ch.propose_all([("real_time_factor", 2.0), ("fallback", "nominal"), ("min_budget", -1.0)])
+    assert why == "min_budget=-1.0: expected a value in [0, 1]"
+    assert not ch.pending() and ch.take() == {}  # the two good values before it were not queued either
+    assert ch.propose_all([("real_time_factor", 2.0), ("fallback", "nominal")]) == ""
+    assert ch.take() == {"real_time_factor": 2.0, "fallback": "nominal"}
+
+
+def test_a_start_up_only_parameter_takes_its_own_value_back_and_refuses_another():
+    running = {"model": "2d", "steps": 20}
+    ch = ParameterChanges(SIM_PARAMETERS, current=running.__getitem__)
+    assert ch.propose_all([("model", "2d"), ("steps", 20)]) == "" and not ch.pending()  # a dump loaded back
+    assert ch.propose("model", "3d") == "model is read-only while the node runs (set it at start-up)"
+
+
+@pytest.mark.parametrize("table,node,overrides,why", [
+    (CONTROLLER_PARAMETERS, "slip_controller", {"model": "foo"}, "model='foo': expected one of 2d, 3d"),
+    (CONTROLLER_PARAMETERS, "slip_controller", {"controller": "deadbeat", "model": "3d"}, ""),
+    (CONTROLLER_PARAMETERS, "slip_controller", {"controller": "nlqr-p2-3d"},
+     "controller='nlqr-p2-3d': expected one of dlqr, nlqr-p2"),
+    (SIM_PARAMETERS, "slip_sim", {"real_time_factor": -1.0}, "real_time_factor=-1.0: expected a value in [0.01, 100]"),
+    (SIM_PARAMETERS, "slip_sim", {"steps": "abc"}, "steps='abc': expected an integer"),
+    (SIM_PARAMETERS, "slip_sim", {"steps": 5, "real_time_factor": 2}, ""),
+])
+def test_start_up_values_are_checked_against_the_table(table, node, overrides, why):
+    from slip_core.runtime.parameters import StartupRefused, startup_values
+
+    if not why:
+        values = startup_values(table, overrides, node)
+        assert all(values[k] == v for k, v in overrides.items())
+        assert all(type(values[p.name]) is type(p.default) for p in table)  # 2 is read as 2.0 for a number
+        return
+    with pytest.raises(StartupRefused) as e:
+        startup_values(table, overrides, node)
+    assert str(e.value).startswith(why) and "\n" not in str(e.value)
+
+
 def test_changes_are_refused_with_a_reason_or_held_for_the_step_boundary():
     ch = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": lambda v: "" if v != "nlqr-p2-3d" else "3d"})
     assert ch.propose("controller", "bogus").startswith("controller='bogus': expected one of dlqr,")
     assert ch.propose("controller", "nlqr-p2-3d") == "3d"  # the node's model-specific check
     assert ch.propose("models_dir", "/tmp") == "models_dir is read-only while the node runs (set it at start-up)"
     assert ch.propose("transport_margin", 2.0) == "transport_margin=2.0: expected a value in [0, 0.5]"
-    assert ch.propose("nope", 1) == "unknown parameter 'nope'"
+    assert ch.propose("use_sim_time", False) == ""  # not the table's: rclpy's own rules apply, nothing queued
     assert not ch.pending()
     assert ch.propose("transport_margin", 0.01) == "" and ch.pending()
     assert ch.take() == {"transport_margin": 0.01} and not ch.pending() and ch.take() == {}

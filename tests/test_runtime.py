@@ -447,3 +447,82 @@ def test_freeze_probe_sees_a_stopped_machine_and_misses_are_attributed_by_it(tmp
     fz = [Freeze(10.0, 10.03)]
     att = attribute_misses([(9.99, 10.2), (10.5, 10.7), (9.8, 10.0)], fz)
     assert att == {"misses": 3, "machine": 1, "stack": 2}  # touching the window's edge is not overlapping
+
+
+# ---------------------------------------------------------------------------------------- the apex on the clock
+def test_the_apex_is_waited_for_on_the_clock_and_other_callbacks_keep_out_of_its_guard():
+    from slip_core.runtime.apex_clock import ApexClock
+
+    c = ApexClock(spin=0.002, guard=0.005)
+    assert not c.spin_now(0.0) and not c.quiet(0.0) and c.cap(0.0, 0.1) == 0.1  # nothing due
+    c.arm(10.0)
+    assert c.cap(9.9, 0.1) == pytest.approx(0.098)  # the executor's wait ends where the clock wait starts
+    assert c.cap(9.0, 0.1) == 0.1
+    assert not c.quiet(9.99) and c.quiet(9.996) and not c.spin_now(9.997) and c.spin_now(9.9985)
+    assert c.quiet(9.99, expected=0.006)  # a callback that takes 6 ms would still run at the guard
+    assert c.cap(9.999, 0.1) == 0.0
+    c.clear()
+    assert not c.spin_now(10.0)
+
+
+def test_a_late_apex_names_the_callback_it_waited_behind():
+    from slip_core.runtime.apex_clock import NO_CALLBACK, CallbackLog
+    from slip_core.runtime.spin import spin_until
+
+    log = CallbackLog(late_threshold=0.0005)
+    log.ran("diagnostics", 9.990, 9.992)
+    log.ran("markers", 9.9995, 10.004)  # ran over the apex's due time
+    assert log.attribute(10.0, 10.0002) == ""  # on time: nothing to name
+    assert log.attribute(10.0, 10.004) == "markers"
+    assert log.attribute(20.0, 20.003) == NO_CALLBACK  # late, and nothing ran: the wait itself
+    s = log.summary()
+    late = s["late_apex_causes"]["markers"]
+    assert late["n"] == 1 and late["max"] == pytest.approx(4.0, rel=1e-3)  # HdrHistogram: 3 significant digits
+    assert s["callbacks_ms"]["markers"]["max"] == pytest.approx(4.5, rel=1e-3)
+    assert set(s["callbacks_ms"]) == {"diagnostics", "markers"}
+    assert log.expected("markers") == pytest.approx(0.0045, rel=1e-3) and log.expected("never") == 0.0
+    t = iter([0.0, 0.5, 0.9, 1.2])
+    assert spin_until(1.0, lambda: next(t)) == 1.2  # returns the first clock reading at or past the time
+
+
+# ---------------------------------------------------------------------------------------- real-time scheduling
+def test_real_time_settings_reach_every_thread_or_are_refused_in_one_line():
+    import errno
+
+    from slip_core.runtime.realtime import OsCalls, RealtimeRefused, RealtimeSettings, apply_realtime
+
+    seen = []
+    calls = OsCalls(threads=lambda: [11, 12], set_fifo=lambda t, p: seen.append(("fifo", t, p)),
+                    set_affinity=lambda t, c: seen.append(("cpus", t, tuple(sorted(c)))),
+                    available_cpus=lambda: {0, 1}, lock_memory=lambda: seen.append(("mlock",)))
+    assert apply_realtime(RealtimeSettings(calls=calls)) == [] and seen == []  # all off by default
+    done = apply_realtime(RealtimeSettings(80, True, "1", calls=calls))
+    assert done == ["CPUs [1]", "memory locked", "SCHED_FIFO 80"]
+    assert seen == [("cpus", 11, (1,)), ("cpus", 12, (1,)), ("mlock",), ("fifo", 11, 80), ("fifo", 12, 80)]
+
+    def refuse(*_):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    for settings, why in [(RealtimeSettings(80, calls=OsCalls(threads=lambda: [1], set_fifo=refuse)),
+                           "sched_priority=80: the OS refuses SCHED_FIFO (needs CAP_SYS_NICE"),
+                          (RealtimeSettings(lock_memory=True, calls=OsCalls(lock_memory=refuse)),
+                           "lock_memory=true: the OS refuses mlockall (Operation not permitted"),
+                          (RealtimeSettings(cpus="5", calls=OsCalls(available_cpus=lambda: {0, 1})),
+                           "cpu_affinity='5': this machine has CPUs [0, 1], not [5]")]:
+        with pytest.raises(RealtimeRefused) as e:
+            apply_realtime(settings)
+        assert e.value.strerror.startswith(why) and "\n" not in e.value.strerror
+
+
+def test_histogram_percentiles_are_hdrhistograms_own_from_one_pass():
+    """The one-pass numpy percentiles give exactly what HdrHistogram's own loop gives, at every percentile."""
+    from slip_core.runtime.latency import LatencyHistogram
+
+    rng = np.random.default_rng(7)
+    for n in (1, 2, 17, 1000, 5000):
+        h = LatencyHistogram()
+        for v in np.concatenate([rng.exponential(0.003, n), rng.uniform(0, 2, n // 10)]):
+            h.add(float(v))
+        for q in (0, 1, 50, 90, 99, 99.9, 100):
+            assert h.percentile(q) == h.h.get_value_at_percentile(q) * 1e-6, (n, q)
+    assert math.isnan(LatencyHistogram().percentile(50))

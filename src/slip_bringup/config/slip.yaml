@@ -1,5 +1,6 @@
-# Parameters of the slip-stack nodes (ros2 run ... --ros-args --params-file config/slip.yaml).
-slip_sim:
+# Parameters of the slip-stack nodes (ros2 run ... --ros-args --params-file config/slip.yaml). The keys
+# match the nodes in any namespace (/**/slip_sim), so namespace:=hopper1 takes the same file.
+/**/slip_sim:
   ros__parameters:
     model: 2d                   # 2d (Bhounsule et al.) or 3d (Carver et al. sprinter)
     real_time_factor: 1.0       # sim seconds per wall second
@@ -17,7 +18,7 @@ slip_sim:
     perturb_seed: 0
     startup_settle: 0.5         # s after the controller is matched before the first apex
     stall_threshold: 0.020      # s: a miss whose deadline timer fired this late is a machine stall
-slip_controller:
+/**/slip_controller:
   ros__parameters:
     controller: nlqr-p2         # dlqr | nlqr-p2 | nlqr-gp | nlqr-nn | nlqr-exact | deadbeat | nlqr-*-kd
     model: 2d
@@ -27,6 +28,6 @@ slip_controller:
     error_miss_ratio: 0.05
     warn_solve_p99: 0.050       # s
     error_solve_p99: 0.100      # s
-slip_recorder:
+/**/slip_recorder:
   ros__parameters:
     flush_period: 0.5           # s: what a crash can lose at most

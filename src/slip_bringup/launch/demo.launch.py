@@ -24,7 +24,7 @@ from launch_ros.events.lifecycle import ChangeState
 from lifecycle_msgs.msg import Transition
 
 from slip_core.io.bags import unique_bag_dir
-from slip_core.runtime.topics import DEMO_TOPIC_REGEX
+from slip_core.runtime.topics import normalize_namespace, recording_regex
 
 #: (name, default, description) of every launch argument.
 ARGUMENTS = (
@@ -36,8 +36,32 @@ ARGUMENTS = (
     ("bags_dir", "bags", "directory that receives one bag directory per run"),
     ("run_id", "", "run identifier stamped on every message and the bag's name (default: launch-<time>)"),
     ("real_time_factor", "1.0", "simulated seconds per wall second"),
+    ("namespace", "", "ROS namespace of every node and topic (hopper1: /hopper1/slip/apex_state, "
+                      "/hopper1/slip_controller); several hoppers share one ROS graph"),
     ("markers", "true", "publish /slip/markers (the hopper for Foxglove or RViz; config/foxglove_layout.json)"),
 )
+
+
+def shutdown_once(reason: str) -> OpaqueFunction:
+    """Return an action that shuts the launch down unless it is already shutting down.
+
+    Every node's exit handler asks for a shutdown, and the first one's SIGINTs make the others exit
+    too; launch emits each request, and launch_ros raises on the second ("Cannot shutdown a ROS
+    adapter that is not running"), which made every run end with exit code 1.
+    """
+    return OpaqueFunction(function=lambda context: [] if context.is_shutdown else [Shutdown(reason=reason)])
+
+
+def once(key: str, first: list, later=None) -> OpaqueFunction:
+    """Return an action that yields ``first`` the first time it runs and ``later`` (or nothing) after."""
+    fired: set[str] = set()
+
+    def run(context):
+        if key in fired:
+            return [later] if later is not None else []
+        fired.add(key)
+        return first
+    return OpaqueFunction(function=run)
 
 
 def _setup(context):
@@ -48,13 +72,14 @@ def _setup(context):
     # the models installed with the package (ament_index), unless given or set by $SLIP_MODELS
     models = a["models_dir"] or os.environ.get("SLIP_MODELS") or os.path.join(share, "models")
     record = a["record"].lower() in ("true", "1", "yes")
+    ns = normalize_namespace(a["namespace"])
     run_id = a["run_id"] or time.strftime("launch-%Y%m%d-%H%M%S")
     controller = LifecycleNode(
-        package="slip_controller_node", executable="slip_controller", name="slip_controller", namespace="",
+        package="slip_controller_node", executable="slip_controller", name="slip_controller", namespace=ns,
         parameters=[params, {"controller": a["controller"], "model": a["model"], "models_dir": models,
                              "autostart": False}], output="screen")
     sim = Node(
-        package="slip_sim_node", executable="slip_sim", name="slip_sim", output="screen",
+        package="slip_sim_node", executable="slip_sim", name="slip_sim", namespace=ns, output="screen",
         parameters=[params, {"steps": int(a["steps"]), "model": a["model"], "run_id": run_id,
                              "real_time_factor": float(a["real_time_factor"]),
                              "expected_subscribers": 2 if record else 1,
@@ -62,28 +87,31 @@ def _setup(context):
     actions = [controller]
     if record:
         actions.append(Node(
-            package="slip_bringup", executable="slip_recorder", name="slip_recorder", output="screen",
+            package="slip_bringup", executable="slip_recorder", name="slip_recorder", namespace=ns, output="screen",
             parameters=[params, {"bag_dir": unique_bag_dir(a["bags_dir"], run_id), "run_id": run_id,
                                  "run_parameters": json.dumps({**a, "models_dir": models}, sort_keys=True),
-                                 "models_dir": models, "topic_regex": DEMO_TOPIC_REGEX}]))
+                                 "models_dir": models, "topic_regex": recording_regex(ns)}]))
 
     def transition(tid):
         return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(controller), transition_id=tid))
 
     actions += [
-        # configured -> activate; active -> start the simulator; a failed configure -> shut down
+        # the first configure -> activate; the first activation -> start the simulator (a later
+        # `ros2 lifecycle set ... activate` only resumes answering); a failed configure -> shut down
         RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="configuring",
                                                goal_state="inactive",
-                                               entities=[transition(Transition.TRANSITION_ACTIVATE)])),
+                                               entities=[once("activate",
+                                                              [transition(Transition.TRANSITION_ACTIVATE)])])),
         RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="activating",
-                                               goal_state="active", entities=[LogInfo(msg="controller active"),
-                                                                              sim])),
+                                               goal_state="active",
+                                               entities=[once("start", [LogInfo(msg="controller active"), sim],
+                                                              LogInfo(msg="controller active again"))])),
         RegisterEventHandler(OnStateTransition(
             target_lifecycle_node=controller, start_state="configuring", goal_state="unconfigured",
-            entities=[Shutdown(reason="the controller refused to configure (see its log)")])),
-        RegisterEventHandler(OnProcessExit(target_action=sim, on_exit=[Shutdown(reason="the simulator finished")])),
+            entities=[shutdown_once("the controller refused to configure (see its log)")])),
+        RegisterEventHandler(OnProcessExit(target_action=sim, on_exit=[shutdown_once("the simulator finished")])),
         RegisterEventHandler(OnProcessExit(target_action=controller,
-                                           on_exit=[Shutdown(reason="the controller exited")])),
+                                           on_exit=[shutdown_once("the controller exited")])),
         transition(Transition.TRANSITION_CONFIGURE),
     ]
     return actions

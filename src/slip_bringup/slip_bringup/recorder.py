@@ -1,12 +1,13 @@
 """slip_recorder: records topics into a rosbag2 MCAP bag (slip_core.io.bags), as ``ros2 bag record`` does.
 
 Topics are chosen by list (``topics``) or regular expression (``topic_regex``, ``exclude_regex``); with
-neither, every topic is recorded (``ros2 bag record -a``).  The recorder discovers them on the graph: for
-each new topic it reads the QoS its publishers offer and the type hash (RIHS01) from the graph, writes them
-to the channel and metadata.yaml, and subscribes with a QoS that matches every publisher (reliable and
-transient-local only when all of them are).  Callbacks are raw (serialized), so recording never
-deserializes and never blocks the control loop; a timer flushes the open chunk every ``flush_period``
-seconds, so a crash or ``kill -9`` loses at most that much.
+neither, every topic is recorded (``ros2 bag record -a``), or, for a recorder started in a namespace
+(``-r __ns:=/hopper1``), every topic under that namespace: one hopper's bag holds that hopper only.  The
+recorder discovers them on the graph: for each new topic it reads the QoS its publishers offer and the type
+hash (RIHS01) from the graph, writes them to the channel and metadata.yaml, and subscribes with a QoS that
+matches every publisher (reliable and transient-local only when all of them are).  Callbacks are raw
+(serialized), so recording never deserializes and never blocks the control loop; a timer flushes the open
+chunk every ``flush_period`` seconds, so a crash or ``kill -9`` loses at most that much.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import BagWriter
 from slip_core.runtime import topics
-from slip_core.runtime.monitoring import freeze_heap
+from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
 PARAMETERS = [
@@ -37,7 +38,8 @@ PARAMETERS = [
     ("models_dir", default_models_dir(),
      ParameterDescriptor(description="models directory whose manifest is stored with the bag")),
     ("topics", Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-        description="record exactly these topics (default: all, or those matching topic_regex)")),
+        description="record exactly these topics (default: all, or those matching topic_regex; in a namespace, "
+                    "the topics under it)")),
     ("topic_regex", "", ParameterDescriptor(
         description=f"record the topics matching this regular expression (the demo: {DEMO_TOPIC_REGEX})")),
     ("exclude_regex", "", ParameterDescriptor(description="never record topics matching this expression")),
@@ -102,7 +104,9 @@ class Recorder(Node):
                 meta["slip_models"] = {"manifest": fh.read()}
         topic_list = self.get_parameter_or("topics", Parameter("topics", Parameter.Type.STRING_ARRAY, [])).value
         self.only = set(topic_list or [])
-        self.include = re.compile(g("topic_regex")) if g("topic_regex") else None
+        ns = self.get_namespace().rstrip("/")
+        default = "" if self.only or not ns else "^" + re.escape(ns) + "/"  # a namespace records its own topics
+        self.include = re.compile(g("topic_regex") or default) if g("topic_regex") or default else None
         self.exclude = re.compile(g("exclude_regex")) if g("exclude_regex") else None
         self.bag = BagWriter(bag_dir, meta)
         self.subs = {}
@@ -145,7 +149,7 @@ class Recorder(Node):
 
     def _check_ready(self) -> None:
         # the controller's commands are what a too-early start would lose: wait for its publisher
-        sub = self.subs.get(topics.TOUCHDOWN_COMMAND)
+        sub = self.subs.get(self.resolve_topic_name(topics.TOUCHDOWN_COMMAND))
         if sub is not None and sub.get_publisher_count() > 0:
             with open(self.ready_path, "w", encoding="ascii") as fh:
                 fh.write("ready\n")
@@ -175,6 +179,7 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        ignore_further_interrupts()
         node.bag.close()
         print(json.dumps({"bag": node.bag.dir, "messages": {t: v.count for t, v in node.bag.topics.items()}}))
         node.destroy_node()

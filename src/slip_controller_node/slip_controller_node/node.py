@@ -39,11 +39,19 @@ from slip_core.control.factory import fallback_for, make_controller, warm_up
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import set_time
-from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap
-from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, ParameterChanges, controller_choices, ros_descriptor
+from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap, ignore_further_interrupts
+from slip_core.runtime.parameters import (
+    CONTROLLER_PARAMETERS,
+    ParameterChanges,
+    StartupRefused,
+    check_controller_for_model,
+    ros_descriptor,
+    startup_values,
+)
+from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin
-from slip_core.runtime.spin import SPIN_MODES, BusyPoll, PeriodEstimate
+from slip_core.runtime.spin import BusyPoll, PeriodEstimate
 from slip_core.runtime.switching import ControllerSwitch
 from slip_msgs.msg import ApexState, TouchdownCommand
 
@@ -65,26 +73,21 @@ class SlipController(LifecycleNode):
 
     def __init__(self) -> None:
         super().__init__("slip_controller")
-        self.declare_parameters("", PARAMETERS)
+        # every value checked against its table entry before anything is declared or created
+        overrides = {k: p.value for k, p in self._parameter_overrides.items()}
+        values = startup_values(CONTROLLER_PARAMETERS, overrides, "slip_controller")
+        self.declare_parameters("", [(n, values[n], d) for n, _, d in PARAMETERS], ignore_override=True)
         g = lambda n: self.get_parameter(n).value  # noqa: E731
         self.model = g("model")
         self.params = SPRINTER_3D if self.model == "3d" else PAPER_2D
-        name = g("controller")
-        if name not in controller_choices(self.model):
-            raise ValueError(f"controller {name!r} is not a {self.model} controller; one of "
-                             f"{', '.join(controller_choices(self.model))}")
-        self.name = name
+        self.name = g("controller")
         self.autostart = bool(g("autostart"))
         self.stall = float(g("test_stall"))
         self.summary_path = g("summary_path")
         self.slow_answer = float(g("slow_answer_log"))
         self.lane_schedule = parse_lane_schedule(g("lane_change"))
         self.spin_mode = g("spin")
-        if self.spin_mode not in SPIN_MODES:
-            raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
         self.answer_mode = g("answer")
-        if self.answer_mode not in ("auto", "inline", "worker"):
-            raise ValueError(f"answer must be 'auto', 'inline' or 'worker', got {self.answer_mode!r}")
         self.keep_warm = bool(g("keep_warm")) and self.model == "2d"
         warm = bool(g("warm_up")) or self.keep_warm
         self.poll, self.period = BusyPoll(lead=0.004 if warm else 0.002), PeriodEstimate()
@@ -95,7 +98,10 @@ class SlipController(LifecycleNode):
         self.warm_up = False
         self.inactive_apexes = 0
         self._endpoints: list = []
-        self.changes = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": self._check_controller})
+        self.configure_error = ""
+        self._summary_written = False
+        self.changes = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": self._check_controller},
+                                        current=lambda n: self.get_parameter(n).value)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     # ------------------------------------------------------------------ lifecycle
@@ -179,10 +185,7 @@ class SlipController(LifecycleNode):
 
     # ------------------------------------------------------------------ parameters
     def _check_controller(self, name: str) -> str:
-        if name not in controller_choices(self.model):
-            names = ", ".join(controller_choices(self.model))
-            return f"controller={name!r}: expected one of {names} (model {self.model})"
-        return ""
+        return check_controller_for_model({"model": self.model, "controller": name})
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Validate every change (reason on refusal); accepted ones apply at the next apex."""
@@ -332,7 +335,7 @@ class SlipController(LifecycleNode):
 
     def write_summary(self) -> None:
         """Write the JSON summary if a path was given (once: at shutdown or exit)."""
-        if self.summary_path and not getattr(self, "_summary_written", False):
+        if self.summary_path and not self._summary_written:
             self._summary_written = True
             with open(self.summary_path, "w", encoding="utf-8") as fh:
                 json.dump(self.summary(), fh, indent=2)
@@ -345,11 +348,13 @@ def main(args: list[str] | None = None) -> int:
         node = SlipController()
         if node.autostart:
             node.trigger_configure()
-            if node.runner is None:
-                raise ValueError(getattr(node, "configure_error", "configure failed"))
+            if node.runner is None:  # on_configure logged the reason, once
+                node.destroy_node()
+                rclpy.try_shutdown()
+                return 1
             node.trigger_activate()
-    except (ValueError, OSError) as e:  # ModelFileError is a ValueError
-        print(f"slip_controller: refusing to start: {e}", file=sys.stderr)
+    except StartupRefused as e:  # one line naming each refused value and what it accepts
+        rclpy.logging.get_logger("slip_controller").error(f"refusing to start: {e}")
         rclpy.try_shutdown()
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):  # a signal during start-up: no traceback
@@ -357,6 +362,17 @@ def main(args: list[str] | None = None) -> int:
         return 130
     ex = SingleThreadedExecutor()
     ex.add_node(node)
+    try:  # every thread exists now (DDS's too): the real-time settings reach them all
+        rt = apply_realtime(RealtimeSettings(int(node.get_parameter("sched_priority").value),
+                                             bool(node.get_parameter("lock_memory").value),
+                                             node.get_parameter("cpu_affinity").value))
+    except RealtimeRefused as e:
+        node.get_logger().error(f"refusing to start: {e.strerror}")
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 1
+    if rt:
+        node.get_logger().info(f"real-time: {', '.join(rt)}")
     sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     try:
         freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)
@@ -376,6 +392,7 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        ignore_further_interrupts()
         node.write_summary()
         if node.runner is not None:
             node.runner.close()

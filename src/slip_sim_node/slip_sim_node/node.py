@@ -33,13 +33,15 @@ from slip_core.physics.maps import step
 from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
 from slip_core.physics.plant import OPTION_FIELDS, Plant
 from slip_core.runtime import topics
+from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
-from slip_core.runtime.monitoring import freeze_heap
-from slip_core.runtime.parameters import SIM_PARAMETERS, ParameterChanges, ros_descriptor
+from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts
+from slip_core.runtime.parameters import SIM_PARAMETERS, ParameterChanges, ros_descriptor, startup_values
+from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.schedules import parse_perturb_schedule
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import SimConfig, Simulator
-from slip_core.runtime.spin import SPIN_MODES, BusyPoll
+from slip_core.runtime.spin import BusyPoll, spin_until
 from slip_core.runtime.visual import FrameQueue, leg_direction, step_frames
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 from slip_msgs.srv import Perturb
@@ -60,7 +62,10 @@ class SlipSim(Node):
 
     def __init__(self) -> None:
         super().__init__("slip_sim")
-        self.declare_parameters("", PARAMETERS)
+        # every value checked against its table entry before anything is declared or created
+        overrides = {k: p.value for k, p in self._parameter_overrides.items()}
+        values = startup_values(SIM_PARAMETERS, overrides, "slip_sim")
+        self.declare_parameters("", [(n, values[n], d) for n, _, d in PARAMETERS], ignore_override=True)
         g = lambda n: self.get_parameter(n).value  # noqa: E731
         model = g("model")
         params = SPRINTER_3D if model == "3d" else PAPER_2D
@@ -103,31 +108,34 @@ class SlipSim(Node):
         self.pub_apex = self.create_publisher(ApexState, topics.APEX_STATE, QOS)
         self.pub_outcome = self.create_publisher(StepOutcome, topics.STEP_OUTCOME, QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
-        self.sub_cmd = self.create_subscription(TouchdownCommand, topics.TOUCHDOWN_COMMAND, self.on_command, QOS)
-        self.create_subscription(Float64MultiArray, topics.PERTURB, self.on_perturb, QOS)
+        # every callback is timed (CallbackLog), so a late apex names what it waited behind
+        self.apex_clock, self.cb_log = ApexClock(), CallbackLog()
+        self.sub_cmd = self.create_subscription(TouchdownCommand, topics.TOUCHDOWN_COMMAND,
+                                                self._timed("command", self.on_command), QOS)
+        self.create_subscription(Float64MultiArray, topics.PERTURB, self._timed("perturb", self.on_perturb), QOS)
         self.markers = bool(g("markers"))
         self.marker_rate = float(g("marker_rate"))
         self.frames, self.footholds, self._viz_apex, self._commanded = FrameQueue(), [], None, {}
         if self.markers:
             self.pub_markers = self.create_publisher(MarkerArray, topics.MARKERS, QOS)
-            self.create_timer(1.0 / (self.marker_rate * loop_cfg.real_time_factor), self.publish_markers)
-        self.create_service(Trigger, "~/reset", self.on_reset)
-        self.create_service(Perturb, "~/perturb", self.on_perturb_service)
-        self.create_timer(g("diagnostics_period"), self.publish_diagnostics)
+            self.create_timer(1.0 / (self.marker_rate * loop_cfg.real_time_factor),
+                              self._timed("markers", self._deferrable("markers", self.publish_markers)))
+        self.create_service(Trigger, "~/reset", self._timed("reset", self.on_reset))
+        self.create_service(Perturb, "~/perturb", self._timed("perturb", self.on_perturb_service))
+        self.create_timer(g("diagnostics_period"),
+                          self._timed("diagnostics", self._deferrable("diagnostics", self.publish_diagnostics)))
         self.done = False
         self._event_due = 0.0
         self._event_cb = None
-        self._event = self.create_timer(1.0, self._on_event, autostart=False)
+        self._event = self.create_timer(1.0, self._timed("deadline", self._on_event), autostart=False)
         self._t_start = time.monotonic()
         self._matched_at: float | None = None
         self.settle = float(g("startup_settle"))
         self.expected_subscribers = int(g("expected_subscribers"))
-        self._start_timer = self.create_timer(0.05, self._wait_then_start)
+        self._start_timer = self.create_timer(0.05, self._timed("start", self._wait_then_start))
         self.spin_mode = g("spin")
-        if self.spin_mode not in SPIN_MODES:
-            raise ValueError(f"spin must be one of {SPIN_MODES}, got {self.spin_mode!r}")
         self.poll = BusyPoll()
-        self.changes = ParameterChanges(SIM_PARAMETERS)
+        self.changes = ParameterChanges(SIM_PARAMETERS, current=lambda n: self.get_parameter(n).value)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         c = self.loop.cfg
         self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor "
@@ -141,6 +149,34 @@ class SlipSim(Node):
         self._event.cancel()
         self._event.timer_period_ns = max(int(delay * 1e9), 50_000)
         self._event.reset()
+
+    def _timed(self, name: str, fn):
+        """Return fn wrapped so that each run is logged with its start and end (CallbackLog)."""
+        def run(*args):
+            t0 = time.time()
+            try:
+                return fn(*args)
+            finally:
+                self.cb_log.ran(name, t0, time.time())
+        return run
+
+    def _deferrable(self, name: str, fn):
+        """Return fn skipped when it would still run at an apex's guard (it runs at its next period instead)."""
+        def run():
+            if not self.apex_clock.quiet(time.time(), self.cb_log.expected(name)):
+                fn()
+        return run
+
+    def fire_apex(self) -> None:
+        """Publish the due apex now (the main loop has waited for it on the clock) and name what made it late."""
+        due = self.apex_clock.due
+        self.apex_clock.clear()
+        now = time.time()
+        self.loop.timer_fired(now, due)
+        self.cb_log.attribute(due, now)
+        t0 = time.time()
+        self.publish_apex()
+        self.cb_log.ran("apex", t0, time.time())
 
     def _on_event(self) -> None:
         self._event.cancel()
@@ -229,8 +265,7 @@ class SlipSim(Node):
             return
         out = r.outcome
         if r.next_due is not None:  # arm the next apex first: nothing below may delay it
-            self.poll.expect(r.next_due, r.next_due + 1.0)  # awake for the apex timer, then until its command
-            self._one_shot(r.next_due - self._wall(), self.publish_apex)
+            self.apex_clock.arm(r.next_due)  # the main loop waits for it on the clock and publishes it
         if out.deadline_missed:
             stall = (f" (machine stall: this deadline timer itself fired {r.timer_late * 1e3:.0f} ms late)"
                      if r.machine_stall else "")
@@ -343,7 +378,7 @@ class SlipSim(Node):
     # ------------------------------------------------------------------ health / exit
     def summary(self) -> dict:
         """Return the run's counts and command-latency / timer-lateness percentiles (ms)."""
-        return {"run_id": self.run_id, **self.loop.summary()}
+        return {"run_id": self.run_id, **self.loop.summary(), **self.cb_log.summary()}
 
     def publish_diagnostics(self) -> None:
         """Publish the simulator's counters on /diagnostics."""
@@ -351,9 +386,11 @@ class SlipSim(Node):
         level, message = self.loop.level()
         st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id, level=bytes([level]), message=message)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items()
-                     if k not in ("final_state", "latency_ms_last", "stages")]
+                     if k not in ("final_state", "latency_ms_last", "stages", "late_apex_causes", "callbacks_ms")]
         st.values += [KeyValue(key=f"{stage}_{q}_ms", value=str(v[q]))
-                      for stage, v in s["stages"].items() for q in ("p50", "p99", "max")]
+                      for stage, v in s["stages"].items() for q in ("p50", "p99", "p99.9", "max")]
+        st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
+                      for k, v in s["late_apex_causes"].items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]
@@ -379,21 +416,38 @@ def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args if args is not None else sys.argv)
     try:
         node = SlipSim()
-    except (ValueError, OSError) as e:
-        print(f"slip_sim: error: {e}", file=sys.stderr)
+    except (ValueError, OSError) as e:  # StartupRefused: one line naming each refused value
+        rclpy.logging.get_logger("slip_sim").error(f"refusing to start: {e}")
         rclpy.try_shutdown()
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):  # a signal during start-up: no traceback
         rclpy.try_shutdown()
         return 130
+    try:  # every thread exists now (DDS's too): the real-time settings reach them all
+        rt = apply_realtime(RealtimeSettings(int(node.get_parameter("sched_priority").value),
+                                             bool(node.get_parameter("lock_memory").value),
+                                             node.get_parameter("cpu_affinity").value))
+    except RealtimeRefused as e:
+        node.get_logger().error(f"refusing to start: {e.strerror}")
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
+    if rt:
+        node.get_logger().info(f"real-time: {', '.join(rt)}")
     sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     busy = node.spin_mode == "busy_poll"
+    clock = node.apex_clock
     try:
         freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)
         while rclpy.ok() and not node.done:
-            t = node.poll.timeout(time.time()) if busy else 0.1
+            now = time.time()
+            if clock.spin_now(now):  # the last stretch before an apex: on the clock, outside the executor
+                spin_until(clock.due, time.time)
+                node.fire_apex()
+                continue
+            t = clock.cap(now, node.poll.timeout(now) if busy else 0.1)
             ex.spin_once(timeout_sec=t)
             if t == 0.0:
                 os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for
@@ -402,8 +456,10 @@ def main(args: list[str] | None = None) -> int:
             while time.monotonic() < end:
                 ex.spin_once(timeout_sec=0.05)
     except (KeyboardInterrupt, ExternalShutdownException):
+        ignore_further_interrupts()
         node.write_summary()
     finally:
+        ignore_further_interrupts()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 
-from .common import CliError, emit
+from .common import CliError, add_json_option, emit
 
 
 def cmd_info(args: argparse.Namespace) -> None:
@@ -13,12 +13,13 @@ def cmd_info(args: argparse.Namespace) -> None:
     from ..io.bags import BagError, bag_info
 
     try:
-        d = bag_info(args.bag)
+        d = bag_info(args.bag, args.namespace)
     except BagError as e:
         raise CliError(str(e)) from None
 
     def text(d):
-        lines = [f"bag {d['bag']} (run {d['run_id']}): {d['message_count']} messages over {d['duration_s']:.3f} s"]
+        lines = [f"bag {d['bag']} (run {d['run_id']}, namespace {d['namespace']}): {d['message_count']} messages "
+                 f"over {d['duration_s']:.3f} s"]
         for t, v in d["topics"].items():
             lines.append(f"  {t:28s} {v['type']:38s} {v['count']:7d}")
         if d["run_parameters"]:
@@ -41,7 +42,7 @@ def cmd_analyze(args: argparse.Namespace) -> None:
     reports = []
     for b in args.bags:
         try:
-            reports.append(analyze(read_bag(b)))
+            reports.append(analyze(read_bag(b, namespace=args.namespace)))
         except BagError as e:
             raise CliError(str(e)) from None
     plots = []
@@ -114,25 +115,33 @@ def cmd_replay(args: argparse.Namespace) -> None:
         raise CliError(f"slip_replay exited with status {rc}")
 
 
+NAMESPACE_HELP = ("the hopper to read in a bag that holds several (e.g. hopper1; default: the bag's only "
+                  "namespace, else the first)")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the bag verb and its sub-verbs."""
     p = sub.add_parser("bag", help="inspect, replay and analyse recorded runs")
     bs = p.add_subparsers(dest="bag_verb", required=True, metavar="SUBVERB")
     q = bs.add_parser("info", help="topics, counts, duration, run parameters")
-    q.add_argument("bag")
-    q.add_argument("--json", action="store_true")
+    q.add_argument("bag", help="a bag directory (metadata.yaml + .mcap) or an .mcap file")
+    q.add_argument("--namespace", help=NAMESPACE_HELP)
+    add_json_option(q)
     q.set_defaults(fn=cmd_info)
     q = bs.add_parser("analyze", help="per-run report; several bags give a comparison")
-    q.add_argument("bags", nargs="+")
-    q.add_argument("--plot", metavar="DIR")
+    q.add_argument("bags", nargs="+", help="one or more bag directories (several: a comparison table)")
+    q.add_argument("--namespace", help=NAMESPACE_HELP)
+    q.add_argument("--plot", metavar="DIR", help="write the report's PNGs into DIR (default: no plots)")
     q.add_argument("--full", action="store_true", help="include the per-step series in --json")
-    q.add_argument("--json", action="store_true")
+    add_json_option(q)
     q.set_defaults(fn=cmd_analyze)
     q = bs.add_parser("replay", help="republish with the original timing, or --rerun-controller offline")
-    q.add_argument("bag")
+    q.add_argument("bag", help="the bag directory to replay")
     q.add_argument("--rate", type=float, default=1.0, help="time scale; 0 = as fast as possible")
-    q.add_argument("--topics", nargs="+", default=["/slip/apex_state"])
-    q.add_argument("--rerun-controller", metavar="NAME")
-    q.add_argument("--models-dir")
-    q.add_argument("--json", action="store_true")
+    q.add_argument("--topics", nargs="+", default=["/slip/apex_state"],
+                   help="topics to republish (default /slip/apex_state)")
+    q.add_argument("--rerun-controller", metavar="NAME",
+                   help="re-run this controller offline on the recorded apexes instead of republishing")
+    q.add_argument("--models-dir", help="models for --rerun-controller (default: $SLIP_MODELS, else ./models)")
+    add_json_option(q)
     q.set_defaults(fn=cmd_replay)

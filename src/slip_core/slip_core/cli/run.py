@@ -10,7 +10,8 @@ import time
 import yaml
 
 from ..runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, check_overrides, controller_choices
-from .common import CliError, add_plant_option, emit, plant_from
+from ..runtime.topics import normalize_namespace
+from .common import CliError, add_json_option, add_plant_option, emit, plant_from
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -38,7 +39,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
             "record": not args.no_record, "bags_dir": args.bags_dir or os.path.join(root, "bags"),
             "run_dir": os.path.join(args.logs_dir or os.path.join(root, "out", "runs"), run_id),
             "real_time_factor": args.real_time_factor, "lockstep": args.lockstep,
-            "sim_params": sim_params, "controller_params": ctl_params}
+            "sim_params": sim_params, "controller_params": ctl_params, "namespace": args.namespace}
     if args.push:
         opts["sim_params"]["perturb_schedule"] = ",".join(
             f"{p.split(':')[0]}:0:0:0:{p.split(':')[1]}:0" if args.model == "3d" else p for p in args.push)
@@ -59,9 +60,12 @@ def cmd_demo(args: argparse.Namespace) -> None:
         f"rejected {s['rejected']}\n"
         f"  solve time p50 {f(s['solve_p50_ms'])}  p99 {f(s['solve_p99_ms'])}\n"
         f"  end-to-end latency (apex physical time -> command received) p50 {f(s['latency_p50_ms'])}  "
-        f"p99 {f(s['latency_p99_ms'])}  max {f(s['latency_max_ms'])}\n"
-        + "".join(f"    {k:16s} p50 {f(v.get('p50'))}  p99 {f(v.get('p99'))}  max {f(v.get('max'))}\n"
-                  for k, v in s.get("stages", {}).items()) +
+        f"p99 {f(s['latency_p99_ms'])}  p99.9 {f(s.get('latency_p99.9_ms'))}  max {f(s['latency_max_ms'])}\n"
+        + "".join(f"  overruns (answers after their budget) of {k}: {v}\n" for k, v in s.get("overruns", {}).items())
+        + "".join(f"    {k:16s} p50 {f(v.get('p50'))}  p99 {f(v.get('p99'))}  p99.9 {f(v.get('p99.9'))}  "
+                  f"max {f(v.get('max'))}\n" for k, v in s.get("stages", {}).items())
+        + "".join(f"  late apexes behind {k}: {v['n']} (max {f(v['max'])})\n"
+                  for k, v in s.get("late_apex_causes", {}).items()) +
         f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
         f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))
@@ -78,6 +82,10 @@ DEMO_BOUNDS = {"steps": (_SIM["steps"].lo, _SIM["steps"].hi),
 def _check_demo_args(args: argparse.Namespace) -> None:
     """Raise CliError naming every out-of-range or non-finite demo option (one line each), before launching."""
     bad = []
+    try:
+        normalize_namespace(args.namespace)
+    except ValueError as e:
+        bad.append(f"--namespace: {e}")
     names = controller_choices(args.model)
     if args.controller not in names:
         bad.append(f"--controller {args.controller!r}: expected one of {', '.join(names)} for --model {args.model}")
@@ -104,18 +112,27 @@ def _kv(items: list[str] | None) -> dict:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the demo verb."""
     p = sub.add_parser("demo", help="run simulator + controller (+ recorder) as ROS 2 processes")
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--controller", default="nlqr-p2")
-    p.add_argument("--model", choices=("2d", "3d"), default="2d")
-    p.add_argument("--initial-vx", type=float)
-    p.add_argument("--initial-z", type=float)
-    p.add_argument("--no-record", action="store_true", help="do not record a bag")
-    p.add_argument("--real-time-factor", type=float, default=1.0)
-    p.add_argument("--lockstep", action="store_true", help="step as fast as the controller answers")
-    p.add_argument("--run-id")
-    p.add_argument("--models-dir")
-    p.add_argument("--bags-dir")
-    p.add_argument("--logs-dir")
+    p.add_argument("--steps", type=int, default=20,
+                   help="apexes to run, then stop (default 20; 0 = run until Ctrl-C)")
+    p.add_argument("--controller", default="nlqr-p2",
+                   help="controller name (default nlqr-p2; slip eval lists them; 3D: deadbeat)")
+    p.add_argument("--model", choices=("2d", "3d"), default="2d",
+                   help="2d (Bhounsule et al., default) or 3d (Carver et al.'s sprinter)")
+    p.add_argument("--initial-vx", type=float,
+                   help="initial apex forward speed, m/s (default 2.5 in 2D, the sprinter gait's in 3D)")
+    p.add_argument("--initial-z", type=float,
+                   help="initial apex height, m (default 1.075 in 2D, the sprinter gait's in 3D)")
+    p.add_argument("--no-record", action="store_true", help="do not record a bag (default: record one)")
+    p.add_argument("--real-time-factor", type=float, default=1.0,
+                   help="simulated seconds per wall second (default 1.0: real time)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="step as fast as the controller answers (default: real time)")
+    p.add_argument("--run-id", help="run identifier and the bag's name (default: CONTROLLER-date-time)")
+    p.add_argument("--namespace", default="",
+                   help="ROS namespace of every node and topic, e.g. hopper1 (default: the root)")
+    p.add_argument("--models-dir", help="models directory (default: $SLIP_MODELS, else ./models)")
+    p.add_argument("--bags-dir", help="directory that receives the bag (default: ./bags)")
+    p.add_argument("--logs-dir", help="directory for the nodes' logs (default: ./out/runs)")
     p.add_argument("--push", action="append", metavar="STEP:DVY", help="3D: lateral push (m/s) at an apex")
     p.add_argument("--lane-change", action="append", metavar="STEP:Y", help="3D: move the reference lane to Y (m)")
     p.add_argument("--sim-param", action="append", metavar="NAME=VALUE", help="extra simulator parameter")
@@ -123,5 +140,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller-param", action="append", metavar="NAME=VALUE", help="extra controller parameter")
     p.add_argument("--check", action="store_true", help="validate every option against the nodes' declared "
                                                          "parameters and exit, starting nothing")
-    p.add_argument("--json", action="store_true")
+    add_json_option(p)
     p.set_defaults(fn=cmd_demo)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import yaml
 
 from ..artifacts.schemas import MAX_METADATA_YAML_BYTES, METADATA_YAML_SCHEMA, DocumentError, load_yaml_file
+from ..runtime.topics import STACK_TOPICS, absolute, normalize_namespace, split_namespace
 
 PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
               "int64", "uint64", "string", "wstring"}
@@ -125,7 +126,7 @@ class BagWriter:
         self.name = os.path.basename(os.path.normpath(bag_dir))
         self.file = f"{self.name}_0.mcap"
         self._fh = open(os.path.join(bag_dir, self.file), "wb")  # noqa: SIM115 - closed in close()
-        self._w = Writer(self._fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        self._w = Writer(self._fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._w.start(profile="ros2", library="slip-stack (mcap-python)")
         self.topics: dict[str, _Topic] = {}
         self.t_min, self.t_max = 2**63 - 1, 0
@@ -212,10 +213,19 @@ class BagContents:
     info_yaml: dict | None = None
     truncated: bool = False
     problems: list[str] = field(default_factory=list)
+    #: the namespace of the run read ('' = the root); its stack topics are keyed by their root names
+    #: (/hopper1/slip/step_outcome is messages['/slip/step_outcome']), so every reader follows it
+    namespace: str = ""
+    namespaces: list[str] = field(default_factory=list)
 
     def count(self, topic: str) -> int:
         """Return the number of messages read on a topic."""
         return len(self.messages.get(topic, []))
+
+    def recorded(self, topic: str) -> str:
+        """Return the name a topic was recorded under (its namespace put back on a stack topic's root name)."""
+        return f"{self.namespace}{topic}" if self.namespace and split_namespace(topic)[0] == "" and \
+            topic in {absolute(n) for n in STACK_TOPICS} else topic
 
 
 def _mcap_path(bag: str) -> tuple[str, dict | None, list[str]]:
@@ -266,8 +276,13 @@ def _records(path: str, problems: list[str]) -> Iterator[Iterator]:
             data.close()
 
 
-def read_bag(bag: str, topics: list[str] | None = None) -> BagContents:
-    """Return the decoded messages of a bag; damaged chunks are skipped and counted, a cut-off file read to its end."""
+def read_bag(bag: str, topics: list[str] | None = None, namespace: str | None = None) -> BagContents:
+    """Return the decoded messages of a bag; damaged chunks are skipped and counted, a cut-off file read to its end.
+
+    ``topics`` names topics as recorded or by root name ('/slip/apex_state' also selects
+    /hopper1/slip/apex_state). ``namespace`` chooses the run in a bag of several hoppers (default: the
+    bag's only namespace, else the first, with a note); its stack topics are keyed by their root names.
+    """
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap_ros2.decoder import DecoderFactory
 
@@ -292,7 +307,7 @@ def read_bag(bag: str, topics: list[str] | None = None) -> BagContents:
                 if ch is None:
                     orphans += 1
                     continue
-                if topics and ch.topic not in topics:
+                if topics and ch.topic not in topics and split_namespace(ch.topic)[1] not in topics:
                     continue
                 if rec.channel_id not in decoders:
                     sc = schemas.get(ch.schema_id)
@@ -316,10 +331,18 @@ def read_bag(bag: str, topics: list[str] | None = None) -> BagContents:
                 out.log_times.setdefault(ch.topic, []).append(rec.log_time)
         cut = reader.truncated_at
         expected = reader.expected_messages()
+    for topic, msgs in out.messages.items():  # file order is log order, unless recovery read a chunk late
+        times = out.log_times[topic]
+        if any(b < a for a, b in zip(times, times[1:])):
+            order = sorted(range(len(times)), key=times.__getitem__)
+            out.messages[topic], out.log_times[topic] = [msgs[i] for i in order], [times[i] for i in order]
     if cut is not None:
         out.truncated = True
-        out.problems.append(f"file ends early at byte {cut} of {os.path.getsize(path)}; read up to the last "
-                            "complete chunk")
+        size = os.path.getsize(path)
+        where = (f"the file is {size} bytes, its magic alone" if size <= 8 else
+                 f"at byte {cut} of {size}" if cut < size else
+                 f"at byte {size}: no footer, so the summary and footer are cut off or were never written")
+        out.problems.append(f"truncated: the file ends early ({where}); read every intact chunk before the cut")
     if orphans:
         out.problems.append(f"damaged: {orphans} messages on channels whose definition was lost: skipped")
     if undecodable:
@@ -329,9 +352,32 @@ def read_bag(bag: str, topics: list[str] | None = None) -> BagContents:
         out.problems.append(f"damaged: read {read} of the {expected} messages the summary lists")
     for u in sorted(unknown):
         out.problems.append(f"unknown message type on {u}: skipped")
+    _follow_namespace(out, [c.topic for c in channels.values()], namespace)
     if not channels and not out.truncated:
         out.problems.append("the bag holds no channels")
     return out
+
+
+def _follow_namespace(out: BagContents, channel_topics: list[str], namespace: str | None) -> None:
+    """Key the chosen namespace's stack topics by their root names (see BagContents.namespace)."""
+    stack = {absolute(name) for name in STACK_TOPICS}
+    found = sorted({ns for ns, root in map(split_namespace, channel_topics) if root in stack})
+    if namespace is not None:
+        ns = normalize_namespace(namespace)
+        if ns not in found:
+            raise BagError(f"{out.path}: no stack topics in namespace {ns or '/'} (the bag has: "
+                           f"{', '.join(n or '/' for n in found) or 'none'})")
+    else:
+        ns = found[0] if found else ""
+        if len(found) > 1:
+            out.problems.append(f"several hoppers in one bag ({', '.join(n or '/' for n in found)}): read {ns or '/'}"
+                                " (choose with --namespace)")
+    out.namespace, out.namespaces = ns, found
+    if not ns:
+        return
+    for table in (out.messages, out.log_times, out.types):
+        for topic in [t for t in table if split_namespace(t)[0] == ns]:
+            table[split_namespace(topic)[1]] = table.pop(topic)
 
 
 def read_raw(bag: str, topics: list[str] | None = None):
@@ -362,9 +408,9 @@ def run_parameters(contents: BagContents) -> dict:
     return d if isinstance(d, dict) else {}
 
 
-def bag_info(bag: str) -> dict:
+def bag_info(bag: str, namespace: str | None = None) -> dict:
     """Return topics (type, count), duration, start, run parameters and problems of a bag."""
-    c = read_bag(bag)
+    c = read_bag(bag, namespace=namespace)
     t0 = min((v[0] for v in c.log_times.values() if v), default=0)
     t1 = max((v[-1] for v in c.log_times.values() if v), default=0)
     run = c.metadata.get("slip_run", {})
@@ -373,7 +419,8 @@ def bag_info(bag: str) -> dict:
     except json.JSONDecodeError:
         params = {"unparsed": run.get("parameters")}
     return {"bag": bag, "file": c.mcap_file, "run_id": run.get("run_id"),
-            "topics": {t: {"type": c.types.get(t, ""), "count": c.count(t)} for t in sorted(c.messages)},
+            "namespace": c.namespace or "/",
+            "topics": {c.recorded(t): {"type": c.types.get(t, ""), "count": c.count(t)} for t in sorted(c.messages)},
             "message_count": sum(c.count(t) for t in c.messages), "duration_s": (t1 - t0) * 1e-9,
             "starting_time_ns": t0, "run_parameters": params, "has_metadata_yaml": c.info_yaml is not None,
             "truncated": c.truncated, "problems": c.problems}

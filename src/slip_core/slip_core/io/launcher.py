@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from ..runtime.topics import DEMO_TOPIC_REGEX
+from ..runtime.topics import normalize_namespace, recording_regex
 
 
 def find_executable(package: str, executable: str) -> str:
@@ -31,9 +31,12 @@ def find_executable(package: str, executable: str) -> str:
                             "run ros2_ws/bootstrap and `source ros2_ws/env.sh`")
 
 
-def ros_args(params: dict) -> list[str]:
-    """Return ['--ros-args', '-p', 'k:=v', ...] for a parameter dict."""
+def ros_args(params: dict, namespace: str = "") -> list[str]:
+    """Return ['--ros-args', ('-r', '__ns:=/ns',) '-p', 'k:=v', ...] for a parameter dict and a namespace."""
     out = ["--ros-args"]
+    ns = normalize_namespace(namespace)
+    if ns:
+        out += ["-r", f"__ns:={ns}"]
     for k, v in params.items():
         if isinstance(v, bool):
             v = "true" if v else "false"
@@ -58,13 +61,14 @@ class Launch:
 
     run_dir: str
     procs: list[Proc] = field(default_factory=list)
+    namespace: str = ""  # every node of the launch runs in it ('' = the root)
 
     def start(self, name: str, package: str, executable: str, params: dict, env: dict | None = None) -> Proc:
         """Start one node executable with parameters; its output goes to <run_dir>/<name>.log."""
         os.makedirs(self.run_dir, exist_ok=True)
         log = os.path.join(self.run_dir, f"{name}.log")
         fh = open(log, "w", encoding="utf-8")  # noqa: SIM115 - closed with the process
-        p = subprocess.Popen([find_executable(package, executable), *ros_args(params)], stdout=fh,
+        p = subprocess.Popen([find_executable(package, executable), *ros_args(params, self.namespace)], stdout=fh,
                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env or os.environ.copy(),
                              start_new_session=True)
         proc = Proc(name, p, log)
@@ -131,7 +135,8 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
     """
     run_id = opts["run_id"]
     run_dir = opts["run_dir"]
-    launch = Launch(run_dir)
+    ns = normalize_namespace(opts.get("namespace", ""))
+    launch = Launch(run_dir, namespace=ns)
     sim_summary = os.path.join(run_dir, "sim_summary.json")
     ctl_summary = os.path.join(run_dir, "controller_summary.json")
     progress_path = os.path.join(run_dir, "progress")
@@ -145,13 +150,13 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
             launch.start("recorder", "slip_bringup", "slip_recorder",
                          {"bag_dir": bag, "run_id": run_id, "run_parameters": json.dumps(opts, sort_keys=True),
                           "models_dir": opts["models_dir"], "ready_path": os.path.join(run_dir, "recorder_ready"),
-                          "topic_regex": DEMO_TOPIC_REGEX})
+                          "topic_regex": recording_regex(ns)})
         launch.start("controller", "slip_controller_node", "slip_controller",
                      {"controller": opts["controller"], "model": opts["model"], "models_dir": opts["models_dir"],
                       "summary_path": ctl_summary, "autostart": False,
                       **opts.get("controller_params", {})})
         # a managed node: configure (load, verify, warm up) and activate it; no simulator until it is active
-        drive_lifecycle(launch, "controller", "/slip_controller", ("configure", "activate"),
+        drive_lifecycle(launch, "controller", f"{ns}/slip_controller", ("configure", "activate"),
                         opts.get("wait_for_controller", 30.0) + 60.0)
         if bag:
             wait_for_file(os.path.join(run_dir, "recorder_ready"), launch, opts.get("wait_for_controller", 30.0))
@@ -201,13 +206,15 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
         "rejected": s.get("rejected"), "late_commands": s.get("late_commands"),
         "solve_p50_ms": fl(c.get("solve_p50_ms")), "solve_p99_ms": fl(c.get("solve_p99_ms")),
         "latency_p50_ms": s.get("latency_p50_ms"), "latency_p99_ms": s.get("latency_p99_ms"),
-        "latency_max_ms": s.get("latency_max_ms"),
+        "latency_p99.9_ms": s.get("latency_p99.9_ms"), "latency_max_ms": s.get("latency_max_ms"),
         "controller_latency_p99_ms": fl(c.get("latency_p99_ms")),
         "machine_stall_misses": s.get("machine_stall_misses", 0),
         "timer_lateness_p99_ms": s.get("timer_lateness_p99_ms"),
         "timer_lateness_max_ms": s.get("timer_lateness_max_ms"),
         "transport_margin_ms": fl(c.get("transport_margin_ms")),
         "stages": s.get("stages", {}),
+        "late_apex_causes": s.get("late_apex_causes", {}), "sim_callbacks_ms": s.get("callbacks_ms", {}),
+        "overruns": {k[len("overruns_"):]: int(v) for k, v in c.items() if k.startswith("overruns_")},
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }
 

@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..runtime.topics import MARKERS  # noqa: E402
+from ..runtime.topics import MARKERS, absolute  # noqa: E402
 
 # Marker ids the simulator publishes (slip_sim_node): body, leg, foot, ground track, commanded leg, text.
 BODY, LEG, FOOT, TRACK, COMMANDED, TEXT = range(6)
@@ -23,9 +23,9 @@ BODY, LEG, FOOT, TRACK, COMMANDED, TEXT = range(6)
 
 def marker_frames(contents) -> dict:
     """Return the frames of a bag as arrays: t (s), body (n, 3), foot (n, 3), stance (n,), commanded (n, 3), text."""
-    rows = contents.messages.get(MARKERS, [])
+    rows = contents.messages.get(absolute(MARKERS), [])
     if not rows:
-        raise ValueError(f"the bag has no {MARKERS} (record a run with the simulator's markers:=true)")
+        raise ValueError(f"the bag has no {absolute(MARKERS)} (record a run with the simulator's markers:=true)")
     t, body, foot, stance, cmd, text, track = [], [], [], [], [], [], []
     for arr in rows:
         m = {mk.id: mk for mk in arr.markers}

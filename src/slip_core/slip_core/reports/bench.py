@@ -410,7 +410,7 @@ def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
     """Return the freeze probe's view of a run and whose each deadline miss was (the machine's or the stack's)."""
     from ..io.bags import read_bag
     from ..runtime.latency import time_to_seconds
-    from ..runtime.topics import APEX_STATE, STEP_OUTCOME
+    from ..runtime.topics import APEX_STATE, STEP_OUTCOME, absolute
     from .freeze_probe import FREEZE_THRESHOLD, attribute_misses, read_freezes
 
     try:
@@ -422,8 +422,8 @@ def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
            "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
     if bag:
         msgs = read_bag(bag).messages
-        apexes = {int(a.step): a for a in msgs.get(APEX_STATE, [])}
-        missed = [int(o.step) for o in msgs.get(STEP_OUTCOME, []) if o.deadline_missed]
+        apexes = {int(a.step): a for a in msgs.get(absolute(APEX_STATE), [])}
+        missed = [int(o.step) for o in msgs.get(absolute(STEP_OUTCOME), []) if o.deadline_missed]
         # a missed step's outcome carries no stamps: its window is the apex's, physical time to deadline
         windows = [(time_to_seconds(apexes[k].apex_time), time_to_seconds(apexes[k].deadline)) for k in missed
                    if k in apexes]

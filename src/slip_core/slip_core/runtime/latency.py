@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
 from hdrh.histogram import HdrHistogram
 
 #: The stamps of one step, in path order (StepOutcome.msg has a Time field for each).
@@ -86,7 +87,26 @@ class LatencyHistogram:
 
     def percentile(self, q: float) -> float:
         """Return the q-th percentile (s), NaN when empty."""
-        return self.h.get_value_at_percentile(q) * 1e-6 if self.count else math.nan
+        return self.percentiles((q,))[0]
+
+    def percentiles(self, qs) -> list[float]:
+        """Return the qs-th percentiles (s) in one numpy pass over the counts; NaN when empty.
+
+        The values are HdrHistogram's own (``get_value_at_percentile``), whose pure-Python loop over the
+        21,504 buckets costs ~0.6 ms per percentile: a node's diagnostics asked ~80 of them, ~40 ms with
+        its executor blocked, and an apex due then waited for it.
+        """
+        n = self.count
+        if not n:
+            return [math.nan] * len(qs)
+        cum = np.cumsum(np.frombuffer(self.h.counts, dtype=np.uint64)[: self.h.counts_len])
+        out = []
+        for q in qs:
+            target = max(int(min(q, 100.0) * n / 100 + 0.5), 1)
+            value = self.h.get_value_from_index(int(cum.searchsorted(np.uint64(target))))
+            out.append((self.h.get_highest_equivalent_value(value) if q else
+                        self.h.get_lowest_equivalent_value(value)) * 1e-6)
+        return out
 
     @property
     def max(self) -> float:
@@ -94,9 +114,10 @@ class LatencyHistogram:
         return self.h.get_max_value() * 1e-6 if self.count else math.nan
 
     def summary_ms(self) -> dict:
-        """Return {p50, p99, max (ms), n}; None for the figures of an empty histogram."""
+        """Return {p50, p99, p99.9, max (ms), n}: the worst cases next to the usual; None when empty."""
         ms = lambda v: None if not math.isfinite(v) else round(v * 1e3, 4)  # noqa: E731
-        return {"p50": ms(self.percentile(50)), "p99": ms(self.percentile(99)), "max": ms(self.max), "n": self.count}
+        p50, p99, p999 = self.percentiles((50, 99, 99.9))
+        return {"p50": ms(p50), "p99": ms(p99), "p99.9": ms(p999), "max": ms(self.max), "n": self.count}
 
 
 class Breakdown:

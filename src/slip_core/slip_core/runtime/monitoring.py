@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import gc
 import math
+import signal
 from collections import deque
 from dataclasses import dataclass
 
@@ -28,6 +29,15 @@ def freeze_heap() -> int:
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()
+
+
+def ignore_further_interrupts() -> None:
+    """From now on, ignore SIGINT: the node is already shutting down and must finish its clean-up.
+
+    A Ctrl-C in a terminal signals every process of the launch's group, and the launch then signals
+    each node once more; the second SIGINT must not cut a bag's last flush or a summary in half.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class Rolling:
@@ -69,15 +79,18 @@ class DeadlineMonitor:
         self.latency = LatencyHistogram()  # apex stamp -> answer published, s
         self.counts = {"apexes": 0, "commands": 0, "misses": 0, "fallbacks": 0, "bad_inputs": 0}
         self.missed_steps: deque[int] = deque(maxlen=50)
+        self.overruns: dict[str, int] = {}  # controller -> answers after its budget (ros2_control's "overrun")
 
-    def record(self, step: int, solve_time: float, latency: float, missed: bool, fallback: bool) -> None:
-        """Record one answered apex."""
+    def record(self, step: int, solve_time: float, latency: float, missed: bool, fallback: bool,
+               controller: str = "") -> None:
+        """Record one answered apex (``missed``: answered after its budget, an overrun of ``controller``)."""
         self.counts["commands"] += 1
         self.solve.add(solve_time)
         self.latency.add(latency)
         if missed:
             self.counts["misses"] += 1
             self.missed_steps.append(step)
+            self.overruns[controller] = self.overruns.get(controller, 0) + 1
         if fallback:
             self.counts["fallbacks"] += 1
 
@@ -97,8 +110,10 @@ class DeadlineMonitor:
         """Return the key/value pairs published on /diagnostics."""
         ms = lambda v: f"{v * 1e3:.3f}" if math.isfinite(v) else "nan"  # noqa: E731
         d = {k: str(v) for k, v in self.counts.items()}
-        d.update(solve_p50_ms=ms(self.solve.percentile(50)), solve_p99_ms=ms(self.solve.percentile(99)),
-                 solve_max_ms=ms(self.solve.max), latency_p50_ms=ms(self.latency.percentile(50)),
-                 latency_p99_ms=ms(self.latency.percentile(99)), latency_max_ms=ms(self.latency.max),
-                 missed_steps=",".join(str(s) for s in self.missed_steps))
+        for name, h in (("solve", self.solve), ("latency", self.latency)):
+            for q in (50, 99, 99.9):
+                d[f"{name}_p{q:g}_ms"] = ms(h.percentile(q))
+            d[f"{name}_max_ms"] = ms(h.max)
+        d["missed_steps"] = ",".join(str(s) for s in self.missed_steps)
+        d.update({f"overruns_{name or 'unnamed'}": str(n) for name, n in sorted(self.overruns.items())})
         return d

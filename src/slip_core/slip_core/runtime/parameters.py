@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from ..artifacts.files import default_models_dir
@@ -59,7 +60,11 @@ def ros_descriptor(p: Param, msg):
     ``msg`` is the ``rcl_interfaces.msg`` module, passed in by the node: slip_core never imports ROS.
     """
     text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices and "'" not in p.description else "")
-    d = msg.ParameterDescriptor(description=text, read_only=not p.dynamic)
+    if not p.dynamic:
+        text += " [start-up only: a running node refuses a new value]"
+    # not ROS-read_only: a running node accepts its own current value back, so `ros2 param dump` then
+    # `ros2 param load` round-trips; a different value is refused by ParameterChanges with the reason
+    d = msg.ParameterDescriptor(description=text, read_only=False)
     if p.lo is not None:
         if p.integer:
             d.integer_range = [msg.IntegerRange(from_value=int(p.lo), to_value=int(p.hi), step=1)]
@@ -133,6 +138,12 @@ SIM_PARAMETERS = (
                                     "earliest of the last 16 answers' delays, so a slow solve has the core to "
                                     "itself until then) or 'apex' (as soon as the apex is out)",
       choices=("earliest", "apex")),
+    # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
+    # does not allow it
+    P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",
+      0, 98, True),
+    P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
+    P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
     # a plant that is not the model (slip_core.physics.plant); every one off by default
     P("plant.c", 0.0, "viscous leg damping in stance, N s/m", 0.0, 1000.0),
     P("plant.mass", 1.0, "true mass / the model's", 0.5, 2.0),
@@ -194,6 +205,12 @@ CONTROLLER_PARAMETERS = (
     P("solver_threads", 2, "threads over which the exact map's candidates are spread (nlqr-exact, nlqr-exact-kd "
                            "and the 2D deadbeat's exact fallback; the same answers, sooner: 161 exact steps in "
                            "2.9 instead of 5.5 ms on 2 cores); 1 = serial", 1, 64, True),
+    # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
+    # does not allow it
+    P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",
+      0, 98, True),
+    P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
+    P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
     P("test_stall", 0.0, "TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0),
     P("test_solve_delay", 0.0, "TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0),
 )
@@ -202,6 +219,65 @@ CONTROLLER_PARAMETERS = (
 def controller_choices(model: str) -> tuple[str, ...]:
     """Return the controller names the given model ('2d' or '3d') accepts."""
     return CONTROLLER_NAMES_3D if model == "3d" else CONTROLLER_NAMES
+
+
+def check_controller_for_model(values: dict) -> str:
+    """Return why the controller does not fit the model ('' when it does): the one rule across two entries."""
+    model, name = values.get("model", "2d"), values.get("controller", "nlqr-p2")
+    if name not in controller_choices(model):
+        return f"controller={name!r}: expected one of {', '.join(controller_choices(model))} (model {model})"
+    return ""
+
+
+def check_cpu_affinity(values: dict) -> str:
+    """Return why cpu_affinity does not name CPUs ('' when it does, or is empty)."""
+    from .realtime import parse_cpus
+
+    try:
+        parse_cpus(values.get("cpu_affinity", ""))
+    except ValueError as e:
+        return str(e)
+    return ""
+
+
+#: Rules beyond one entry's type, range and choices (each: values -> reason or '').
+CROSS_CHECKS = {"slip_controller": (check_controller_for_model, check_cpu_affinity), "slip_sim": (check_cpu_affinity,)}
+
+
+class StartupRefused(ValueError):
+    """A node's start-up parameters are not admissible; the message is one line per refused value."""
+
+
+def startup_values(params: tuple[Param, ...], overrides: dict, node: str) -> dict:
+    """Return the node's start-up values (defaults, then overrides), each checked against its table entry.
+
+    Raises StartupRefused naming every refused value (wrong type, range or choice; unknown names are
+    left to ROS, which ignores them as it does for any node). An integer given for a number (``-p x:=2``)
+    is taken as that number, as ``ros2 param set`` cannot, so ``2`` and ``2.0`` mean the same at start-up;
+    a number given for a text (``-p cpu_affinity:=1``) is taken as its text.
+    """
+    values, bad = {}, []
+    for p in params:
+        v = overrides.get(p.name, p.default)
+        if isinstance(p.default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        elif isinstance(p.default, str) and isinstance(v, (int, float)) and not isinstance(v, bool):
+            v = str(v)  # `-p cpu_affinity:=1` or `-p run_id:=7`: ROS reads a number, the table wants its text
+        if why := p.check(v):
+            bad.append(why)
+        values[p.name] = v
+    if not bad:
+        bad += [why for rule in CROSS_CHECKS.get(node, ()) if (why := rule(values))]
+    if bad:
+        raise StartupRefused("; ".join(bad))
+    return values
+
+
+def _same(a, b) -> bool:
+    """Return True when two parameter values are equal (an int and the same float count as equal)."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b
+    return a == b
 
 
 @dataclass
@@ -215,32 +291,41 @@ class ParameterChanges:
 
     params: tuple[Param, ...]
     extra: dict | None = None  # name -> callable(value) -> reason ('' when admissible)
+    current: Callable[[str], object] | None = None  # name -> running value (a start-up-only one may be set to it)
 
     def __post_init__(self) -> None:
         self._known = {p.name: p for p in self.params}
         self._pending: dict = {}
         self._lock = threading.Lock()
 
-    def propose(self, name: str, value) -> str:
-        """Return '' and queue the change when admissible, else the reason it is refused."""
+    def refusal(self, name: str, value) -> str:
+        """Return why a run-time change of name to value is refused ('' when admissible); queues nothing."""
         p = self._known.get(name)
         if p is None:
-            return f"unknown parameter {name!r}"
+            return ""  # not the table's (use_sim_time, ...): rclpy's own rules apply
         if not p.dynamic:
+            if self.current is not None and _same(self.current(name), value):
+                return ""  # its own value back (ros2 param load of a dump): nothing changes
             return f"{name} is read-only while the node runs (set it at start-up)"
-        why = p.check(value) or (self.extra or {}).get(name, lambda v: "")(value)
-        if why:
-            return why
-        with self._lock:
-            self._pending[name] = value
-        return ""
+        return p.check(value) or (self.extra or {}).get(name, lambda v: "")(value)
+
+    def propose(self, name: str, value) -> str:
+        """Return '' and queue the change when admissible, else the reason it is refused."""
+        return self.propose_all([(name, value)])
 
     def propose_all(self, changes) -> str:
-        """Return the first refusal among (name, value) changes ('' when every one is queued)."""
+        """Queue every (name, value) change, or none: return the first refusal ('' when all are queued).
+
+        All or nothing, as ROS's atomic set (and ``ros2 param load``) expects: a refused value leaves
+        the changes before it unqueued too.
+        """
+        changes = list(changes)
         for name, value in changes:
-            why = self.propose(name, value)
+            why = self.refusal(name, value)
             if why:
                 return why
+        with self._lock:
+            self._pending.update((n, v) for n, v in changes if n in self._known and self._known[n].dynamic)
         return ""
 
     def pending(self) -> bool:

@@ -236,4 +236,5 @@ class SimLoop:
                  final_state=[float(v) for v in self.sim.state],
                  stages=self.breakdown.summary_ms(),
                  latency_ms_last=[round(v * 1e3, 4) for v in self.latency_last])
+        c["latency_p99.9_ms"] = ms(self.latency.percentile(99.9))  # the worst cases next to the usual
         return c

@@ -215,7 +215,8 @@ class SolveRunner:
 
     def _emit(self, job: Job, cmd: Command, fallback: bool, missed: bool, reason: str, elapsed: float) -> None:
         latency = self.now() - job.stamp
-        self.monitor.record(job.step, elapsed, latency, missed, fallback)
+        self.monitor.record(job.step, elapsed, latency, missed, fallback,
+                            controller=getattr(self.controller, "name", ""))
         self.publish(Answer(job, self.explore.apply(cmd, job.step), fallback, missed, reason, elapsed, latency))
 
     def close(self) -> None:

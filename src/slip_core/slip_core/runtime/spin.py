@@ -83,3 +83,11 @@ class ArrivalEstimate:
     def earliest(self) -> float:
         """Return the shortest recent delay (s), 0 before the first."""
         return min(self._recent) if self._recent else 0.0
+
+
+def spin_until(t: float, clock) -> float:
+    """Busy-wait until ``clock()`` reaches t (s); return the clock then (for the last stretch before an event)."""
+    now = clock()
+    while now < t:
+        now = clock()
+    return now

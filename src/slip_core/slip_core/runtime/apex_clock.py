@@ -1,0 +1,89 @@
+"""When the simulator publishes an apex: on the clock, not on the executor, and what delayed it when late.
+
+The simulator knows each apex's time exactly (the step map gives it), so the last stretch before it
+is waited on the clock (:class:`ApexClock`), outside the executor: no timer dispatch, no other
+callback in the way. Its other callbacks (markers, diagnostics) do not start in the ``guard`` before
+an apex. :class:`CallbackLog` keeps what ran on the executor and when, so a late apex names the
+callback it waited behind. The node passes times in, so both are tested with a fake clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from .latency import LatencyHistogram
+
+#: The name of a late apex's cause when no callback overlapped it: the wait itself (the OS, the GIL).
+NO_CALLBACK = "none (the wait itself)"
+
+
+@dataclass
+class ApexClock:
+    """The next apex's due time (node clock, s) and the windows around it."""
+
+    spin: float = 0.002  # s before the apex: leave the executor and wait on the clock
+    guard: float = 0.005  # s before the apex: other callbacks do not start
+    due: float = field(default=math.inf, init=False)
+
+    def arm(self, due: float) -> None:
+        """Publish the next apex at ``due`` (node clock, s)."""
+        self.due = due
+
+    def clear(self) -> None:
+        """No apex is due (the run is over, or not started)."""
+        self.due = math.inf
+
+    def spin_now(self, now: float) -> bool:
+        """Return True when the apex is close enough to wait for it on the clock."""
+        return self.due - now <= self.spin
+
+    def cap(self, now: float, timeout: float) -> float:
+        """Return the executor's wait timeout (s), cut so that the wait ends when the clock wait starts."""
+        return max(0.0, min(timeout, self.due - self.spin - now))
+
+    def quiet(self, now: float, expected: float = 0.0) -> bool:
+        """Return True when a deferrable callback that takes ``expected`` s would still run at the apex's guard."""
+        return self.due - now <= self.guard + expected
+
+
+@dataclass
+class CallbackLog:
+    """The last callbacks a node ran (name, start, end on the node clock), and what each late event waited behind."""
+
+    window: int = 64
+    late_threshold: float = 0.0005  # s: an event later than this is attributed
+    _recent: deque = field(default_factory=deque, init=False)
+    causes: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # cause -> lateness (s)
+    busy: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # callback -> its durations (s)
+
+    def ran(self, name: str, start: float, end: float) -> None:
+        """Record one callback's run (s on the node clock)."""
+        self._recent.append((name, start, end))
+        if len(self._recent) > self.window:
+            self._recent.popleft()
+        self.busy.setdefault(name, LatencyHistogram()).add(end - start)
+
+    def attribute(self, due: float, happened: float) -> str:
+        """Return (and count) what a late event waited behind: the callback that overlapped [due, happened] most."""
+        late = happened - due
+        if late <= self.late_threshold:
+            return ""
+        best, overlap = NO_CALLBACK, 0.0
+        for name, start, end in self._recent:
+            o = min(end, happened) - max(start, due)
+            if o > overlap:
+                best, overlap = name, o
+        self.causes.setdefault(best, LatencyHistogram()).add(late)
+        return best
+
+    def expected(self, name: str) -> float:
+        """Return how long a callback tends to take (s): its p99 so far, 0 before its first run."""
+        h = self.busy.get(name)
+        return h.percentile(99) if h is not None and h.count else 0.0
+
+    def summary(self) -> dict:
+        """Return {'late_apex_causes': {cause: {n, p99, max ms}}, 'callbacks_ms': {name: {p50, p99, p99.9, max, n}}}."""
+        return {"late_apex_causes": {k: v.summary_ms() for k, v in sorted(self.causes.items())},
+                "callbacks_ms": {k: v.summary_ms() for k, v in sorted(self.busy.items())}}
