@@ -86,17 +86,33 @@ def live(tmp_path_factory):
 
 
 ECHO = {"/slip/apex_state": "time_to_touchdown:", "/slip/touchdown_command": "touchdown_angle:",
-        "/slip/step_outcome": "deadline_missed:", "/slip/markers": "markers:", "/diagnostics": "status:",
-        "/rosout": "msg:"}
+        "/slip/step_outcome": "deadline_missed:", "/slip/markers": "markers:", "/diagnostics": "status:"}
 
 
 def test_every_topic_echoes_and_the_apex_comes_at_the_gaits_rate(live):
     for topic, field in ECHO.items():
         r = ros2("topic", "echo", "--once", topic, timeout=60)
         assert r.returncode == 0 and field in r.stdout, (topic, r.stdout[-500:], r.stderr[-500:])
+    # /rosout carries a line only when a node logs one: a run-time change makes the simulator log it
+    echo = subprocess.Popen(["nice", "-n", "19", "ros2", "topic", "echo", "--once", "/rosout"], text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    try:
+        for _ in range(10):  # the echo's subscription may match after the first log line: say it again
+            ros2("param", "set", "/slip_sim", "perturb_std_vx", "0.1")
+            try:
+                out = echo.communicate(timeout=5)[0]
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        else:
+            raise AssertionError("ros2 topic echo --once /rosout saw no log line")
+    finally:
+        if echo.poll() is None:
+            echo.kill()
+    assert "msg: " in out and "name: slip_" in out, out[-800:]
     hz = subprocess.Popen(["nice", "-n", "19", "ros2", "topic", "hz", "/slip/apex_state", "--window", "5"],
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL)
-    time.sleep(9.0)
+    time.sleep(7.0)
     hz.send_signal(2)
     out = hz.communicate(timeout=30)[0]
     rates = [float(x) for x in re.findall(r"average rate: ([0-9.]+)", out)]
@@ -188,7 +204,7 @@ def test_lifecycle_deactivate_and_activate_twice_keep_the_launch_running(live):
             r = ros2("lifecycle", "set", "/slip_controller", transition)
             assert "Transitioning successful" in r.stdout, r.stdout + r.stderr
             assert state in ros2("lifecycle", "get", "/slip_controller").stdout
-            time.sleep(2.5)  # a few steps in each state
+            time.sleep(1.5)  # a few steps in each state (the verbs themselves take ~2 s each)
     assert live.proc.poll() is None, live.output()[-3000:]
     out = live.output()
     assert "executed more than once" not in out
