@@ -424,9 +424,7 @@ def main(args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 130
     try:  # every thread exists now (DDS's too): the real-time settings reach them all
-        rt = apply_realtime(RealtimeSettings(int(node.get_parameter("sched_priority").value),
-                                             bool(node.get_parameter("lock_memory").value),
-                                             node.get_parameter("cpu_affinity").value))
+        rt = apply_realtime(RealtimeSettings.from_parameters(lambda n: node.get_parameter(n).value))
     except RealtimeRefused as e:
         node.get_logger().error(f"refusing to start: {e.strerror}")
         node.destroy_node()

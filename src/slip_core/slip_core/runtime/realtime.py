@@ -69,6 +69,11 @@ class RealtimeSettings:
     cpus: str = ""  # CPU affinity, '0' or '0,1' or '0-1'; '' = any CPU
     calls: OsCalls = field(default_factory=OsCalls, compare=False, repr=False)
 
+    @classmethod
+    def from_parameters(cls, get: Callable[[str], object]) -> RealtimeSettings:
+        """Return the settings a node's sched_priority, lock_memory and cpu_affinity parameters give."""
+        return cls(int(get("sched_priority")), bool(get("lock_memory")), str(get("cpu_affinity")))
+
 
 def apply_realtime(s: RealtimeSettings) -> list[str]:
     """Apply the settings to this process; return what was applied (one phrase each), RealtimeRefused if refused."""
