@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import yaml
 
 from ..artifacts.schemas import MAX_METADATA_YAML_BYTES, METADATA_YAML_SCHEMA, DocumentError, load_yaml_file
-from ..runtime.topics import STACK_TOPICS, absolute, normalize_namespace, split_namespace
+from ..runtime.topics import STACK_ROOT_NAMES, normalize_namespace, split_namespace
 
 PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
               "int64", "uint64", "string", "wstring"}
@@ -224,8 +224,7 @@ class BagContents:
 
     def recorded(self, topic: str) -> str:
         """Return the name a topic was recorded under (its namespace put back on a stack topic's root name)."""
-        return f"{self.namespace}{topic}" if self.namespace and split_namespace(topic)[0] == "" and \
-            topic in {absolute(n) for n in STACK_TOPICS} else topic
+        return f"{self.namespace}{topic}" if self.namespace and topic in STACK_ROOT_NAMES else topic
 
 
 def _mcap_path(bag: str) -> tuple[str, dict | None, list[str]]:
@@ -360,8 +359,7 @@ def read_bag(bag: str, topics: list[str] | None = None, namespace: str | None = 
 
 def _follow_namespace(out: BagContents, channel_topics: list[str], namespace: str | None) -> None:
     """Key the chosen namespace's stack topics by their root names (see BagContents.namespace)."""
-    stack = {absolute(name) for name in STACK_TOPICS}
-    found = sorted({ns for ns, root in map(split_namespace, channel_topics) if root in stack})
+    found = sorted({ns for ns, root in map(split_namespace, channel_topics) if root in STACK_ROOT_NAMES})
     if namespace is not None:
         ns = normalize_namespace(namespace)
         if ns not in found:

@@ -242,16 +242,14 @@ class RecoveringReader:
             good = self._next_good(start)
             other = self._scan(start, good if good is not None else self._end())
             return other if other is not None else good
-        if self.summary is not None:
-            for off in self.summary.resume_offsets:
-                if off >= start:
-                    try:
-                        self._read_at(off)
-                        return off
-                    except RecordError:
-                        continue
-            return self.summary.start if start <= self.summary.start else None
-        return None
+        for off in self.summary.resume_offsets:
+            if off >= start:
+                try:
+                    self._read_at(off)
+                    return off
+                except RecordError:
+                    continue
+        return self.summary.start if start <= self.summary.start else None
 
     def _scan(self, start: int, limit: int) -> int | None:
         """Return the first offset in [start, limit) where a record frames and parses, ends by limit, and is

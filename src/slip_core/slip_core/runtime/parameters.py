@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from ..artifacts.files import default_models_dir
 from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
+from .realtime import parse_cpus
 from .simulation import FALLBACKS, ON_FALL
 from .spin import SPIN_MODES
 
@@ -231,8 +232,6 @@ def check_controller_for_model(values: dict) -> str:
 
 def check_cpu_affinity(values: dict) -> str:
     """Return why cpu_affinity does not name CPUs ('' when it does, or is empty)."""
-    from .realtime import parse_cpus
-
     try:
         parse_cpus(values.get("cpu_affinity", ""))
     except ValueError as e:

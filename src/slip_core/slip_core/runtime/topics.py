@@ -53,6 +53,10 @@ def recording_regex(namespace: str = "") -> str:
     return "^" + re.escape(ns) + r"/(slip/.*|diagnostics)$"
 
 
+#: The stack's topics as the root namespace spells them (/slip/apex_state, /diagnostics, ...).
+STACK_ROOT_NAMES = frozenset(absolute(name) for name in STACK_TOPICS)
+
+
 #: The recorded topics (root names, as ``read_bag`` keys them) and their ROS 2 type names.
 TOPICS = {
     absolute(APEX_STATE): "slip_msgs/msg/ApexState",
