@@ -83,12 +83,15 @@ def test_configure_fails_with_the_reason_on_a_models_directory_that_does_not_ver
 
 
 def test_reset_and_perturb_services(tmp_path):
+    # the run has no step limit: a fixed-length run could end while a slow machine starts a service client
+    # (it failed once so: "no service /slip_sim/reset" after the last step). It is stopped with SIGINT,
+    # which writes the summary as a finished run does.
     run = tmp_path / "run"
     launch = Launch(str(run))
     progress = str(run / "progress")
     launch.start("controller", "slip_controller_node", "slip_controller", {"controller": "nlqr-p2",
                                                                           "models_dir": MODELS})
-    sim = launch.start("sim", "slip_sim_node", "slip_sim", {"steps": 40, "progress_path": progress,
+    sim = launch.start("sim", "slip_sim_node", "slip_sim", {"steps": 0, "progress_path": progress,
                                                             "real_time_factor": 3.0, "wait_for_controller": 60.0,
                                                             "summary_path": str(run / "sim.json")})
     try:
@@ -97,11 +100,12 @@ def test_reset_and_perturb_services(tmp_path):
         assert not bad["accepted"] and "perturbation must be 2" in bad["message"]
         ok = _call("slip_msgs/srv/Perturb", "/slip_sim/perturb", "{delta: [0.3, 0.0]}")
         assert ok["accepted"]
-        wait_progress(progress, 15)
+        wait_progress(progress, wait_progress(progress, 0) + 10)  # the perturbed steps have been taken
         reset = _call("std_srvs/srv/Trigger", "/slip_sim/reset", "{}")
         assert reset["success"] and "reset to" in reset["message"]
-        sim.popen.wait(300)
+        after = wait_progress(progress, wait_progress(progress, 0) + 10)  # ten steps from the reset state
+        assert sim.popen.poll() is None
     finally:
         launch.stop()
     s = json.load(open(run / "sim.json"))
-    assert s["resets"] == 1 and s["falls"] == 0 and s["steps"] == 40
+    assert s["resets"] == 1 and s["falls"] == 0 and s["perturbations"] == 1 and s["steps"] >= after

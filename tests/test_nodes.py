@@ -39,26 +39,41 @@ def test_stalled_controller_gives_misses_and_the_simulator_keeps_going(tmp_path)
     assert s["machine_stall_misses"] <= 1  # the controller's misses are not put down to the machine
 
 
+def _freeze_inside_a_deadline_wait(progress, proc, step, seconds=0.5):
+    """SIGSTOP proc for seconds, ~20 ms after the progress file reaches step (inside that step's deadline wait)."""
+    end = time.monotonic() + 120.0
+    while time.monotonic() < end:  # a tight poll: the step's ~110 ms deadline wait starts a few ms after the write
+        try:
+            with open(progress) as fh:
+                if int(fh.read().strip() or 0) >= step:
+                    break
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.002)
+    time.sleep(0.02)
+    os.killpg(proc.popen.pid, signal.SIGSTOP)
+    time.sleep(seconds)
+    os.killpg(proc.popen.pid, signal.SIGCONT)
+
+
 def test_a_frozen_simulator_names_its_misses_machine_stalls(tmp_path):
-    # every step misses (the controller sleeps 0.3 s per apex); freezing the simulator for 0.5 s makes
-    # a deadline timer fire >= 0.38 s late, which is what a VM freeze looks like from inside
-    launch, p = start_stack(tmp_path, steps=10, record=False, sim_params={"lockstep": True},
+    # every step misses (the controller sleeps 0.3 s per apex); freezing the simulator for 0.5 s while it waits
+    # for a deadline makes that deadline's timer fire >= 0.38 s late, which is what a VM freeze looks like from
+    # inside. A freeze between a deadline and the next apex is no stall (lockstep: the apex is simply later), so
+    # the test aims at the deadline wait, twice: it once landed in the gap (CI: 0 stalls with one freeze)
+    launch, p = start_stack(tmp_path, steps=12, record=False, sim_params={"lockstep": True},
                             ctl_params={"test_stall": 0.3})
     try:
-        wait_progress(p["progress"], 3)
         sim = next(x for x in launch.procs if x.name == "sim")
-        os.killpg(sim.popen.pid, signal.SIGSTOP)
-        time.sleep(0.5)
-        os.killpg(sim.popen.pid, signal.SIGCONT)
+        for step in (3, 7):
+            _freeze_inside_a_deadline_wait(p["progress"], sim, step)
         sim.popen.wait(120)
     finally:
         launch.stop()
     s = read_json(p["sim"])
-    assert s["steps"] == 10 and s["deadline_misses"] == 10
-    # the freeze is seen as a step taken >= 380 ms after its deadline. Whether it also shows as a late timer
-    # depends on where the stop lands (a stop between publishing the apex and arming its timer arms the timer
-    # late instead): so the deadline's lateness, not the timer's, is what must show it
-    assert 1 <= s["machine_stall_misses"] <= 3 and s["deadline_lateness_max_ms"] >= 380
+    assert s["steps"] == 12 and s["deadline_misses"] == 12
+    # each freeze is one stall; this VM's own freezes (a timer >= 20 ms late) may add one or two
+    assert 1 <= s["machine_stall_misses"] <= 4 and s["deadline_lateness_max_ms"] >= 380
 
 
 def test_slow_solve_is_answered_by_the_controllers_fallback_in_time(tmp_path):
