@@ -27,33 +27,43 @@ import numpy as np
 
 from ..artifacts.laws import DeadbeatLaw3D, load_law_3d
 from ..numerics.differences import FD_STEP, fd_points, fd_residual_jac
-from ..numerics.newton import newton_continuation
+from ..numerics.newton import NEWTON_TOL, newton_continuation
 from ..physics.gaits import ReferenceGait3D, fit_sprinter_gait
 from ..physics.maps import step_batch
 from .command import Command, Controller
 
 CRITERIA = {"trajectory": (0, 1, 2, 3, 4), "path": (1, 2, 3, 4), "compass": (1, 3, 4)}
 STATE_NAMES = ("x", "vx", "y", "vy", "z")
-#: (synergy, criteria) -> (steps N, fixed control indices into the N x 4 schedule, flattened)
+CONTROLS_PER_STEP = 4  # theta, phi, k_c, k_d
+
+
+def control_index(step: int, control: int) -> int:
+    """Return the index of control (0 theta, 1 phi, 2 k_c, 3 k_d) of step (1-based) in a flattened schedule."""
+    return CONTROLS_PER_STEP * (step - 1) + control
+
+
+THETA_1, PHI_1, KC_1, KD_1 = (control_index(1, c) for c in range(4))
+THETA_2, PHI_2, KC_2, KD_2 = (control_index(2, c) for c in range(4))
+#: (synergy, criteria) -> (steps N, the controls held at their reference values, as flattened schedule indices)
 SYNERGIES = {
-    ("E1", "trajectory"): (2, (2, 6, 7)),
-    ("E2", "trajectory"): (2, (2, 3, 6)),
-    ("G", "trajectory"): (2, (4, 6, 7)),
-    ("E1", "path"): (2, (2, 6, 7, 4)),
-    ("E2", "path"): (2, (2, 3, 6, 4)),
-    ("G", "path"): (2, (4, 6, 7, 2)),
-    # E1s (ours): E1 with k_c,1 + k_d,1 = 2 k* instead of k_c,1 = k* (index 2 follows index 3)
-    ("E1s", "trajectory"): (2, (2, 6, 7)),
-    ("E1s", "path"): (2, (2, 6, 7, 4)),
-    ("E1", "compass"): (1, (2,)),
-    ("E2", "compass"): (1, (2,)),
-    ("G", "compass"): (1, (2,)),
+    ("E1", "trajectory"): (2, (KC_1, KC_2, KD_2)),
+    ("E2", "trajectory"): (2, (KC_1, KD_1, KC_2)),
+    ("G", "trajectory"): (2, (THETA_2, KC_2, KD_2)),
+    ("E1", "path"): (2, (KC_1, KC_2, KD_2, THETA_2)),
+    ("E2", "path"): (2, (KC_1, KD_1, KC_2, THETA_2)),
+    ("G", "path"): (2, (THETA_2, KC_2, KD_2, KC_1)),
+    # E1s (ours): E1 with k_c,1 + k_d,1 = 2 k* instead of k_c,1 = k* (k_c,1 follows k_d,1)
+    ("E1s", "trajectory"): (2, (KC_1, KC_2, KD_2)),
+    ("E1s", "path"): (2, (KC_1, KC_2, KD_2, THETA_2)),
+    ("E1", "compass"): (1, (KC_1,)),
+    ("E2", "compass"): (1, (KC_1,)),
+    ("G", "compass"): (1, (KC_1,)),
 }
 #: Coupled synergies: (dependent, free) control pairs with u_dep + u_free = 2 u*_dep.
-COUPLED = {"E1s": ((2, 3),)}
+COUPLED = {"E1s": ((KC_1, KD_1),)}
 
 
-@dataclass
+@dataclass(kw_only=True)
 class Schedule:
     """A solved N-step deadbeat schedule and the apexes it produces on the exact map."""
 
@@ -65,6 +75,13 @@ class Schedule:
     residual: float
     solve_time: float
     reason: str = ""
+
+    @classmethod
+    def failed(cls, reason: str, *, iterations: int = 0, continuation_steps: int = 0, residual: float = math.nan,
+               solve_time: float = 0.0) -> Schedule:
+        """Return the schedule of a solve that found no correcting control, with the reason."""
+        return cls(controls=None, apexes=None, apex_error=[], iterations=iterations,
+                   continuation_steps=continuation_steps, residual=residual, solve_time=solve_time, reason=reason)
 
     @property
     def ok(self) -> bool:
@@ -85,10 +102,57 @@ class Schedule:
                 "solve_time_ms": self.solve_time * 1e3, "reason": self.reason}
 
 
-class Deadbeat3D:
-    """N-step deadbeat solver around the neutral reference gait."""
+@dataclass(frozen=True)
+class DeadbeatProblem:
+    """One N-step deadbeat problem: the free controls (scaled), the targets, and the map from one to the other."""
 
-    def __init__(self, gait: ReferenceGait3D | None = None, lane_y: float = 0.0) -> None:
+    db: Deadbeat3D
+    steps: int
+    free: list[int]  # flattened schedule indices Newton solves for
+    base: np.ndarray  # the reference schedule, flattened (N * 4)
+    scale: np.ndarray  # per flattened index: rad, rad, k*, k*
+    rows: list[int]  # the apex components the criteria correct
+    target: np.ndarray  # the reference apex after N steps, on those components
+    couples: tuple[tuple[int, int], ...]
+
+    def to_schedule(self, v: np.ndarray) -> np.ndarray:
+        """Return the (N, 4) schedule of the scaled free controls v (held and coupled controls filled in)."""
+        u = self.base.copy()
+        u[self.free] = v * self.scale[self.free]
+        for dep, ind in self.couples:
+            u[dep] = 2.0 * self.base[dep] - u[ind]
+        return u.reshape(self.steps, CONTROLS_PER_STEP)
+
+    def free_of(self, schedule: np.ndarray) -> np.ndarray:
+        """Return the scaled free controls of a (partial) flattened schedule (the rest from the reference)."""
+        u = self.base.copy()
+        flat = np.asarray(schedule, dtype=float).ravel()
+        u[: flat.size] = flat
+        for dep, ind in self.couples:
+            u[dep] = 2.0 * self.base[dep] - u[ind]
+        return u[self.free] / self.scale[self.free]
+
+    def residual_jac(self, x: np.ndarray, v: np.ndarray):
+        """Return (residual, Jacobian) in v of the N-step map from apex x, or (None, None) where it fails."""
+        sch = np.stack([self.to_schedule(row) for row in fd_points(v, FD_STEP)])
+        if np.any(np.abs(sch[:, :, 0]) >= math.pi / 2 - self.db.angle_margin) or np.any(sch[:, :, 2:] <= 0):
+            return None, None
+        apex, ok = self.db.rollout(x, sch)
+        if not np.all(ok):
+            return None, None
+        return fd_residual_jac(apex[:, -1, self.rows], self.target, FD_STEP)
+
+
+class Deadbeat3D:
+    """N-step deadbeat solver around the neutral reference gait.
+
+    ``tol`` is the residual 2-norm of a converged Newton solve (state units); ``newton_iterations`` caps
+    Newton at each continuation step and ``polish_iterations`` the warm-started Newton; no touchdown
+    angle comes closer than ``angle_margin`` (rad) to horizontal.
+    """
+
+    def __init__(self, gait: ReferenceGait3D | None = None, lane_y: float = 0.0, *, tol: float = NEWTON_TOL,
+                 newton_iterations: int = 8, polish_iterations: int = 8, angle_margin: float = 1e-3) -> None:
         self.gait = gait or fit_sprinter_gait()
         self.params = self.gait.params
         self.u_star = np.array(self.gait.control())
@@ -96,6 +160,8 @@ class Deadbeat3D:
         self.x_star[2] = lane_y
         self.step_length = self.gait.step_length
         self.scale = np.array([1.0, 1.0, self.gait.stiffness, self.gait.stiffness])  # rad, rad, k*, k*
+        self.tol, self.newton_iterations, self.polish_iterations = tol, newton_iterations, polish_iterations
+        self.angle_margin = angle_margin
 
     def reference(self, k: int) -> np.ndarray:
         """Return the reference apex after k steps (x advances by the step length each step)."""
@@ -116,93 +182,75 @@ class Deadbeat3D:
             out[:, k, :] = res.apex
         return out, ok
 
-    def solve(self, x0, synergy: str = "E1", criteria: str = "trajectory", step_index: int = 0,
-              budget: float = math.inf, guess: np.ndarray | None = None, max_polish: int = 8,
-              start: tuple[np.ndarray, np.ndarray] | None = None) -> Schedule:
-        """Return the schedule correcting apex x0 (at reference step step_index) onto the reference.
-
-        With ``guess`` (first-step controls, e.g. from the tabulated law) Newton starts there at x0
-        and runs at most max_polish iterations instead of the continuation from the reference.
-        With ``start`` = (apex, its N x 4 schedule), already solved, the continuation runs from that
-        apex instead of the reference (the paper's mesh exploration, one neighbour to the next).
-        """
-        t0 = time.perf_counter()
+    def problem(self, synergy: str, criteria: str, step_index: int = 0) -> DeadbeatProblem:
+        """Return the deadbeat problem of the synergy and criteria from reference step step_index."""
         key = (synergy, criteria)
         if key not in SYNERGIES:
             raise ValueError(f"unknown synergy/criteria {synergy}/{criteria}; synergies E1, E2, G; "
                              f"criteria {', '.join(CRITERIA)}")
         n, fixed = SYNERGIES[key]
         rows = list(CRITERIA[criteria])
+        return DeadbeatProblem(db=self, steps=n, free=[i for i in range(CONTROLS_PER_STEP * n) if i not in fixed],
+                               base=np.tile(self.u_star, n), scale=np.tile(self.scale, n), rows=rows,
+                               target=self.reference(step_index + n)[rows], couples=COUPLED.get(synergy, ()))
+
+    def solve(self, x0, synergy: str = "E1", criteria: str = "trajectory", step_index: int = 0,
+              budget: float = math.inf, guess: np.ndarray | None = None,
+              start: tuple[np.ndarray, np.ndarray] | None = None) -> Schedule:
+        """Return the schedule correcting apex x0 (at reference step step_index) onto the reference.
+
+        With ``guess`` (first-step controls, e.g. from the tabulated law) Newton starts there at x0
+        and runs at most ``polish_iterations`` instead of the continuation from the reference.
+        With ``start`` = (apex, its N x 4 schedule), already solved, the continuation runs from that
+        apex instead of the reference (the paper's mesh exploration, one neighbour to the next).
+        """
+        t0 = time.perf_counter()
+        pb = self.problem(synergy, criteria, step_index)
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (5,) or not np.all(np.isfinite(x0)):
-            return Schedule(None, None, [], 0, 0, math.nan, 0.0, "apex state must be 5 finite numbers")
-        free = [i for i in range(4 * n) if i not in fixed]
-        base = np.tile(self.u_star, n)  # reference schedule, flattened
-        scale = np.tile(self.scale, n)
-        ref_x = self.reference(step_index)
-        target = self.reference(step_index + n)[rows]
-
-        couples = COUPLED.get(synergy, ())
-
-        def to_schedule(v: np.ndarray) -> np.ndarray:
-            u = base.copy()
-            u[free] = v * scale[free]
-            for dep, ind in couples:
-                u[dep] = 2.0 * base[dep] - u[ind]
-            return u.reshape(n, 4)
-
-        def residual_jac(x, v):
-            sch = np.stack([to_schedule(row) for row in fd_points(v, FD_STEP)])
-            if np.any(np.abs(sch[:, :, 0]) >= math.pi / 2 - 1e-3) or np.any(sch[:, :, 2:] <= 0):
-                return None, None
-            apex, ok = self.rollout(x, sch)
-            if not np.all(ok):
-                return None, None
-            return fd_residual_jac(apex[:, -1, rows], target, FD_STEP)
-
-        v0 = base[free] / scale[free]
-        if guess is not None:  # warm start (e.g. the tabulated law): Newton at x0 directly, no continuation
-            g = base.copy()
-            g[: guess.size] = guess
-            for dep, ind in couples:
-                g[dep] = 2.0 * base[dep] - g[ind]
-            v = g[free] / scale[free]
-            it, res, why = 0, math.nan, "warm-started Newton did not converge"
-            for _ in range(max_polish):
-                if time.perf_counter() - t0 > budget:
-                    v = None
-                    why = "budget exhausted while polishing"
-                    break
-                r, jac = residual_jac(x0, v)
-                it += 1
-                if r is None:
-                    v = None
-                    break
-                res = float(np.linalg.norm(r))
-                if res < 1e-10:
-                    break
-                v = v + np.linalg.lstsq(jac, -r, rcond=None)[0]
-            else:
-                v = None
+            return Schedule.failed("apex state must be 5 finite numbers")
+        if guess is not None:
+            v, it, res, why = self.polish(pb, x0, pb.free_of(guess), budget, t0)
             st = 0
-            if v is not None and res >= 1e-10:
-                v = None
         else:
-            # continuation to the perturbed apex: from the reference apex of the same step, or a solved neighbour
-            if start is not None:
-                ref_x = np.asarray(start[0], dtype=float)
-                v0 = np.asarray(start[1], dtype=float).ravel()[free] / scale[free]
-            v, it, st, res, why = newton_continuation(residual_jac, ref_x, v0, x0, tol=1e-10, max_iter=8,
-                                                      budget=budget)
-        dt = time.perf_counter() - t0
+            ref_x, v0 = self.reference(step_index), pb.base[pb.free] / pb.scale[pb.free]
+            if start is not None:  # from a solved neighbour instead of the reference
+                ref_x, v0 = np.asarray(start[0], dtype=float), pb.free_of(start[1])
+            v, it, st, res, why = newton_continuation(pb.residual_jac, ref_x, v0, x0, tol=self.tol,
+                                                      max_iter=self.newton_iterations, budget=budget)
         if v is None:
-            return Schedule(None, None, [], it, st, res, dt, why or "no correcting control")
-        sch = to_schedule(v)
-        apex, _ = self.rollout(x0, sch[None])
-        apex = apex[0]
+            return Schedule.failed(why or "no correcting control", iterations=it, continuation_steps=st, residual=res,
+                                   solve_time=time.perf_counter() - t0)
+        return self.verified(pb, x0, pb.to_schedule(v), step_index, iterations=it, continuation_steps=st,
+                             residual=res, t0=t0)
+
+    def polish(self, pb: DeadbeatProblem, x0: np.ndarray, v: np.ndarray, budget: float,
+               t0: float) -> tuple[np.ndarray | None, int, float, str]:
+        """Return (v, iterations, residual, reason) of Newton at x0 from v (v None unless it converges in time)."""
+        it, res = 0, math.nan
+        for _ in range(self.polish_iterations):
+            if time.perf_counter() - t0 > budget:
+                return None, it, res, "budget exhausted while polishing"
+            r, jac = pb.residual_jac(x0, v)
+            it += 1
+            if r is None:
+                return None, it, res, "warm-started Newton left the map's domain"
+            res = float(np.linalg.norm(r))
+            if res < self.tol:
+                return v, it, res, ""
+            v = v + np.linalg.lstsq(jac, -r, rcond=None)[0]
+        return None, it, res, "warm-started Newton did not converge"
+
+    def verified(self, pb: DeadbeatProblem, x0: np.ndarray, sch: np.ndarray, step_index: int, *, iterations: int,
+                 continuation_steps: int, residual: float, t0: float) -> Schedule:
+        """Return the schedule with its apexes on the exact map and the 2-norm error after each step."""
+        apex = self.rollout(x0, sch[None])[0][0]
         # the 2-norm over the components the criteria correct (all five for trajectory correction)
-        err = [float(np.linalg.norm((apex[k] - self.reference(step_index + k + 1))[rows])) for k in range(n)]
-        return Schedule(sch, apex, err, it, st, res, time.perf_counter() - t0)
+        err = [float(np.linalg.norm((apex[k] - self.reference(step_index + k + 1))[pb.rows]))
+               for k in range(pb.steps)]
+        return Schedule(controls=sch, apexes=apex, apex_error=err, iterations=iterations,
+                        continuation_steps=continuation_steps, residual=residual,
+                        solve_time=time.perf_counter() - t0)
 
     # ------------------------------------------------------------------ analysis
     def control_jacobian(self, n_steps: int) -> np.ndarray:
@@ -272,42 +320,56 @@ class Plan:
     then: np.ndarray
 
 
-class DeadbeatController3D:
+class DeadbeatController3D(Controller):
     """3D stack controller: the fitted law polished by Newton; outside its box a bounded Newton, then NLQR.
 
     Every branch fits the budget it is given: an apex the last exact schedule predicted takes that
-    schedule's next control (no solve); an apex in the law's box takes the law, polished by at most 8
-    Newton iterations; any other apex is warm-started from the law at the nearest point of its box
-    (the full continuation from the reference only when the budget allows it: it takes 40-60 ms
-    where it fails), and where that fails too, the NLQR on the 3D surrogate gets the rest.
+    schedule's next control (no solve); an apex in the law's box takes the law, polished by a bounded
+    warm-started Newton; any other apex is warm-started from the law at the nearest point of its box
+    (the full continuation from the reference only when the budget allows it), and where that fails
+    too, the NLQR on the 3D surrogate gets the rest.
+
+    Tuning, with units: ``polish_min_budget`` (s) is the least budget for polishing the law's answer;
+    ``polish_share`` and ``continuation_share`` the shares of the budget a polish or a continuation may
+    take; ``outside_share`` the share of a warm-started Newton outside the box (the NLQR gets the rest);
+    ``continuation_min_budget`` (s) the budget from which an apex outside the box gets the continuation
+    from the reference. An apex within ``plan_match`` (2-norm over vx, y, vy, z; m, m/s) of the plan's
+    is the one it predicted, so its control is exact; one within ``plan_guess_radius`` starts Newton
+    from the plan, and a farther one forgets the plan.
     """
 
     name = "deadbeat"
     bounded = False  # the Newton polish and the online solve can take tens of ms: worker and watchdog
+    lane_changes = True
+    state_fields = ("_plan",)
 
-    def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s",
-                 nlqr: Controller | None = None) -> None:
+    def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s", nlqr: Controller | None = None, *,
+                 polish: bool = True, polish_min_budget: float = 0.010, polish_share: float = 0.5,
+                 continuation_min_budget: float = 0.100, continuation_share: float = 0.5, outside_share: float = 0.2,
+                 plan_match: float = 1e-9, plan_guess_radius: float = 1e-3) -> None:
         self.law, self.db, self.synergy = law, db, synergy
         self.nlqr = nlqr  # outside the law: NLQR on a 3D surrogate
         self.lane_y = 0.0
-        self.polish = True  # refine the law's answer by Newton (exact deadbeat) when the budget allows
+        self.polish = polish  # refine the law's answer by Newton (exact deadbeat) when the budget allows
+        self.polish_min_budget, self.polish_share = polish_min_budget, polish_share
+        self.continuation_min_budget, self.continuation_share = continuation_min_budget, continuation_share
+        self.outside_share = outside_share
+        self.plan_match, self.plan_guess_radius = plan_match, plan_guess_radius
         self._plan: Plan | None = None
-        self.polish_min_budget = 0.010  # s
-        #: an apex this close (2-norm over vx, y, vy, z) to the plan's is the one it predicted: its control is exact
-        self.plan_match = 1e-9
-        #: budget (s) from which an apex outside the box gets the full continuation from the reference
-        self.continuation_min_budget = 0.100
-        #: share of the budget for the warm-started Newton outside the box (the NLQR gets the rest)
-        self.outside_share = 0.2
 
     @classmethod
     def from_dir(cls, models_dir: str, nlqr: Controller | None = None) -> DeadbeatController3D:
         """Return the controller with its law from models_dir and the given NLQR for apexes with no law."""
         return cls(load_law_3d(models_dir), Deadbeat3D(), nlqr=nlqr)
 
+    def children(self) -> tuple[Controller, ...]:
+        """Return the NLQR that answers where no deadbeat law does."""
+        return () if self.nlqr is None else (self.nlqr,)
+
     def reset(self) -> None:
         """Forget the previous schedule (the warm start)."""
         self._plan = None
+        super().reset()
 
     def set_lane(self, y: float) -> None:
         """Change the reference lane y* (m); the law is invariant to a lateral shift."""
@@ -317,58 +379,69 @@ class DeadbeatController3D:
         if self.nlqr is not None:
             self.nlqr.set_lane(self.lane_y)
 
-    def _solved(self, sch: Schedule) -> np.ndarray:
-        """Keep the plan of an exact schedule; return its first control."""
-        self._plan = Plan(sch.apexes[0], sch.controls[1], sch.apexes[1])
-        return sch.controls[0]
-
-    def solve(self, state, budget: float = math.inf):
-        """Return the Command for the apex (x, vx, y, vy, z)."""
+    def solve(self, state, budget: float = math.inf) -> Command:
+        """Return the Command for the apex (x, vx, y, vy, z): the plan's, the law's, an online solve's or the NLQR's."""
         t0 = time.perf_counter()
         s = np.asarray(state, dtype=float).ravel().copy()
         valid = s.size == 5 and bool(np.all(np.isfinite(s)))
         plan, self._plan = self._plan, None
-        u, fallback, reason = None, False, ""
-        if plan is not None and valid:
-            gap = float(np.linalg.norm((s - plan.apex)[1:]))
-            if gap < self.plan_match:  # the schedule's next step is exact here; then the gait's control holds it
-                u = plan.control
-                self._plan = Plan(plan.then, self.db.u_star.copy(), plan.then)
-            elif gap >= 1e-3:
-                plan = None
-        table = self.law.schedule(s, self.lane_y) if u is None else None
-        if u is None and table is not None:
-            u = table[0]
-            guesses = [np.concatenate([plan.control, self.db.u_star])] if plan is not None else []
-            guesses.append(table.ravel())
-            if self.polish and budget > self.polish_min_budget:
-                s[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
-                for g in guesses:
-                    sch = self.db.solve(s, self.synergy, "path", guess=g, budget=0.5 * budget)
-                    if sch.ok:
-                        u = self._solved(sch)
-                        break
+        u, plan = self._from_plan(s, plan) if valid and plan is not None else (None, None)
+        fallback, reason = False, ""
+        if u is None:
+            u = self._from_law(s, plan, budget)
         if u is None:
             fallback, reason = True, "state outside the law's box: online Newton solve"
-            sch = None
-            if valid:
-                x0 = s.copy()
-                x0[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
-                if budget >= self.continuation_min_budget:
-                    sch = self.db.solve(x0, self.synergy, "path", budget=0.5 * budget)
-                else:
-                    guess = self.law.schedule(x0, self.lane_y, clamp=True).ravel()
-                    sch = self.db.solve(x0, self.synergy, "path", guess=guess, budget=self.outside_share * budget)
-            if sch is not None and sch.ok:
-                u = self._solved(sch)
-            elif self.nlqr is not None:
-                c = self.nlqr.solve(state, max(0.0, budget - (time.perf_counter() - t0)))
-                u = np.array(c.control())
-                reason = "no deadbeat law for this apex: NLQR on the 3D surrogate" + (
-                    f" ({c.reason})" if c.reason else "")
-            else:
-                u = self.db.u_star.copy()
-                reason = "no deadbeat law for this apex: reference control"
-        dt = time.perf_counter() - t0
-        return Command(float(u[0]), float(u[1]), float(u[2]), float(u[3]), self.name, self.db.x_star.copy(), 0.0,
-                       dt, fallback, reason)
+            u = self._online(s, budget) if valid else None
+        if u is None:
+            u, reason = self._without_law(state, budget - (time.perf_counter() - t0))
+        return Command.from_control(u, controller=self.name, predicted_state=self.db.x_star.copy(), predicted_cost=0.0,
+                                    solve_time=time.perf_counter() - t0, fallback=fallback, reason=reason)
+
+    def _keep(self, sch: Schedule) -> np.ndarray:
+        """Keep the plan of an exact schedule; return its first control."""
+        self._plan = Plan(sch.apexes[0], sch.controls[1], sch.apexes[1])
+        return sch.controls[0]
+
+    def _from_plan(self, s: np.ndarray, plan: Plan) -> tuple[np.ndarray | None, Plan | None]:
+        """Return (the plan's control if s is the apex it predicted, the plan if it is still a useful guess)."""
+        gap = float(np.linalg.norm((s - plan.apex)[1:]))
+        if gap < self.plan_match:  # the schedule's next step is exact here; then the gait's control holds it
+            self._plan = Plan(plan.then, self.db.u_star.copy(), plan.then)
+            return plan.control, plan
+        return None, (plan if gap < self.plan_guess_radius else None)
+
+    def _from_law(self, s: np.ndarray, plan: Plan | None, budget: float) -> np.ndarray | None:
+        """Return the law's control in its box, polished to exact deadbeat when the budget allows (None outside)."""
+        table = self.law.schedule(s, self.lane_y)
+        if table is None:
+            return None
+        u = table[0]
+        if self.polish and budget > self.polish_min_budget:
+            guesses = [np.concatenate([plan.control, self.db.u_star])] if plan is not None else []
+            guesses.append(table.ravel())
+            x = s.copy()
+            x[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
+            for g in guesses:
+                sch = self.db.solve(x, self.synergy, "path", guess=g, budget=self.polish_share * budget)
+                if sch.ok:
+                    return self._keep(sch)
+        return u
+
+    def _online(self, s: np.ndarray, budget: float) -> np.ndarray | None:
+        """Return an online deadbeat solve's first control outside the box (None when it finds none in time)."""
+        x0 = s.copy()
+        x0[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
+        if budget >= self.continuation_min_budget:
+            sch = self.db.solve(x0, self.synergy, "path", budget=self.continuation_share * budget)
+        else:
+            guess = self.law.schedule(x0, self.lane_y, clamp=True).ravel()
+            sch = self.db.solve(x0, self.synergy, "path", guess=guess, budget=self.outside_share * budget)
+        return self._keep(sch) if sch.ok else None
+
+    def _without_law(self, state, budget: float) -> tuple[np.ndarray, str]:
+        """Return (control, reason) where no deadbeat control exists: the NLQR's, else the reference gait's."""
+        if self.nlqr is None:
+            return self.db.u_star.copy(), "no deadbeat law for this apex: reference control"
+        c = self.nlqr.solve(state, max(0.0, budget))
+        return np.array(c.control()), "no deadbeat law for this apex: NLQR on the 3D surrogate" + (
+            f" ({c.reason})" if c.reason else "")
