@@ -1,4 +1,4 @@
-"""Issue 14: exploration for identification, and surrogates learned from the robot's own bags."""
+"""Exploration for identification, and surrogates learned from the robot's own bags."""
 
 import json
 import subprocess
@@ -22,7 +22,8 @@ def applied(bag):
 
 
 def test_exploration_is_seeded_per_step_zero_mean_and_bounded():
-    cmd = Command(0.35, 0.0, 1e4, 1e4, "x", np.zeros(2), 0.0, 0.0)
+    cmd = Command.from_control((0.35, 0.0, 1e4, 1e4), controller="x", predicted_state=np.zeros(2), predicted_cost=0.0,
+                               solve_time=0.0)
     e = Exploration(0.02, 0.05, seed=3)
     a = [e.apply(cmd, k) for k in range(2000)]
     assert [c.touchdown_angle for c in a[:5]] == [e.apply(cmd, k).touchdown_angle for k in range(5)]

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from slip_core.control.command import Command
+from slip_core.control.command import Command, Controller
 from slip_core.physics.params import PAPER_THETA0
 from slip_core.runtime.monitoring import ERROR, OK, WARN
 from slip_core.runtime.schedules import parse_lane_schedule, parse_perturb_schedule
@@ -197,18 +197,16 @@ class Clock:
 
 
 def cmd(name: str, fallback: bool = False) -> Command:
-    return Command(0.35, 0.0, 1e4, 1e4, name, np.zeros(2), 0.0, 0.0, fallback, "")
+    return Command.from_control((0.35, 0.0, 1e4, 1e4), controller=name, predicted_state=np.zeros(2), predicted_cost=0.0,
+                                solve_time=0.0, fallback=fallback)
 
 
-class Ctl:
+class Ctl(Controller):
     """A controller whose solve advances the fake clock by ``cost`` seconds (or raises)."""
 
     def __init__(self, clock: Clock, name: str, cost: float = 0.0, error: Exception | None = None) -> None:
         self.clock, self.name, self.cost, self.error = clock, name, cost, error
         self.calls = 0
-
-    def reset(self) -> None:
-        pass
 
     def solve(self, state, budget=math.inf) -> Command:
         self.calls += 1

@@ -22,19 +22,18 @@ from ..physics.params import SlipParams
 from .command import Command, Controller
 
 
-class ExactChecked:
+class ExactChecked(Controller):
     """Answers with ``primary`` when its command succeeds on the exact map, else with ``backup``."""
 
     def __init__(self, primary: Controller, backup: Controller, params: SlipParams,
                  trusted: Callable[[np.ndarray], bool] = lambda x: True) -> None:
         self.primary, self.backup, self.params, self.trusted = primary, backup, params, trusted
         self.name = primary.name
-        self.bounded = bool(getattr(primary, "bounded", False))  # the backup only runs within the budget left
+        self.bounded = primary.bounded  # the backup only runs within the budget left
 
-    def reset(self) -> None:
-        """Reset both controllers' warm starts."""
-        self.primary.reset()
-        self.backup.reset()
+    def children(self) -> tuple[Controller, ...]:
+        """Return the primary and the backup."""
+        return (self.primary, self.backup)
 
     def solve(self, state, budget: float = math.inf) -> Command:
         """Return the primary's command if its exact step succeeds, else the backup's (with the reason)."""

@@ -138,19 +138,15 @@ def compare_parameterisations(params: SlipParams = PAPER_2D) -> dict:
     return out
 
 
-class DeadbeatController:
+class DeadbeatController(Controller):
     """Reads the tabulated law; outside its domain answers with the declared fallback (a stiffness NLQR)."""
 
     name = "deadbeat"
 
     def __init__(self, law: DeadbeatLaw, fallback: Controller, params: SlipParams) -> None:
         self.law, self.fallback, self.params = law, fallback, params
-        self.bounded = bool(getattr(fallback, "bounded", False))  # the law read itself is microseconds
+        self.bounded = fallback.bounded  # the law read itself is microseconds
         self.x_star = np.asarray(law.header["x_star"])
-
-    def reset(self) -> None:
-        """Reset the fallback's warm start."""
-        self.fallback.reset()
 
     def solve(self, state, budget: float = math.inf) -> Command:
         """Return the law's command, or the fallback's (with the reason) where the law has no valid answer.
@@ -165,5 +161,5 @@ class DeadbeatController:
         if not step(np.asarray(state, dtype=float), tuple(u), self.params).success:
             return as_fallback(self.fallback, state, self.name, "the law's interpolated command fails on the exact map",
                                t0, budget)
-        return Command(float(u[0]), float(u[1]), float(u[2]), float(u[3]), self.name, self.x_star.copy(), 0.0,
-                       time.perf_counter() - t0)
+        return Command.from_control(u, controller=self.name, predicted_state=self.x_star.copy(), predicted_cost=0.0,
+                                    solve_time=time.perf_counter() - t0)

@@ -141,17 +141,30 @@ def fallback_for(model: str, params: SlipParams) -> Controller:
     return OneStepLQR(paper_regulator(params))
 
 
-class Stalling:
+class Stalling(Controller):
     """Test hook: wraps a controller and sleeps ``stall`` seconds inside every solve."""
 
     bounded = False  # it overruns by construction: the runtime must guard it with the watchdog
 
     def __init__(self, inner: Controller, stall: float) -> None:
         self.inner, self.stall, self.name = inner, stall, inner.name
+        self.presolves, self.lane_changes = inner.presolves, inner.lane_changes
 
-    def reset(self) -> None:
-        """Reset the wrapped controller."""
-        self.inner.reset()
+    def children(self) -> tuple[Controller, ...]:
+        """Return the wrapped controller."""
+        return (self.inner,)
+
+    def prepare(self, command: Command) -> None:
+        """Pre-solve with the wrapped controller."""
+        self.inner.prepare(command)
+
+    def set_lane(self, y: float) -> None:
+        """Move the wrapped controller's reference lane (m)."""
+        self.inner.set_lane(y)
+
+    def stats(self) -> dict[str, int]:
+        """Return the wrapped controller's counters."""
+        return self.inner.stats()
 
     def solve(self, state, budget: float = math.inf) -> Command:
         """Sleep ``stall`` s, then solve (the command is late by construction)."""

@@ -16,11 +16,11 @@ import time
 import numpy as np
 
 from ..physics.gaits import linearize_2d
-from .command import Command
+from .command import Command, Controller
 from .regulator import Regulator, valid_state
 
 
-class OneStepLQR:
+class OneStepLQR(Controller):
     """One-step (horizon 1) discrete LQR on the linearised exact map, clipped to the bounds."""
 
     bounded = True  # closed form: microseconds, answered inline by the runtime
@@ -38,16 +38,14 @@ class OneStepLQR:
         """Return K (n_u, n_x) with du = -K dx minimising the one-step cost."""
         return np.linalg.solve(self.B.T @ self.Q @ self.B + self.R, self.B.T @ self.Q @ self.A)
 
-    def reset(self) -> None:
-        """Forget warm-start state (an LQR has none)."""
-
     def solve(self, state, budget: float = math.inf) -> Command:
         """Return the clipped LQR command for the apex state (vx, z)."""
         t0 = time.perf_counter()
         reg = self.reg
         s = valid_state(state)
         if s is None:
-            return reg.command(self.name, reg.u0, reg.x0, math.nan, t0, True, "non-finite or invalid state")
+            return reg.command(self.name, reg.u0, reg.x0, math.nan, t0, fallback=True,
+                               reason="non-finite or invalid state")
         dx = s - reg.x0
         u = np.clip(reg.u0 - self.K @ dx, reg.bounds[:, 0], reg.bounds[:, 1])
         x_pred = reg.x0 + self.A @ dx + self.B @ (u - reg.u0)

@@ -72,10 +72,12 @@ class ZoomSearch:
         return best_u, best_x, best_j, done
 
 
-class NLQR:
+class NLQR(Controller):
     """One-step NLQR on a model of the step map, with a declared fallback for states it cannot answer."""
 
-    def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch,
+    state_fields = ("_warm",)
+
+    def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch, *,
                  fallback: Controller, state_size: int = 2, bounded: bool = True, model=None) -> None:
         self.reg, self.name, self.search = reg, name, search
         self.model = model  # the surrogate it solves on (None: the exact map)
@@ -89,8 +91,9 @@ class NLQR:
         self._warm: np.ndarray | None = None
 
     def reset(self) -> None:
-        """Forget the warm start."""
+        """Forget the warm start (and the fallback's)."""
         self._warm = None
+        self.fallback.reset()
 
     def solve(self, state, budget: float = math.inf) -> Command:
         """Return the NLQR command for the apex state, or the declared fallback's (with the reason)."""
@@ -127,8 +130,8 @@ def surrogate_predictor(model):
 def exact_predictor(reg: Regulator, threads: RowThreads | None = None):
     """Return predict(state, controls) -> (x_next, success) on the exact map (any controls).
 
-    ``threads`` splits each batch over a :class:`~slip_core.physics.maps.RowThreads` (the controller
-    node: 161 candidates in 3.2 instead of 5.5 ms on two cores); otherwise it runs serially.
+    ``threads`` splits each batch over a :class:`~slip_core.physics.maps.RowThreads` (the same answers,
+    sooner on several cores: docs/bench has the times); otherwise it runs serially.
     """
     params = reg.params
 
@@ -169,6 +172,8 @@ SURROGATE_SEARCH_4U = ZoomSearch(points=(8, 5, 5, 5))
 
 class SprinterNLQR(NLQR):
     """One-step NLQR of the 3D sprinter on a 3D surrogate (controls theta, phi, k_c, k_d), regulating to a lane."""
+
+    lane_changes = True
 
     def __init__(self, model, name: str, gait) -> None:
         dom = model.domain

@@ -43,7 +43,7 @@ def make_oracle(name: str, nominal: SlipParams, plant: Plant, enforce_touchdown:
     raise ValueError(f"unknown oracle {name!r}; known: {', '.join(ORACLE_NAMES)}")
 
 
-class OnlineDeadbeat:
+class OnlineDeadbeat(Controller):
     """The 2D deadbeat correction solved at every apex on a given map; its fallback where none exists."""
 
     name = "deadbeat@plant"
@@ -51,10 +51,6 @@ class OnlineDeadbeat:
 
     def __init__(self, solver: Deadbeat2D, fallback: Controller) -> None:
         self.solver, self.fallback = solver, fallback
-
-    def reset(self) -> None:
-        """Reset the fallback's warm start."""
-        self.fallback.reset()
 
     def solve(self, state, budget: float = math.inf) -> Command:
         """Return the one-step deadbeat command for the apex, or the fallback's."""
@@ -66,5 +62,5 @@ class OnlineDeadbeat:
         if not r.ok:
             return as_fallback(self.fallback, s, self.name, f"no deadbeat correction ({r.reason})", t0, budget)
         u = r.control
-        return Command(float(u[0]), float(u[1]), float(u[2]), float(u[3]), self.name,
-                       np.asarray(self.solver.x_star, dtype=float).copy(), 0.0, time.perf_counter() - t0)
+        return Command.from_control(u, controller=self.name, predicted_state=np.array(self.solver.x_star, dtype=float),
+                                    predicted_cost=0.0, solve_time=time.perf_counter() - t0)

@@ -26,22 +26,37 @@ class _Prepared:
     du_dx: np.ndarray  # (4, n) sensitivity
 
 
-class PreSolving:
+class PreSolving(Controller):
     """Wraps a controller: answers from a pre-solve with a first-order correction inside a trust region."""
+
+    presolves = True
+    state_fields = ("_prep", "hits", "misses")
 
     def __init__(self, inner: Controller, trust: float = 0.01, step: float = 1e-2,
                  scale: tuple[float, ...] = (1.0, 0.1)) -> None:
         self.inner, self.trust, self.step = inner, trust, step
         self.scale = np.asarray(scale, dtype=float)  # m/s, m: the trust region is trust * scale per component
         self.name = inner.name
-        self.bounded = bool(getattr(inner, "bounded", False))
+        self.bounded, self.lane_changes = inner.bounded, inner.lane_changes
         self._prep: _Prepared | None = None
         self.hits = self.misses = 0
+
+    def children(self) -> tuple[Controller, ...]:
+        """Return the wrapped controller."""
+        return (self.inner,)
 
     def reset(self) -> None:
         """Forget the pre-solve and the inner controller's warm start."""
         self._prep = None
         self.inner.reset()
+
+    def set_lane(self, y: float) -> None:
+        """Move the wrapped controller's reference lane (m)."""
+        self.inner.set_lane(y)
+
+    def stats(self) -> dict[str, int]:
+        """Return the pre-solve hits and misses (and the wrapped controller's counters)."""
+        return {**self.inner.stats(), "presolve_hits": self.hits, "presolve_misses": self.misses}
 
     def prepare(self, command: Command) -> None:
         """Pre-solve for the apex this command predicts (call after the command is out)."""

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 
-from .command import Command
+from .command import Command, Controller
 
 
-class ConstantControl:
+class ConstantControl(Controller):
     """A declared fallback that always answers the same control (e.g. the reference gait's)."""
 
     bounded = True
@@ -19,9 +19,7 @@ class ConstantControl:
         self.x_pred = np.asarray(x_pred, dtype=float)
         self.name = name
 
-    def reset(self) -> None:
-        """Nothing to forget."""
-
     def solve(self, state, budget: float = math.inf) -> Command:
         """Return the constant control (rad, N/m), marked as a fallback."""
-        return Command(*self.u, self.name, self.x_pred, math.nan, 0.0, True, "reference control")
+        return Command.from_control(self.u, controller=self.name, predicted_state=self.x_pred, predicted_cost=math.nan,
+                                    solve_time=0.0, fallback=True, reason="reference control")

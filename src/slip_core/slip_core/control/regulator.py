@@ -62,13 +62,13 @@ class Regulator:
         """Return (N, 4) full controls for (N, n_u) controls."""
         return expand_controls(u, self.control_names, self.params)
 
-    def command(self, name: str, u: np.ndarray, x_pred: np.ndarray, cost: float, t0: float,
+    def command(self, name: str, u: np.ndarray, x_pred: np.ndarray, cost: float, t0: float, *,
                 fallback: bool = False, reason: str = "") -> Command:
         """Return a Command for control u with the solve time (s) measured from t0 (perf clock)."""
         f = self.full(np.asarray(u, dtype=float)[None, :])[0]
         dt = time.perf_counter() - t0
-        return Command(float(f[0]), float(f[1]), float(f[2]), float(f[3]), name, np.asarray(x_pred, dtype=float),
-                       float(cost), dt, fallback, reason)
+        return Command.from_control(f, controller=name, predicted_state=x_pred, predicted_cost=cost, solve_time=dt,
+                                    fallback=fallback, reason=reason)
 
 
 def paper_regulator(params: SlipParams, control_names: tuple[str, ...] = ("touchdown_angle",),

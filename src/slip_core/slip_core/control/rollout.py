@@ -70,7 +70,7 @@ def rollout(ctl, x0: tuple[float, float], params: SlipParams, n_steps: int = N_S
     for k in range(n_steps):
         cmd = ctl.solve(plant.sense(x, k), budget)
         r.presolved.append(cmd.reason.startswith("pre-solved"))
-        if hasattr(ctl, "prepare"):  # pre-solving: for the apex this command predicts, before it comes
+        if ctl.presolves:  # pre-solving: for the apex this command predicts, before it comes
             ctl.prepare(cmd)
         r.commands.append(list(cmd.control()))
         r.costs.append(cmd.predicted_cost)

@@ -47,7 +47,7 @@ def build_labelled(label: str, dirs: dict, params: SlipParams, plant: Plant, enf
     if where not in ("", "bags") or dirs.get(where) is None:
         raise ValueError(f"controller {label!r}: expected NAME, NAME@bags (with --bag-models) or NAME@plant")
     ctl = make_controller(name, dirs[where], params, enforce_touchdown=enforce_touchdown, presolve=presolve)
-    if where == "bags" and hasattr(ctl, "fallback"):
+    if where == "bags" and ctl.fallback is not None:
         ctl.fallback = make_controller(name, dirs[""], params, enforce_touchdown=enforce_touchdown)
     return ctl
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from ..control.command import Command, Controller
 from ..control.exploration import Exploration
-from .monitoring import DeadlineMonitor, Rolling
+from .monitoring import DeadlineMonitor, Rolling, Thresholds
 
 #: An apex delivery delay outside [0, this) s cannot be one (a clock across machines is off): ignored.
 MAX_DELIVERY_DELAY = 1.0
@@ -44,7 +44,7 @@ class Job:
     answered: bool = False
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Answer:
     """What the node publishes for a job: the command, and whether it is a fallback or missed its budget."""
 
@@ -102,6 +102,21 @@ class WorkerThread:
         self.pool.shutdown(wait=False, cancel_futures=True)
 
 
+@dataclass(frozen=True, kw_only=True)
+class Tuning:
+    """The runner's run-time tuning: transport-margin floor (s), diagnostics levels, slow-answer log threshold (s)."""
+
+    transport_margin: float
+    thresholds: Thresholds
+    slow_answer: float
+
+    @classmethod
+    def from_settings(cls, s) -> Tuning:
+        """Return the tuning of a settings snapshot (ControllerSettings): every dynamic entry but the controller."""
+        return cls(transport_margin=s.transport_margin, thresholds=Thresholds.from_settings(s),
+                   slow_answer=s.slow_answer_log)
+
+
 @dataclass
 class SolveRunner:
     """Answers each apex with the controller's command or, when that cannot be in time, the fallback's."""
@@ -122,15 +137,20 @@ class SolveRunner:
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
         if self.inline is None:
-            self.inline = bool(getattr(self.controller, "bounded", False))
+            self.inline = self.controller.bounded
         if self.submit is None and not self.inline:
             self.submit = WorkerThread()
+
+    def retune(self, tuning: Tuning) -> None:
+        """Apply a new tuning from the next apex on (the node calls it at a step boundary)."""
+        self.margin.floor = tuning.transport_margin
+        self.monitor.thresholds = tuning.thresholds
 
     def set_controller(self, controller: Controller, inline: bool | None = None) -> None:
         """Answer from the next apex on with controller (inline by default when its solve is ``bounded``)."""
         with self._lock:
             self.controller = controller
-            self.inline = bool(getattr(controller, "bounded", False)) if inline is None else inline
+            self.inline = controller.bounded if inline is None else inline
             if self.submit is None and not self.inline:
                 self.submit = WorkerThread()
 
@@ -189,11 +209,11 @@ class SolveRunner:
             return  # the watchdog (or a newer apex) came first
         elapsed = self.perf() - job.t0
         late = elapsed > job.budget
-        self._emit(job, cmd, cmd.fallback, late, "answered after its budget" if late else cmd.reason, elapsed)
-        prepare = getattr(self.controller, "prepare", None)
-        if prepare is not None:  # pre-solve the next apex now that the command is out (off the hot path)
+        self._emit(job, cmd, fallback=cmd.fallback, missed=late,
+                   reason="answered after its budget" if late else cmd.reason, elapsed=elapsed)
+        if self.controller.presolves:  # pre-solve the next apex now that the command is out (off the hot path)
             try:
-                prepare(cmd)
+                self.controller.prepare(cmd)
             except Exception:  # noqa: BLE001 - a failed pre-solve only means a full solve next time
                 pass
 
@@ -204,7 +224,7 @@ class SolveRunner:
             job.solve_started = self.now()
         cmd = self.fallback.solve(job.state, math.inf)
         job.solve_done = self.now()
-        self._emit(job, cmd, True, True, reason, self.perf() - job.t0)
+        self._emit(job, cmd, fallback=True, missed=True, reason=reason, elapsed=self.perf() - job.t0)
 
     def _claim(self, job: Job) -> bool:
         with self._lock:
@@ -213,11 +233,12 @@ class SolveRunner:
             job.answered = True
             return True
 
-    def _emit(self, job: Job, cmd: Command, fallback: bool, missed: bool, reason: str, elapsed: float) -> None:
+    def _emit(self, job: Job, cmd: Command, *, fallback: bool, missed: bool, reason: str, elapsed: float) -> None:
         latency = self.now() - job.stamp
-        self.monitor.record(job.step, elapsed, latency, missed, fallback,
-                            controller=getattr(self.controller, "name", ""))
-        self.publish(Answer(job, self.explore.apply(cmd, job.step), fallback, missed, reason, elapsed, latency))
+        self.monitor.record(job.step, elapsed, latency, missed=missed, fallback=fallback,
+                            controller=self.controller.name)
+        self.publish(Answer(job=job, command=self.explore.apply(cmd, job.step), fallback=fallback, missed=missed,
+                            reason=reason, elapsed=elapsed, latency=latency))
 
     def close(self) -> None:
         """Stop the worker (if the runner made it)."""
