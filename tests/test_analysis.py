@@ -1,4 +1,4 @@
-"""Issue 3: fixed point, linearisation and the sprinter gait against the papers."""
+"""Fixed point, linearisation and the sprinter gait against the papers."""
 
 import math
 

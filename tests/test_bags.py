@@ -1,4 +1,4 @@
-"""Issue 7: bags in the rosbag2 MCAP layout, readable by an independent library, robust to crashes."""
+"""Bags in the rosbag2 MCAP layout, readable by an independent library, robust to crashes."""
 
 import json
 import os

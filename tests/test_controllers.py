@@ -1,4 +1,4 @@
-"""Issue 5: controllers answer every state, within budget, and correct the gait."""
+"""Controllers answer every state, within budget, and correct the gait."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Issue 8: Carver et al.'s two-step deadbeat control on the 3D SLIP."""
+"""Carver et al.'s two-step deadbeat control on the 3D SLIP."""
 
 import json
 import math

@@ -1,4 +1,4 @@
-"""Issue 3: the exact step map agrees with a tight reference and conserves energy."""
+"""The exact step map agrees with a tight reference and conserves energy."""
 
 import math
 

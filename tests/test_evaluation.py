@@ -1,4 +1,4 @@
-"""Issue 5: `slip eval` reproduces Bhounsule et al.'s table within the stated margins."""
+"""`slip eval` reproduces Bhounsule et al.'s table within the stated margins."""
 
 import json
 import subprocess

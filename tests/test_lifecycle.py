@@ -1,4 +1,4 @@
-"""Issue 15: the controller as a managed (lifecycle) node, and the simulator's ~/reset and ~/perturb services."""
+"""The controller as a managed (lifecycle) node, and the simulator's ~/reset and ~/perturb services."""
 
 import json
 import subprocess

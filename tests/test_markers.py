@@ -1,4 +1,4 @@
-"""Issue 15: runs you can watch: /slip/markers from the exact trajectory, recorded, decoded and drawn."""
+"""Runs you can watch: /slip/markers from the exact trajectory, recorded, decoded and drawn."""
 
 import math
 import os

@@ -1,4 +1,4 @@
-"""Issue 6: the simulator and controller as real processes over DDS."""
+"""The simulator and controller as real processes over DDS."""
 
 import os
 import shutil

@@ -1,4 +1,4 @@
-"""Issue 15: every import of every package is declared in its package.xml (rosdep keys where they exist)."""
+"""Every import of every package is declared in its package.xml (rosdep keys where they exist)."""
 
 import ast
 import os

@@ -2,6 +2,7 @@
 step boundary."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -10,27 +11,34 @@ from ros_tools import start_stack, wait_progress
 
 from conftest import HELPERS
 from slip_core.io.bags import read_bag
-from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, ParameterChanges
+from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS
+from slip_core.runtime.settings import ControllerSettings, LiveSettings, SimSettings
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
-from slip_core.runtime.simulation import SimConfig, Simulator
+from slip_core.runtime.simulation import ModelDefaults, SimConfig
+from slip_core.runtime.solve_runner import Tuning
 from slip_core.runtime.switching import ControllerSwitch
 
 
 # ---------------------------------------------------------------------------------------- without ROS
+def _sim_live(**values):
+    return LiveSettings(SimSettings.from_values(values))
+
+
 def test_a_set_with_one_bad_value_applies_nothing():
-    ch = ParameterChanges(SIM_PARAMETERS)
-    why = ch.propose_all([("real_time_factor", 2.0), ("fallback", "nominal"), ("min_budget", -1.0)])
+    live = _sim_live()
+    why = live.propose_all([("real_time_factor", 2.0), ("fallback", "nominal"), ("min_budget", -1.0)])
     assert why == "min_budget=-1.0: expected a value in [0, 1]"
-    assert not ch.pending() and ch.take() == {}  # the two good values before it were not queued either
-    assert ch.propose_all([("real_time_factor", 2.0), ("fallback", "nominal")]) == ""
-    assert ch.take() == {"real_time_factor": 2.0, "fallback": "nominal"}
+    assert not live.pending() and live.swap() == {}  # the two good values before it were not queued either
+    assert live.propose_all([("real_time_factor", 2.0), ("fallback", "nominal")]) == ""
+    assert live.current.real_time_factor == 1.0  # nothing changes before the step boundary
+    assert live.swap() == {"real_time_factor": 2.0, "fallback": "nominal"}
+    assert live.current.real_time_factor == 2.0 and live.current.fallback == "nominal"
 
 
 def test_a_start_up_only_parameter_takes_its_own_value_back_and_refuses_another():
-    running = {"model": "2d", "steps": 20}
-    ch = ParameterChanges(SIM_PARAMETERS, current=running.__getitem__)
-    assert ch.propose_all([("model", "2d"), ("steps", 20)]) == "" and not ch.pending()  # a dump loaded back
-    assert ch.propose("model", "3d") == "model is read-only while the node runs (set it at start-up)"
+    live = _sim_live(model="2d", steps=20)
+    assert live.propose_all([("model", "2d"), ("steps", 20)]) == "" and not live.pending()  # a dump loaded back
+    assert live.propose("model", "3d") == "model is read-only while the node runs (set it at start-up)"
 
 
 @pytest.mark.parametrize("table,node,overrides,why", [
@@ -56,30 +64,78 @@ def test_start_up_values_are_checked_against_the_table(table, node, overrides, w
 
 
 def test_changes_are_refused_with_a_reason_or_held_for_the_step_boundary():
-    ch = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": lambda v: "" if v != "nlqr-p2-3d" else "3d"})
-    assert ch.propose("controller", "bogus").startswith("controller='bogus': expected one of dlqr,")
-    assert ch.propose("controller", "nlqr-p2-3d") == "3d"  # the node's model-specific check
-    assert ch.propose("models_dir", "/tmp") == "models_dir is read-only while the node runs (set it at start-up)"
-    assert ch.propose("transport_margin", 2.0) == "transport_margin=2.0: expected a value in [0, 0.5]"
-    assert ch.propose("use_sim_time", False) == ""  # not the table's: rclpy's own rules apply, nothing queued
-    assert not ch.pending()
-    assert ch.propose("transport_margin", 0.01) == "" and ch.pending()
-    assert ch.take() == {"transport_margin": 0.01} and not ch.pending() and ch.take() == {}
+    live = LiveSettings(ControllerSettings.from_values({"controller": "nlqr-p2", "model": "2d"}))
+    assert live.propose("controller", "bogus").startswith("controller='bogus': expected one of dlqr,")
+    # the whole proposed snapshot is checked: a 3D controller does not fit the running 2D model
+    assert live.propose("controller", "nlqr-p2-3d") == ("controller='nlqr-p2-3d': expected one of "
+                                                        "dlqr, nlqr-p2, nlqr-gp, nlqr-nn, nlqr-exact, deadbeat, "
+                                                        "nlqr-p2-kd, nlqr-gp-kd, nlqr-nn-kd, dlqr-dare, "
+                                                        "nlqr-exact-kd (model 2d)")
+    assert live.propose("models_dir", "/tmp") == "models_dir is read-only while the node runs (set it at start-up)"
+    assert live.propose("transport_margin", 2.0) == "transport_margin=2.0: expected a value in [0, 0.5]"
+    assert live.propose("use_sim_time", False) == ""  # not the table's: rclpy's own rules apply, nothing queued
+    assert not live.pending()
+    assert live.propose("transport_margin", 0.01) == "" and live.pending()
+    assert live.swap() == {"transport_margin": 0.01} and not live.pending() and live.swap() == {}
+    assert Tuning.from_settings(live.current).transport_margin == 0.01
+
+
+def _other_value(p):
+    """Return an admissible value of p that is not its default."""
+    if p.choices:
+        return next(c for c in p.choices if c != p.default)
+    if isinstance(p.default, bool):
+        return not p.default
+    v = p.default + (1 if p.integer else 0.5 * (p.hi - p.default)) if p.default < p.hi else p.lo
+    return type(p.default)(v)
+
+
+@pytest.mark.parametrize("p", [p for p in SIM_PARAMETERS if p.dynamic], ids=lambda p: p.name)
+def test_every_dynamic_simulator_parameter_reaches_the_loop_it_changes(p):
+    # the loop reads the whole snapshot again: a parameter made dynamic in the table cannot be dropped
+    base = SimSettings()
+    changed = base.with_values({p.name: _other_value(p)})
+    assert not p.check(changed.value(p.name))
+    d = ModelDefaults.of("2d")
+    assert (LoopConfig.from_settings(changed), SimConfig.from_settings(changed, d)) != \
+        (LoopConfig.from_settings(base), SimConfig.from_settings(base, d))
+
+
+@pytest.mark.parametrize("p", [p for p in CONTROLLER_PARAMETERS if p.dynamic and p.name != "controller"],
+                         ids=lambda p: p.name)
+def test_every_dynamic_controller_parameter_reaches_the_tuning_it_changes(p):
+    # the controller itself is swapped by ControllerSwitch (below); every other dynamic entry is tuning
+    base = ControllerSettings()
+    changed = base.with_values({p.name: _other_value(p)})
+    assert not p.check(changed.value(p.name))
+    assert Tuning.from_settings(changed) != Tuning.from_settings(base)
 
 
 def test_the_simulator_applies_run_time_changes_between_steps():
-    loop = SimLoop(Simulator(SimConfig()), LoopConfig())
-    sim = ParameterChanges(SIM_PARAMETERS)
-    assert sim.propose("on_fall", "explode") == "on_fall='explode': expected one of stop, reset"
-    assert sim.propose("model", "3d").endswith("read-only while the node runs (set it at start-up)")
-    for k, v in {"real_time_factor": 2.0, "fallback": "nominal", "perturb_std_vx": 0.3}.items():
-        assert sim.propose(k, v) == ""
-    loop.reconfigure(sim.take())
+    live = _sim_live()
+    loop = SimLoop.from_settings(live.current)
+    assert live.propose("on_fall", "explode") == "on_fall='explode': expected one of stop, reset"
+    assert live.propose("model", "3d").endswith("read-only while the node runs (set it at start-up)")
+    assert live.propose_all([("real_time_factor", 2.0), ("fallback", "nominal"), ("perturb_std_vx", 0.3)]) == ""
+    live.swap()
+    loop.reconfigure(live.current)
     assert loop.cfg.real_time_factor == 2.0 and loop.sim.cfg.fallback == "nominal"
     assert loop.sim.cfg.perturb_std[1] == 0.3
     p = loop.publish_apex(0.0)
     assert p.deadline == pytest.approx(p.apex.budget / 2.0)  # the new real-time factor sets this step's deadline
     assert loop.on_deadline(p.deadline).outcome.controller == "fallback:nominal"
+
+
+def test_the_gait_defaults_fill_in_what_the_settings_leave_to_the_model():
+    two = SimConfig.from_settings(SimSettings())
+    assert two.initial_state == (0.0, 2.5, 0.0, 0.0, 1.075) and two.earliest_angle == pytest.approx(math.radians(5))
+    assert two.bounds.touchdown_angle[0] == two.earliest_angle
+    three = SimConfig.from_settings(SimSettings(model="3d"))
+    d = ModelDefaults.of("3d")
+    assert three.initial_state[1] == d.apex_speed and three.initial_state[4] == d.apex_height
+    assert three.nominal_control == d.nominal_control and three.earliest_angle == pytest.approx(math.radians(25))
+    own = SimConfig.from_settings(SimSettings(initial_vx=3.0, initial_z=1.1, min_touchdown_angle=0.2))
+    assert own.initial_state[1] == 3.0 and own.initial_state[4] == 1.1 and own.bounds.touchdown_angle[0] == 0.2
 
 
 def test_a_switch_is_built_off_the_hot_path_and_taken_once_at_a_boundary():

@@ -1,4 +1,4 @@
-"""Issue 14: a plant that is not the model (damping, scale errors, actuation and sensing noise, delay, ground)."""
+"""A plant that is not the model (damping, scale errors, actuation and sensing noise, delay, ground)."""
 
 import json
 import subprocess

@@ -1,4 +1,4 @@
-"""Issue 4: surrogates fitted with scikit-learn, safe model files, manifest checks, reproducibility."""
+"""Surrogates fitted with scikit-learn, safe model files, manifest checks, reproducibility."""
 
 import json
 import os
@@ -231,7 +231,7 @@ def test_manifest_file_outside_the_models_directory_is_refused(models_dir, tmp_p
 
 
 def test_gp_with_an_explicit_constant_basis_by_gls(tmp_path, paper):
-    """Issue 14: fitrgp's form. Far from the data the mean reverts to the GLS constant beta, which is the
+    """fitrgp's form. Far from the data the mean reverts to the GLS constant beta, which is the
     K^-1-weighted mean of the targets; the file round-trips through the checked loader."""
     from slip_core.artifacts.surrogate import load_surrogate
     from slip_core.learning.estimators import fit_surrogate

@@ -1,4 +1,4 @@
-"""Issue 2: the workspace builds, installs where `ros2 run` looks, and messages cross processes intact."""
+"""The workspace builds, installs where `ros2 run` looks, and messages cross processes intact."""
 
 import json
 import os

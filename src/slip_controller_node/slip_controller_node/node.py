@@ -22,7 +22,6 @@ import math
 import os
 import sys
 import time
-from dataclasses import replace
 
 import rcl_interfaces.msg as rcl_msg
 import rclpy
@@ -39,27 +38,19 @@ from slip_core.control.factory import fallback_for, make_controller, warm_up
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.latency import set_time
-from slip_core.runtime.monitoring import DeadlineMonitor, Thresholds, freeze_heap, ignore_further_interrupts
-from slip_core.runtime.parameters import (
-    CONTROLLER_PARAMETERS,
-    ParameterChanges,
-    StartupRefused,
-    check_controller_for_model,
-    ros_descriptor,
-    startup_values,
-)
+from slip_core.runtime.monitoring import DeadlineMonitor, freeze_heap, ignore_further_interrupts
+from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, StartupRefused, ros_descriptor, startup_values
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.schedules import parse_lane_schedule
-from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin
-from slip_core.runtime.spin import BusyPoll, PeriodEstimate
+from slip_core.runtime.settings import ControllerSettings, LiveSettings
+from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin, Tuning
+from slip_core.runtime.spin import BusyPoll, PeriodEstimate, WarmKeeping
 from slip_core.runtime.switching import ControllerSwitch
 from slip_msgs.msg import ApexState, TouchdownCommand
 
 #: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
 #: the worker) could delay the executor's watchdog or a message by that long.
 SWITCH_INTERVAL = 0.0005
-#: Budget of a warm-up solve (s): bounds how long a real apex can wait behind one.
-WARM_BUDGET = 0.002
 
 QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.RELIABLE,
                  history=HistoryPolicy.KEEP_LAST)
@@ -77,42 +68,44 @@ class SlipController(LifecycleNode):
         overrides = {k: p.value for k, p in self._parameter_overrides.items()}
         values = startup_values(CONTROLLER_PARAMETERS, overrides, "slip_controller")
         self.declare_parameters("", [(n, values[n], d) for n, _, d in PARAMETERS], ignore_override=True)
-        g = lambda n: self.get_parameter(n).value  # noqa: E731
-        self.model = g("model")
+        # one frozen snapshot of every setting; a run-time change proposes a new one, swapped in at an apex
+        self.live = LiveSettings(ControllerSettings.from_values(values))
+        s = self.live.current
+        self.model = s.model
         self.params = SPRINTER_3D if self.model == "3d" else PAPER_2D
-        self.name = g("controller")
-        self.autostart = bool(g("autostart"))
-        self.stall = float(g("test_stall"))
-        self.summary_path = g("summary_path")
-        self.slow_answer = float(g("slow_answer_log"))
-        self.lane_schedule = parse_lane_schedule(g("lane_change"))
-        self.spin_mode = g("spin")
-        self.answer_mode = g("answer")
-        self.keep_warm = bool(g("keep_warm")) and self.model == "2d"
-        warm = bool(g("warm_up")) or self.keep_warm
-        self.poll, self.period = BusyPoll(lead=0.004 if warm else 0.002), PeriodEstimate()
-        self._last_state: list[float] | None = None
+        self.name = s.controller  # the controller answering now (a switch changes it at an apex)
+        self.autostart = s.autostart
+        self.stall = s.test_stall
+        self.summary_path = s.summary_path
+        self.tuning = Tuning.from_settings(s)
+        self.lane_schedule = parse_lane_schedule(s.lane_change)
+        self.spin_mode = s.spin
+        self.answer_mode = s.answer
+        keep_warm = s.keep_warm and self.model == "2d"
+        self.warming = WarmKeeping(every_poll=keep_warm)
+        self.poll = BusyPoll(lead=0.004 if (s.warm_up or keep_warm) else 0.002)
+        self.period = PeriodEstimate()
+        self.last_state: list[float] | None = None  # the last apex answered: what a warming solve solves again
         self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
         self.active = False
-        self.ctl = self.runner = self.switch = None
-        self.warm_up = False
+        self.ctl = self.runner = self.switch = self.fallback = self.monitor = None
+        self.pub_cmd = self.pub_diag = self._watchdog = None
+        self.warm_up = False  # configured for warming solves (inline answers of a controller that does not presolve)
         self.inactive_apexes = 0
         self._endpoints: list = []
-        self.configure_error = ""
+        self.configure_error = ""  # why the last configure failed ('' when it did not)
         self._summary_written = False
-        self.changes = ParameterChanges(CONTROLLER_PARAMETERS, extra={"controller": self._check_controller},
-                                        current=lambda n: self.get_parameter(n).value)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     # ------------------------------------------------------------------ lifecycle
     def _build(self, name: str):
-        g = lambda n: self.get_parameter(n).value  # noqa: E731
-        return make_controller(name, g("models_dir"), self.params, stall=g("test_solve_delay"), model=self.model,
-                               presolve=bool(g("presolve")), threads=int(g("solver_threads")))
+        s = self.live.current
+        return make_controller(name, s.models_dir, self.params, stall=s.test_solve_delay, model=self.model,
+                               presolve=s.presolve, threads=s.solver_threads)
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Load and verify the model, warm it up, create the endpoints (FAILURE, with the reason, if it cannot)."""
-        g = lambda n: self.get_parameter(n).value  # noqa: E731
+        s = self.live.current
         try:
             self.ctl = self._build(self.name)
         except (ValueError, OSError) as e:  # ModelFileError is a ValueError
@@ -120,8 +113,7 @@ class SlipController(LifecycleNode):
             self.get_logger().error(f"refusing to configure: {e}")
             return TransitionCallbackReturn.FAILURE
         self.fallback = fallback_for(self.model, self.params)
-        monitor = DeadlineMonitor(Thresholds(g("warn_miss_ratio"), g("error_miss_ratio"), g("warn_solve_p99"),
-                                             g("error_solve_p99")))
+        monitor = DeadlineMonitor(self.tuning.thresholds)
         # warm up (numba compiles on a fresh checkout) before any endpoint exists: a matched
         # subscription must mean a controller that can answer at once
         warm_up(self.ctl, self.model)
@@ -130,22 +122,20 @@ class SlipController(LifecycleNode):
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
         self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
         self.runner = SolveRunner(self.ctl, self.fallback, self._publish, self._arm_watchdog,
-                                  TransportMargin(float(g("transport_margin"))), monitor, now=self._now,
+                                  TransportMargin(self.tuning.transport_margin), monitor, now=self._now,
                                   inline=None if self.answer_mode == "auto" else self.answer_mode == "inline",
-                                  explore=Exploration(float(g("explore_sigma")), float(g("explore_sigma_k")),
-                                                      int(g("explore_seed"))))
+                                  explore=Exploration(s.explore_sigma, s.explore_sigma_k, s.explore_seed))
         self.monitor = self.runner.monitor
-        self.warm_up = ((bool(g("warm_up")) or self.keep_warm) and self.runner.inline
-                        and not hasattr(self.ctl, "prepare"))
+        self.warm_up = ((s.warm_up or self.warming.every_poll) and self.runner.inline and not self.ctl.presolves)
         self.switch = ControllerSwitch(self._build, model=self.model)
         self._endpoints = [
             self.pub_cmd, self.pub_diag, self._watchdog,
             self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS),
             self.create_subscription(Float64, topics.LANE_CHANGE, self.on_lane_change, QOS),
-            self.create_timer(g("diagnostics_period"), self.publish_diagnostics)]
+            self.create_timer(s.diagnostics_period, self.publish_diagnostics)]
         mode = "inline" if self.runner.inline else "worker + watchdog"
         self.get_logger().info(f"slip_controller configured: {self.name} ({self.model}, {mode}, spin "
-                               f"{self.spin_mode}), models {g('models_dir')}")
+                               f"{self.spin_mode}), models {s.models_dir}")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -184,12 +174,9 @@ class SlipController(LifecycleNode):
         self.ctl = self.runner = self.switch = None
 
     # ------------------------------------------------------------------ parameters
-    def _check_controller(self, name: str) -> str:
-        return check_controller_for_model({"model": self.model, "controller": name})
-
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Validate every change (reason on refusal); accepted ones apply at the next apex."""
-        why = self.changes.propose_all((p.name, p.value) for p in params)
+        why = self.live.propose_all((p.name, p.value) for p in params)
         if why:
             return SetParametersResult(successful=False, reason=why)
         for p in params:
@@ -214,13 +201,10 @@ class SlipController(LifecycleNode):
                 self.monitor.counts["switches"] = self.monitor.counts.get("switches", 0) + 1
                 self.get_logger().info(f"now answering with {sw.name} (built in {sw.build_seconds * 1e3:.0f} ms, "
                                        f"{'inline' if self.runner.inline else 'worker + watchdog'})")
-        for k, v in self.changes.take().items():
-            if k == "transport_margin":
-                self.runner.margin.floor = float(v)
-            elif k == "slow_answer_log":
-                self.slow_answer = float(v)
-            elif k in ("warn_miss_ratio", "error_miss_ratio", "warn_solve_p99", "error_solve_p99"):
-                self.monitor.thresholds = replace(self.monitor.thresholds, **{k: float(v)})
+        if self.live.pending():
+            self.live.swap()
+            self.tuning = Tuning.from_settings(self.live.current)
+            self.runner.retune(self.tuning)
 
     def _now(self) -> float:
         return time.time()  # the node clock: system time, as the ROS clock without use_sim_time
@@ -233,7 +217,7 @@ class SlipController(LifecycleNode):
         if not self.active:
             self.inactive_apexes += 1
             return
-        if self.switch.requested is not None or self.changes.pending():
+        if self.switch.requested is not None or self.live.pending():
             self._apply_changes()
         if self.stall > 0:
             time.sleep(self.stall)  # test hook: a hung controller
@@ -252,10 +236,16 @@ class SlipController(LifecycleNode):
         if step_k in self.lane_schedule:
             self.on_lane_change(Float64(data=self.lane_schedule.pop(step_k)))
         period = self.period.add(stamp)
-        self._last_state = state
+        self.last_state = state
         self.runner.on_apex(step_k, state, stamp, deadline, received)
         if math.isfinite(period):  # the next apex is due about one period after this one
             self.poll.expect(stamp + period, stamp + 1.5 * period)
+
+    def keep_solver_warm(self, timeout: float) -> None:
+        """Before an executor wait of ``timeout`` s: solve the last apex again when warming is due (no trace left)."""
+        ready = self.warm_up and self.active and self.last_state is not None
+        if self.warming.due(timeout, ready):
+            probe(self.ctl, self.last_state, self.warming.budget)  # warm the caches, change no state
 
     def _arm_watchdog(self, budget: float) -> None:
         self._watchdog.cancel()
@@ -268,11 +258,10 @@ class SlipController(LifecycleNode):
 
     def on_lane_change(self, msg: Float64) -> None:
         """Move the reference lane to y* = msg.data (m); 3D deadbeat only."""
-        target = getattr(self.ctl, "inner", self.ctl)
-        if not hasattr(target, "set_lane") or not math.isfinite(msg.data):
-            self.get_logger().warn(f"lane change to {msg.data} ignored (needs the 3D deadbeat controller)")
+        if not self.ctl.lane_changes or not math.isfinite(msg.data):
+            self.get_logger().warn(f"lane change to {msg.data} ignored (needs a 3D controller with a lane)")
             return
-        target.set_lane(msg.data)
+        self.ctl.set_lane(msg.data)
         self.get_logger().info(f"reference lane is now y* = {msg.data:.3f} m")
 
     def _publish(self, a: Answer) -> None:
@@ -299,7 +288,7 @@ class SlipController(LifecycleNode):
             log.warn(f"step {job.step}: {a.reason}; published the {self.fallback_label} fallback")
         elif a.missed:
             log.warn(f"step {job.step}: answered {1e3 * (a.elapsed - job.budget):.2f} ms after its budget")
-        if a.elapsed > self.slow_answer:
+        if a.elapsed > self.tuning.slow_answer:
             queued = (job.t_started or job.t0) - job.t0
             log.warn(f"step {job.step}: slow answer {a.elapsed * 1e3:.2f} ms (queued {queued * 1e3:.2f} ms, "
                      f"solve {cmd.solve_time * 1e3:.2f} ms)")
@@ -317,9 +306,7 @@ class SlipController(LifecycleNode):
         d["answer"] = "inline" if self.runner.inline else "worker"
         d["spin"] = self.spin_mode
         d["inactive_apexes"] = str(self.inactive_apexes)
-        pre = self.ctl if hasattr(self.ctl, "hits") else getattr(self.ctl, "inner", None)
-        if hasattr(pre, "hits"):
-            d["presolve_hits"], d["presolve_misses"] = str(pre.hits), str(pre.misses)
+        d.update((k, str(v)) for k, v in self.ctl.stats().items())
         return d
 
     def publish_diagnostics(self) -> None:
@@ -363,7 +350,7 @@ def main(args: list[str] | None = None) -> int:
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     try:  # every thread exists now (DDS's too): the real-time settings reach them all
-        rt = apply_realtime(RealtimeSettings.from_parameters(lambda n: node.get_parameter(n).value))
+        rt = apply_realtime(RealtimeSettings.from_parameters(node.live.current.value))
     except RealtimeRefused as e:
         node.get_logger().error(f"refusing to start: {e.strerror}")
         node.destroy_node()
@@ -375,13 +362,9 @@ def main(args: list[str] | None = None) -> int:
     try:
         freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)
         if node.spin_mode == "busy_poll":
-            hot = False
             while rclpy.ok():
                 t = node.poll.timeout(time.time())
-                if (t == 0.0 and (node.keep_warm or not hot) and node.warm_up and node.active
-                        and node._last_state is not None):
-                    probe(node.ctl, node._last_state, WARM_BUDGET)  # warm the caches, change no state
-                hot = t == 0.0
+                node.keep_solver_warm(t)
                 ex.spin_once(timeout_sec=t)
                 if t == 0.0:
                     os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for

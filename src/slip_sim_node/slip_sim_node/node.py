@@ -14,7 +14,6 @@ import math
 import os
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 import rcl_interfaces.msg as rcl_msg
@@ -30,17 +29,15 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from slip_core.physics.maps import step
-from slip_core.physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D
-from slip_core.physics.plant import OPTION_FIELDS, Plant
 from slip_core.runtime import topics
 from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts
-from slip_core.runtime.parameters import SIM_PARAMETERS, ParameterChanges, ros_descriptor, startup_values
+from slip_core.runtime.parameters import SIM_PARAMETERS, ros_descriptor, startup_values
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
-from slip_core.runtime.schedules import parse_perturb_schedule
-from slip_core.runtime.sim_loop import LoopConfig, SimLoop
-from slip_core.runtime.simulation import SimConfig, Simulator
+from slip_core.runtime.settings import LiveSettings, SimSettings
+from slip_core.runtime.sim_loop import SimLoop
+from slip_core.runtime.simulation import SimConfig
 from slip_core.runtime.spin import BusyPoll, spin_until
 from slip_core.runtime.visual import FrameQueue, leg_direction, step_frames
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
@@ -66,44 +63,15 @@ class SlipSim(Node):
         overrides = {k: p.value for k, p in self._parameter_overrides.items()}
         values = startup_values(SIM_PARAMETERS, overrides, "slip_sim")
         self.declare_parameters("", [(n, values[n], d) for n, _, d in PARAMETERS], ignore_override=True)
-        g = lambda n: self.get_parameter(n).value  # noqa: E731
-        model = g("model")
-        params = SPRINTER_3D if model == "3d" else PAPER_2D
-        if model == "3d":
-            from slip_core.physics.gaits import fit_sprinter_gait
-
-            gait = fit_sprinter_gait()
-            nominal = gait.control()
-            theta_min = math.radians(25.0)  # the sprinter's apex is below l cos(5 deg): 25 deg leaves ~38 ms
-        else:
-            nominal = (PAPER_THETA0, 0.0, params.stiffness, params.stiffness)
-            theta_min = math.radians(5.0)
-        ref_vx, ref_z = (gait.apex_speed, gait.apex_height) if model == "3d" else (2.5, 1.075)
-        vx0 = g("initial_vx") if g("initial_vx") >= 0 else ref_vx
-        z0 = g("initial_z") if g("initial_z") > 0 else ref_z
-        if g("min_touchdown_angle") >= 0:
-            theta_min = float(g("min_touchdown_angle"))
-        bounds = SimConfig().bounds
-        bounds = replace(bounds, touchdown_angle=(theta_min, bounds.touchdown_angle[1]))
-        self.cfg = SimConfig(
-            params=params, model=model,
-            initial_state=(0.0, vx0, g("initial_y"), g("initial_vy"), z0),
-            nominal_control=nominal, fallback=g("fallback"), on_fall=g("on_fall"),
-            actuation_margin=g("actuation_margin"), min_budget=g("min_budget"), earliest_angle=theta_min,
-            bounds=bounds,
-            perturb_every=g("perturb_every"),
-            perturb_std=(0.0, g("perturb_std_vx"), 0.0, g("perturb_std_vy"), g("perturb_std_z")),
-            perturb_seed=g("perturb_seed"),
-            plant=Plant.from_options({n: g(f"plant.{n}") for n in OPTION_FIELDS}))
-        self.sim = Simulator(self.cfg)
-        loop_cfg = LoopConfig(real_time_factor=float(g("real_time_factor")), lockstep=bool(g("lockstep")),
-                              stall_threshold=float(g("stall_threshold")), max_steps=int(g("steps")),
-                              command_window=g("command_window"))
-        self.loop = SimLoop(self.sim, loop_cfg, parse_perturb_schedule(g("perturb_schedule")))
-        self.run_id = g("run_id") or time.strftime("run-%Y%m%d-%H%M%S")
-        self.summary_path = g("summary_path")
-        self.progress_path = g("progress_path")
-        self.wait_for_controller = float(g("wait_for_controller"))
+        # one frozen snapshot of every setting; a run-time change proposes a new one, swapped in before an apex
+        self.live = LiveSettings(SimSettings.from_values(values))
+        s = self.live.current
+        self.loop = SimLoop.from_settings(s)  # the gait defaults, the simulator and its schedule: slip_core
+        self.sim = self.loop.sim
+        self.run_id = s.run_id or time.strftime("run-%Y%m%d-%H%M%S")
+        self.summary_path = s.summary_path
+        self.progress_path = s.progress_path
+        self.wait_for_controller = s.wait_for_controller
         step(self.sim.state, self.sim.fallback_control(), self.cfg.params)  # compile before any endpoint exists
         self.pub_apex = self.create_publisher(ApexState, topics.APEX_STATE, QOS)
         self.pub_outcome = self.create_publisher(StepOutcome, topics.STEP_OUTCOME, QOS)
@@ -113,16 +81,16 @@ class SlipSim(Node):
         self.sub_cmd = self.create_subscription(TouchdownCommand, topics.TOUCHDOWN_COMMAND,
                                                 self._timed("command", self.on_command), QOS)
         self.create_subscription(Float64MultiArray, topics.PERTURB, self._timed("perturb", self.on_perturb), QOS)
-        self.markers = bool(g("markers"))
-        self.marker_rate = float(g("marker_rate"))
+        self.markers = s.markers
+        self.marker_rate = s.marker_rate
         self.frames, self.footholds, self._viz_apex, self._commanded = FrameQueue(), [], None, {}
         if self.markers:
             self.pub_markers = self.create_publisher(MarkerArray, topics.MARKERS, QOS)
-            self.create_timer(1.0 / (self.marker_rate * loop_cfg.real_time_factor),
+            self.create_timer(1.0 / (self.marker_rate * self.loop.cfg.real_time_factor),
                               self._timed("markers", self._deferrable("markers", self.publish_markers)))
         self.create_service(Trigger, "~/reset", self._timed("reset", self.on_reset))
         self.create_service(Perturb, "~/perturb", self._timed("perturb", self.on_perturb_service))
-        self.create_timer(g("diagnostics_period"),
+        self.create_timer(s.diagnostics_period,
                           self._timed("diagnostics", self._deferrable("diagnostics", self.publish_diagnostics)))
         self.done = False
         self._event_due = 0.0
@@ -130,16 +98,20 @@ class SlipSim(Node):
         self._event = self.create_timer(1.0, self._timed("deadline", self._on_event), autostart=False)
         self._t_start = time.monotonic()
         self._matched_at: float | None = None
-        self.settle = float(g("startup_settle"))
-        self.expected_subscribers = int(g("expected_subscribers"))
+        self.settle = s.startup_settle
+        self.expected_subscribers = s.expected_subscribers
         self._start_timer = self.create_timer(0.05, self._timed("start", self._wait_then_start))
-        self.spin_mode = g("spin")
+        self.spin_mode = s.spin
         self.poll = BusyPoll()
-        self.changes = ParameterChanges(SIM_PARAMETERS, current=lambda n: self.get_parameter(n).value)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         c = self.loop.cfg
-        self.get_logger().info(f"slip_sim ready: model {model}, run {self.run_id}, real_time_factor "
+        self.get_logger().info(f"slip_sim ready: model {s.model}, run {self.run_id}, real_time_factor "
                                f"{c.real_time_factor}, lockstep {c.lockstep}, steps {c.max_steps or 'unlimited'}")
+
+    @property
+    def cfg(self) -> SimConfig:
+        """Return the simulator's configuration now (run-time changes replace it at a step boundary)."""
+        return self.sim.cfg
 
     # ------------------------------------------------------------------ helpers
     def _one_shot(self, delay: float, cb) -> None:
@@ -205,16 +177,16 @@ class SlipSim(Node):
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Validate every change (reason on refusal); accepted ones apply before the next apex."""
-        why = self.changes.propose_all((p.name, p.value) for p in params)
+        why = self.live.propose_all((p.name, p.value) for p in params)
         if why:
             return SetParametersResult(successful=False, reason=why)
         return SetParametersResult(successful=True)
 
     def publish_apex(self) -> None:
         """Publish the current apex and arm its deadline (run-time parameter changes apply first)."""
-        if self.changes.pending():
-            changes = self.changes.take()
-            self.loop.reconfigure(changes)
+        if self.live.pending():
+            changes = self.live.swap()
+            self.loop.reconfigure(self.live.current)
             self.get_logger().info(f"from step {self.sim.step_index}: {changes}")
         now_ns = self.get_clock().now().nanoseconds
         p = self.loop.publish_apex(now_ns * 1e-9)
@@ -424,7 +396,7 @@ def main(args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 130
     try:  # every thread exists now (DDS's too): the real-time settings reach them all
-        rt = apply_realtime(RealtimeSettings.from_parameters(lambda n: node.get_parameter(n).value))
+        rt = apply_realtime(RealtimeSettings.from_parameters(node.live.current.value))
     except RealtimeRefused as e:
         node.get_logger().error(f"refusing to start: {e.strerror}")
         node.destroy_node()

@@ -113,8 +113,8 @@ def _nn_output(t, w2, b2, y_mean, y_scale):
 def _nn_evaluate(z: np.ndarray, packed: tuple[np.ndarray, np.ndarray], a: dict[str, np.ndarray]) -> np.ndarray:
     """Return the one-hidden-layer tanh networks' outputs (N, n_out) for standardised inputs z.
 
-    numpy's tanh is vectorised (SIMD) where numba's is a scalar libm call: 286,720 of them for the 3D
-    NLQR's first stage took 4.1 of its 6.3 ms.
+    numpy's tanh is vectorised (SIMD) where numba's is a scalar libm call, which dominated the 3D NLQR's
+    first stage (its 8^4 candidates times the hidden units).
     """
     hidden = _nn_hidden(z, packed[0], packed[1])
     np.tanh(hidden, out=hidden)

@@ -92,9 +92,9 @@ class LatencyHistogram:
     def percentiles(self, qs) -> list[float]:
         """Return the qs-th percentiles (s) in one numpy pass over the counts; NaN when empty.
 
-        The values are HdrHistogram's own (``get_value_at_percentile``), whose pure-Python loop over the
-        21,504 buckets costs ~0.6 ms per percentile: a node's diagnostics asked ~80 of them, ~40 ms with
-        its executor blocked, and an apex due then waited for it.
+        The values are HdrHistogram's own (``get_value_at_percentile``), whose pure-Python loop runs over
+        every bucket once per percentile: a node's diagnostics ask dozens of them with the executor blocked,
+        and an apex due then waited for it (docs/reproduction.md, "Real time: the apex on the clock").
         """
         n = self.count
         if not n:

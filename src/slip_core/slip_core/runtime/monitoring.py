@@ -22,9 +22,9 @@ OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 def freeze_heap() -> int:
     """Move every object alive now out of the garbage collector's reach; return how many there were.
 
-    With numpy, scipy, numba, scikit-learn and rclpy loaded a full collection scans ~10^5 objects
-    and pauses the process ~30 ms, about once per hundred steps: the p99 latency of a real-time
-    node.  Called once after start-up, later collections only scan what the node allocates since.
+    With numpy, scipy, numba, scikit-learn and rclpy loaded a full collection scans every object
+    alive and pauses the process for tens of ms, often enough to set a real-time node's p99.  Called once
+    after start-up, later collections only scan what the node allocates since.
     """
     gc.collect()
     gc.freeze()
@@ -69,6 +69,11 @@ class Thresholds:
     warn_solve_p99: float = 0.050
     error_solve_p99: float = 0.100
 
+    @classmethod
+    def from_settings(cls, s) -> Thresholds:
+        """Return the diagnostics levels of a settings snapshot (ControllerSettings)."""
+        return cls(s.warn_miss_ratio, s.error_miss_ratio, s.warn_solve_p99, s.error_solve_p99)
+
 
 class DeadlineMonitor:
     """Counts answers, misses and fallbacks; keeps solve-time and latency percentiles."""
@@ -81,7 +86,7 @@ class DeadlineMonitor:
         self.missed_steps: deque[int] = deque(maxlen=50)
         self.overruns: dict[str, int] = {}  # controller -> answers after its budget (ros2_control's "overrun")
 
-    def record(self, step: int, solve_time: float, latency: float, missed: bool, fallback: bool,
+    def record(self, step: int, solve_time: float, latency: float, *, missed: bool, fallback: bool,
                controller: str = "") -> None:
         """Record one answered apex (``missed``: answered after its budget, an overrun of ``controller``)."""
         self.counts["commands"] += 1

@@ -7,8 +7,6 @@ and ``--controller-param`` values against the same definitions before it starts 
 from __future__ import annotations
 
 import math
-import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 
 from ..artifacts.files import default_models_dir
@@ -18,7 +16,7 @@ from .simulation import FALLBACKS, ON_FALL
 from .spin import SPIN_MODES
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Param:
     """One declared parameter: its default fixes the type; ``lo``/``hi`` bound numbers, ``choices`` strings."""
 
@@ -27,9 +25,13 @@ class Param:
     description: str
     lo: float | None = None
     hi: float | None = None
-    integer: bool = False
     choices: tuple[str, ...] | None = None
     dynamic: bool = False  # may change while the node runs (applied at the next step boundary); else read-only
+
+    @property
+    def integer(self) -> bool:
+        """Return True for an integer parameter (its default is an int)."""
+        return isinstance(self.default, int) and not isinstance(self.default, bool)
 
     def check(self, value) -> str:
         """Return '' when value is admissible, else the reason (naming the expected type, range or choices)."""
@@ -74,10 +76,10 @@ def ros_descriptor(p: Param, msg):
     return d
 
 
-def P(name: str, default, description: str, lo: float | None = None, hi: float | None = None,  # noqa: N802
-      integer: bool = False, choices: tuple[str, ...] | None = None, dynamic: bool = False) -> Param:
-    """Return a Param (the short spelling of the tables below)."""
-    return Param(name, default, description, lo, hi, integer, choices, dynamic)
+def P(name: str, default, description: str, lo: float | None = None, hi: float | None = None, *,  # noqa: N802
+      choices: tuple[str, ...] | None = None, dynamic: bool = False) -> Param:
+    """Return a Param (the short spelling of the tables below: name, default, description, then the range)."""
+    return Param(name=name, default=default, description=description, lo=lo, hi=hi, choices=choices, dynamic=dynamic)
 
 
 def check_overrides(params: tuple[Param, ...], values: dict, node: str) -> list[str]:
@@ -101,7 +103,7 @@ SIM_PARAMETERS = (
     P("run_id", "", "run identifier stamped on every message (default: time-based)"),
     P("real_time_factor", 1.0, "sim seconds per wall second (1.0 = real time)", 0.01, 100.0, dynamic=True),
     P("lockstep", False, "run as fast as the controller answers (the deadline still applies)"),
-    P("steps", 0, "stop after this many steps (0 = run until shut down)", 0, 10_000_000, True),
+    P("steps", 0, "stop after this many steps (0 = run until shut down)", 0, 10_000_000),
     P("initial_vx", -1.0, "initial apex forward speed, m/s (<0: 2.5 in 2D, the reference gait in 3D)",
                                -1.0, 20.0),
     P("initial_z", -1.0, "initial apex height, m (<0: 1.075 in 2D, the reference gait in 3D)", -1.0, 5.0),
@@ -116,16 +118,16 @@ SIM_PARAMETERS = (
                                     "one-step LQR for the current apex; 3D: the reference gait's control)",
       choices=FALLBACKS, dynamic=True),
     P("on_fall", "reset", "after a fall: 'reset' to the initial state or 'stop'", choices=ON_FALL, dynamic=True),
-    P("perturb_every", 0, "random apex perturbation every N steps (0 = none)", 0, 1_000_000, True, dynamic=True),
+    P("perturb_every", 0, "random apex perturbation every N steps (0 = none)", 0, 1_000_000, dynamic=True),
     P("perturb_std_vx", 0.1, "std of random vx perturbations, m/s", 0.0, 5.0, dynamic=True),
     P("perturb_std_z", 0.01, "std of random z perturbations, m", 0.0, 1.0, dynamic=True),
     P("perturb_std_vy", 0.0, "std of random vy perturbations, m/s (3D)", 0.0, 5.0, dynamic=True),
-    P("perturb_seed", 0, "seed of the random perturbations", 0, 2**31 - 1, True),
+    P("perturb_seed", 0, "seed of the random perturbations", 0, 2**31 - 1),
     P("perturb_schedule", "", "scheduled perturbations 'step:dvx:dz[,step:dvx:dz]' (2D) or "
                                    "'step:dx:dvx:dy:dvy:dz' (3D)"),
     P("wait_for_controller", 10.0, "wait this long for a controller before the first apex, s", 0.0, 600.0),
     P("expected_subscribers", 1, "wait until this many apex subscribers are matched (2 with a recorder)",
-                                      1, 100, True),
+                                      1, 100),
     P("startup_settle", 0.5, "wait this long after the controller is discovered, s", 0.0, 60.0),
     P("stall_threshold", 0.020, "a miss whose deadline timer itself fired this late is counted as a machine "
                                      "stall (the simulator was not scheduled either), s", 0.001, 10.0, dynamic=True),
@@ -142,7 +144,7 @@ SIM_PARAMETERS = (
     # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
     # does not allow it
     P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",
-      0, 98, True),
+      0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
     # a plant that is not the model (slip_core.physics.plant); every one off by default
@@ -160,7 +162,7 @@ SIM_PARAMETERS = (
     P("plant.sense_z", 0.0, "apex sensing noise sigma, z, m", 0.0, 1.0),
     P("plant.ground", 0.0, "uneven ground: each step's ground height is uniform in +-this, m", 0.0, 0.1),
     P("plant.seed", 0, "seed of the plant's noise and ground (draws depend on the seed and the step only)",
-      0, 2**31 - 1, True),
+      0, 2**31 - 1),
 )
 
 
@@ -191,7 +193,7 @@ CONTROLLER_PARAMETERS = (
       0.0, 0.2),
     P("explore_sigma_k", 0.0, "exploration: relative sigma of the dither on the decompression stiffness", 0.0, 0.5),
     P("explore_seed", 0, "seed of the exploration dither (draws depend on the seed and the step only)",
-      0, 2**31 - 1, True),
+      0, 2**31 - 1),
     P("presolve", False, "2D: after each command, solve for the apex it predicts and answer that apex by a "
                               "first-order correction inside a trust region (else solve again)"),
     P("warm_up", False, "busy_poll, inline answers: solve the last apex once more as the poll window opens "
@@ -199,17 +201,17 @@ CONTROLLER_PARAMETERS = (
                             "discarded)"),
     P("keep_warm", True, "2D, busy_poll, inline answers: keep solving the last apex (2 ms budget, answers "
                          "discarded) while the poll window is open, so the solver is hot when the real apex "
-                         "arrives (in-node solve p50 0.72 -> 0.28 ms for nlqr-p2: docs/bench)"),
+                         "arrives (docs/bench has the in-node solve times with and without)"),
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before the next apex is due until it arrives)",
       choices=SPIN_MODES),
     P("solver_threads", 2, "threads over which the exact map's candidates are spread (nlqr-exact, nlqr-exact-kd "
-                           "and the 2D deadbeat's exact fallback; the same answers, sooner: 161 exact steps in "
-                           "2.9 instead of 5.5 ms on 2 cores); 1 = serial", 1, 64, True),
+                           "and the 2D deadbeat's exact fallback; the same answers, sooner: docs/bench has the "
+                           "times); 1 = serial", 1, 64),
     # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
     # does not allow it
     P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",
-      0, 98, True),
+      0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
     P("test_stall", 0.0, "TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0),
@@ -270,69 +272,3 @@ def startup_values(params: tuple[Param, ...], overrides: dict, node: str) -> dic
     if bad:
         raise StartupRefused("; ".join(bad))
     return values
-
-
-def _same(a, b) -> bool:
-    """Return True when two parameter values are equal (an int and the same float count as equal)."""
-    if isinstance(a, bool) or isinstance(b, bool):
-        return a is b
-    return a == b
-
-
-@dataclass
-class ParameterChanges:
-    """Run-time parameter changes of one node: validated when proposed, applied at the next step boundary.
-
-    ``propose`` is the node's on-set-parameters check: a reason when the change is refused (unknown,
-    read-only, wrong type, out of range, not one of the choices, or refused by ``extra``), else ''
-    and the value waits in ``pending`` until the node ``take``s it at a step boundary.
-    """
-
-    params: tuple[Param, ...]
-    extra: dict | None = None  # name -> callable(value) -> reason ('' when admissible)
-    current: Callable[[str], object] | None = None  # name -> running value (a start-up-only one may be set to it)
-
-    def __post_init__(self) -> None:
-        self._known = {p.name: p for p in self.params}
-        self._pending: dict = {}
-        self._lock = threading.Lock()
-
-    def refusal(self, name: str, value) -> str:
-        """Return why a run-time change of name to value is refused ('' when admissible); queues nothing."""
-        p = self._known.get(name)
-        if p is None:
-            return ""  # not the table's (use_sim_time, ...): rclpy's own rules apply
-        if not p.dynamic:
-            if self.current is not None and _same(self.current(name), value):
-                return ""  # its own value back (ros2 param load of a dump): nothing changes
-            return f"{name} is read-only while the node runs (set it at start-up)"
-        return p.check(value) or (self.extra or {}).get(name, lambda v: "")(value)
-
-    def propose(self, name: str, value) -> str:
-        """Return '' and queue the change when admissible, else the reason it is refused."""
-        return self.propose_all([(name, value)])
-
-    def propose_all(self, changes) -> str:
-        """Queue every (name, value) change, or none: return the first refusal ('' when all are queued).
-
-        All or nothing, as ROS's atomic set (and ``ros2 param load``) expects: a refused value leaves
-        the changes before it unqueued too.
-        """
-        changes = list(changes)
-        for name, value in changes:
-            why = self.refusal(name, value)
-            if why:
-                return why
-        with self._lock:
-            self._pending.update((n, v) for n, v in changes if n in self._known and self._known[n].dynamic)
-        return ""
-
-    def pending(self) -> bool:
-        """Return True when accepted changes wait for the next step boundary."""
-        return bool(self._pending)
-
-    def take(self) -> dict:
-        """Return the changes proposed since the last call (applied now, at a step boundary)."""
-        with self._lock:
-            out, self._pending = self._pending, {}
-        return out

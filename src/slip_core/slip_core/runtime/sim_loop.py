@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .latency import Breakdown, LatencyHistogram, Stamps
 from .monitoring import ERROR, OK, WARN
-from .simulation import Apex, Outcome, Simulator
+from .schedules import parse_perturb_schedule
+from .simulation import Apex, ModelDefaults, Outcome, SimConfig, Simulator
 from .spin import ArrivalEstimate
 
 #: Share of missed deadlines at which the simulator's diagnostics turn ERROR (any miss is a WARN).
@@ -41,6 +42,12 @@ class LoopConfig:
             raise ValueError(f"steps must be >= 0, got {self.max_steps!r}")
         if self.command_window not in ("earliest", "apex"):
             raise ValueError(f"command_window must be 'earliest' or 'apex', got {self.command_window!r}")
+
+    @classmethod
+    def from_settings(cls, s) -> LoopConfig:
+        """Return the loop timing of a settings snapshot (SimSettings)."""
+        return cls(real_time_factor=s.real_time_factor, lockstep=s.lockstep, stall_threshold=s.stall_threshold,
+                   max_steps=s.steps, command_window=s.command_window)
 
 
 @dataclass(frozen=True)
@@ -84,6 +91,14 @@ class SimLoop:
     sim: Simulator
     cfg: LoopConfig = field(default_factory=LoopConfig)
     schedule: dict[int, np.ndarray] = field(default_factory=dict)  # step -> perturbation applied at that apex
+    defaults: ModelDefaults | None = None  # the model's defaults a new settings snapshot is read with
+
+    @classmethod
+    def from_settings(cls, s) -> SimLoop:
+        """Return the loop, its simulator and its scheduled perturbations of a settings snapshot (SimSettings)."""
+        d = ModelDefaults.of(s.model)
+        return cls(Simulator(SimConfig.from_settings(s, d)), LoopConfig.from_settings(s),
+                   parse_perturb_schedule(s.perturb_schedule), defaults=d)
 
     def __post_init__(self) -> None:
         self.schedule = dict(self.schedule)
@@ -113,27 +128,16 @@ class SimLoop:
         self.timer_lateness.add(max(0.0, now - due))
 
     # ------------------------------------------------------------------ run-time changes
-    #: Run-time parameters (SIM_PARAMETERS marked dynamic) and where each lives: the loop's timing,
-    #: the simulator's rules, or one component of the perturbation std (x, vx, y, vy, z).
-    LOOP_FIELDS = ("real_time_factor", "stall_threshold")
-    SIM_FIELDS = ("fallback", "on_fall", "min_budget", "perturb_every")
-    PERTURB_STD = {"perturb_std_vx": 1, "perturb_std_vy": 3, "perturb_std_z": 4}
+    def reconfigure(self, settings) -> None:
+        """Read a new settings snapshot (SimSettings); call between steps (the node does so before an apex).
 
-    def reconfigure(self, changes: dict) -> None:
-        """Apply run-time parameter changes; call between steps (the node does so before publishing an apex)."""
-        loop = {k: v for k, v in changes.items() if k in self.LOOP_FIELDS}
-        sim = {k: v for k, v in changes.items() if k in self.SIM_FIELDS}
-        std = list(self.sim.cfg.perturb_std)
-        for k, i in self.PERTURB_STD.items():
-            if k in changes:
-                std[i] = float(changes[k])
-        unknown = set(changes) - set(loop) - set(sim) - set(self.PERTURB_STD)
-        if unknown:
-            raise ValueError(f"not run-time parameters of the simulator loop: {sorted(unknown)}")
-        if loop:
-            self.cfg = replace(self.cfg, **loop)
-        if sim or tuple(std) != tuple(self.sim.cfg.perturb_std):
-            self.sim.cfg = replace(self.sim.cfg, **sim, perturb_std=tuple(std))
+        Everything is derived again from the snapshot, so a parameter made dynamic in the table is applied
+        here without a list of names to keep in step; the start-up-only entries are unchanged by construction.
+        """
+        if self.defaults is None:
+            self.defaults = ModelDefaults.of(self.sim.cfg.model)
+        self.cfg = LoopConfig.from_settings(settings)
+        self.sim.cfg = SimConfig.from_settings(settings, self.defaults)
 
     # ------------------------------------------------------------------ apex
     def publish_apex(self, now: float) -> PublishedApex:

@@ -8,16 +8,40 @@ when a perturbation hits, what happens after a fall.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..physics.failures import Failure
-from ..physics.params import PAPER_2D, PAPER_THETA0, ControlBounds, SlipParams
-from ..physics.plant import Plant
+from ..physics.params import PAPER_2D, PAPER_THETA0, SPRINTER_3D, ControlBounds, SlipParams
+from ..physics.plant import OPTION_FIELDS, Plant
 
 FALLBACKS = ("hold_last", "nominal", "lqr")
 ON_FALL = ("stop", "reset")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ModelDefaults:
+    """What the model fixes where a setting says 'the model's' (<0): body, reference apex, control, earliest angle."""
+
+    params: SlipParams
+    nominal_control: tuple[float, float, float, float]  # rad, rad, N/m, N/m
+    earliest_angle: float  # rad: the smallest admissible touchdown angle
+    apex_speed: float  # m/s
+    apex_height: float  # m
+
+    @classmethod
+    def of(cls, model: str) -> ModelDefaults:
+        """Return the defaults of '2d' (Bhounsule et al.'s gait) or '3d' (the sprinter's reference gait)."""
+        if model == "3d":
+            from ..physics.gaits import fit_sprinter_gait
+
+            gait = fit_sprinter_gait()
+            # the sprinter's apex is below l cos(5 deg): 25 deg leaves the controller time before touchdown
+            return cls(params=SPRINTER_3D, nominal_control=tuple(gait.control()), earliest_angle=math.radians(25.0),
+                       apex_speed=gait.apex_speed, apex_height=gait.apex_height)
+        return cls(params=PAPER_2D, nominal_control=(PAPER_THETA0, 0.0, PAPER_2D.stiffness, PAPER_2D.stiffness),
+                   earliest_angle=math.radians(5.0), apex_speed=2.5, apex_height=1.075)
 
 
 @dataclass(frozen=True)
@@ -52,6 +76,23 @@ class SimConfig:
         s = np.asarray(self.initial_state, dtype=float)
         if s.shape != (5,) or not np.all(np.isfinite(s)) or s[4] <= 0:
             raise ValueError(f"initial state must be 5 finite numbers with z > 0, got {list(s)}")
+
+    @classmethod
+    def from_settings(cls, s, defaults: ModelDefaults | None = None) -> SimConfig:
+        """Return the simulator's configuration of a settings snapshot (SimSettings), the model's defaults filled in."""
+        d = defaults or ModelDefaults.of(s.model)
+        theta_min = s.min_touchdown_angle if s.min_touchdown_angle >= 0 else d.earliest_angle
+        bounds = cls().bounds
+        return cls(params=d.params, model=s.model,
+                   initial_state=(0.0, s.initial_vx if s.initial_vx >= 0 else d.apex_speed, s.initial_y, s.initial_vy,
+                                  s.initial_z if s.initial_z > 0 else d.apex_height),
+                   nominal_control=d.nominal_control, fallback=s.fallback, on_fall=s.on_fall,
+                   actuation_margin=s.actuation_margin, min_budget=s.min_budget, earliest_angle=theta_min,
+                   bounds=replace(bounds, touchdown_angle=(theta_min, bounds.touchdown_angle[1])),
+                   perturb_every=s.perturb_every,
+                   perturb_std=(0.0, s.perturb_std_vx, 0.0, s.perturb_std_vy, s.perturb_std_z),
+                   perturb_seed=s.perturb_seed,
+                   plant=Plant.from_options({n: s.value(f"plant.{n}") for n in OPTION_FIELDS}))
 
 
 @dataclass(frozen=True)

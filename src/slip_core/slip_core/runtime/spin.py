@@ -43,6 +43,30 @@ class BusyPoll:
 
 
 @dataclass
+class WarmKeeping:
+    """When a controller solves the last apex again while it waits for the next (the answer is discarded).
+
+    Keeps the solver's code and data in cache for the real apex. ``every_poll`` (keep_warm): at every
+    poll of the hot window; else (warm_up): once, as the window opens. Each solve gets ``budget`` s, which
+    bounds how long a real apex can wait behind one.
+    """
+
+    every_poll: bool = False
+    budget: float = 0.002
+    _hot: bool = field(default=False, init=False)
+
+    def due(self, timeout: float, ready: bool) -> bool:
+        """Return True when a warming solve should run before an executor wait of ``timeout`` s (0: hot window).
+
+        ``ready``: the controller can solve (configured for warming, active, an apex seen).
+        """
+        hot = timeout == 0.0
+        go = ready and hot and (self.every_poll or not self._hot)
+        self._hot = hot
+        return go
+
+
+@dataclass
 class PeriodEstimate:
     """The apex period, from consecutive apex stamps (s): an exponential average of plausible gaps."""
 
@@ -65,7 +89,7 @@ class ArrivalEstimate:
     """When an answer tends to come after its request: the shortest of the last ``window`` delays (s).
 
     The simulator opens its command window that long after the apex instead of at once, so while a
-    slow solve runs (exact NLQR: 7-9 ms) its core is free for the solver; an earlier answer still
+    slow solve runs (the exact NLQR) its core is free for the solver; an earlier answer still
     wakes the blocking wait.
     """
 

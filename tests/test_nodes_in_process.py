@@ -1,0 +1,102 @@
+"""Each node in the test's own process, the way ros2_controllers tests a controller without hardware: messages
+handed to its callbacks, what it publishes caught, parameters set through rclpy, no executor and no other process."""
+
+import math
+import time
+
+import pytest
+import rclpy
+from rclpy.parameter import Parameter
+
+from conftest import MODELS
+from slip_msgs.msg import ApexState, TouchdownCommand
+
+pytestmark = pytest.mark.ros  # it needs the workspace's rclpy and messages, not other processes
+
+
+@pytest.fixture
+def ros():
+    rclpy.init(args=["slip_test"])
+    yield
+    rclpy.try_shutdown()
+
+
+def _start(overrides: dict) -> None:
+    rclpy.try_shutdown()
+    args = ["slip_test", "--ros-args"]
+    for k, v in overrides.items():
+        args += ["-p", f"{k}:={v}"]
+    rclpy.init(args=args)
+
+
+def _caught(publisher) -> list:
+    sent = []
+    publisher.publish = sent.append
+    return sent
+
+
+def _stamp(field, t: float) -> None:
+    field.sec, field.nanosec = int(t), int((t % 1.0) * 1e9)
+
+
+def _apex(step: int, vx: float, z: float, budget: float = 0.1) -> ApexState:
+    m = ApexState(step=step, vx=vx, z=z)
+    now = time.time()
+    _stamp(m.header.stamp, now)
+    _stamp(m.deadline, now + budget)
+    return m
+
+
+def test_the_controller_node_answers_each_apex_and_applies_a_change_at_the_next(ros):
+    from slip_controller_node.node import SlipController
+
+    _start({"controller": "nlqr-p2", "models_dir": MODELS, "autostart": "false"})
+    node = SlipController()
+    try:
+        node.trigger_configure()
+        node.trigger_activate()
+        sent = _caught(node.pub_cmd)
+        node.on_apex(_apex(0, 2.3, 1.06))  # nlqr-p2 is bounded: answered inline, in the callback
+        assert [m.step for m in sent] == [0] and not sent[0].fallback and sent[0].controller == "nlqr-p2"
+        assert math.radians(5) < sent[0].touchdown_angle < math.radians(75)
+        node.on_apex(_apex(1, math.nan, 1.06))  # a NaN apex: the declared fallback, the node keeps going
+        assert sent[1].step == 1 and sent[1].fallback and math.isfinite(sent[1].touchdown_angle)
+        # a refused change names the reason; an accepted one waits for the next apex
+        r = node.set_parameters([Parameter("models_dir", value="/elsewhere")])[0]
+        assert not r.successful and "read-only while the node runs" in r.reason
+        assert node.set_parameters([Parameter("transport_margin", value=0.02)])[0].successful
+        assert node.runner.margin.floor == 0.005
+        node.on_apex(_apex(2, 2.4, 1.07))
+        assert node.runner.margin.floor == 0.02 and node.live.current.transport_margin == 0.02
+        assert int(node.summary()["apexes"]) == 3
+    finally:
+        node.destroy_node()
+
+
+def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_a_miss(ros, tmp_path):
+    from slip_sim_node.node import SlipSim
+
+    _start({"steps": 3, "lockstep": "true", "progress_path": str(tmp_path / "progress")})
+    node = SlipSim()
+    try:
+        apexes, outcomes = _caught(node.pub_apex), _caught(node.pub_outcome)
+        node.publish_apex()
+        a = apexes[-1]
+        assert a.step == 0 and (a.vx, a.z) == pytest.approx((2.5, 1.075))
+        theta, _, kc, kd = node.sim.fallback_control()  # the one-step LQR's answer for this apex: it steps
+        cmd = TouchdownCommand(step=0, touchdown_angle=theta, stiffness_compression=kc, stiffness_decompression=kd,
+                               controller="test")
+        node.on_command(cmd)
+        node.on_deadline()
+        out = outcomes[-1]
+        assert out.step == 0 and out.controller == "test" and not out.deadline_missed and out.failure == 0
+        assert out.touchdown_angle == theta and (tmp_path / "progress").read_text() == "1"
+        assert math.isfinite(node.apex_clock.due)  # lockstep: the next apex is due at once, on the apex clock
+        node.fire_apex()
+        assert apexes[-1].step == 1
+        node.on_command(TouchdownCommand(step=1, touchdown_angle=math.nan))  # refused: the fallback answers
+        node.on_deadline()
+        assert outcomes[-1].step == 1 and outcomes[-1].deadline_missed and outcomes[-1].controller == "fallback:lqr"
+        assert node.sim.counts["rejected"] == 1
+    finally:
+        node.destroy_node()
