@@ -39,7 +39,7 @@ def test_two_step_correction_to_1e6(db, synergy):
     s = db.solve(lateral(db), synergy)
     assert s.ok, s.reason
     assert s.apex_error[1] <= 1e-6
-    assert s.solve_time < 0.5  # the full Newton-continuation solve (bench: ~5 ms)
+    assert s.solve_time < 0.5  # the full Newton-continuation solve (its time: slip bench --only deadbeat3d)
 
 
 @pytest.mark.parametrize("synergy", ["E1", "G"])
@@ -111,7 +111,7 @@ def test_runtime_law_is_exact_after_polish(models_dir):
         x[[1, 2, 3, 4]] += rng.uniform(LAW_BOX[:, 0] * 0.6, LAW_BOX[:, 1] * 0.6)
         ctl.reset()
         for _ in range(2):
-            c = ctl.solve(x, math.inf)  # its speed (p50 2 ms): slip bench --only deadbeat3d
+            c = ctl.solve(x, math.inf)  # its speed: slip bench --only deadbeat3d
             assert not c.fallback
             x = step(x, c.control(), ctl.db.params).apex
         assert np.linalg.norm((x - ctl.db.x_star)[1:]) <= 1e-6

@@ -84,6 +84,7 @@ class SlipSim(Node):
         self.markers = s.markers
         self.marker_rate = s.marker_rate
         self.frames, self.footholds, self._viz_apex, self._commanded = FrameQueue(), [], None, {}
+        self.pub_markers = None
         if self.markers:
             self.pub_markers = self.create_publisher(MarkerArray, topics.MARKERS, QOS)
             self.create_timer(1.0 / (self.marker_rate * self.loop.cfg.real_time_factor),

@@ -140,26 +140,17 @@ def cmd_dataset(args: argparse.Namespace) -> None:
 
 def cmd_bench(args: argparse.Namespace) -> None:
     """Run benchmark sections and print percentiles and ratios."""
-    from ..reports.bench import ROS_SECTIONS, SECTIONS, format_section
+    from ..reports.bench import SECTIONS, BenchOptions, format_section, run_sections
 
-    names = args.only.split(",") if args.only else [n for n in SECTIONS if n not in ROS_SECTIONS]
+    names = args.only.split(",") if args.only else [n for n, s in SECTIONS.items() if not s.starts_ros]
     if args.ros and "ros" not in names:
         names.append("ros")
     unknown = [n for n in names if n not in SECTIONS]
     if unknown:
         raise CliError(f"unknown bench section(s) {unknown}; known: {sorted(SECTIONS)}")
-    res = {}
-    for n in names:
-        if not args.json:
-            print(f"running {n} ...", file=sys.stderr)
-        res[n] = SECTIONS[n](args) if _takes_args(SECTIONS[n]) else SECTIONS[n]()
+    log = None if args.json else (lambda line: print(line, file=sys.stderr))
+    res = run_sections(names, BenchOptions.from_args(args), log=log)
     emit(args, res, lambda d: "\n".join(format_section(k, v) for k, v in d.items()))
-
-
-def _takes_args(fn) -> bool:
-    import inspect
-
-    return "args" in inspect.signature(fn).parameters
 
 
 # ---------------------------------------------------------------------------------------------
@@ -218,8 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmarks with percentiles and baselines")
     p.add_argument("--only", help="comma-separated sections: step, surrogate, controller, deadbeat3d, machine, "
-                                  "recording, ros, startup, soak (default: all but those four, which start ROS 2 "
-                                  "processes)")
+                                  "sweep, ros, recording, startup, soak (default: all but the last four, which "
+                                  "start ROS 2 processes)")
     p.add_argument("--ros", action="store_true", help="also run the ROS 2 section (real-time runs, minutes)")
     p.add_argument("--ros-steps", type=int, help="steps per real-time run in the ros section (default 1000)")
     p.add_argument("--soak-steps", type=int, help="soak section: lockstep steps (default 10000)")

@@ -1,0 +1,78 @@
+"""Section controller: every controller's solve time, with scikit-learn and solve_ivp baselines in the same run."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...artifacts.files import default_models_dir
+from ...physics.params import PAPER_2D
+from .options import BenchOptions
+from .timing import summary, timings
+
+
+def _scipy_exact_baseline():
+    """Return an exact-map NLQR using solve_ivp steps and scipy's bounded scalar minimiser (the baseline)."""
+    from scipy.optimize import minimize_scalar
+
+    from ...control.regulator import paper_regulator
+    from ...physics.reference import reference_step
+
+    reg = paper_regulator(PAPER_2D)
+    lo, hi = reg.bounds[0]
+    p = PAPER_2D
+
+    def cost(state, th):
+        f, nxt = reference_step((0.0, state[0], 0.0, 0.0, state[1]), (th, 0.0, p.stiffness, p.stiffness), p,
+                                rtol=1e-12, atol=1e-12)
+        if f != 0:
+            return 1e6
+        return float(reg.cost(nxt[[1, 4]][None, :], np.array([[th]]))[0])
+
+    def solve(state):
+        return minimize_scalar(lambda th: cost(state, th), bounds=(lo, hi), method="bounded",
+                               options={"xatol": 1e-5}).x
+
+    return solve
+
+
+def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat: int = 5) -> dict:
+    """Return solve-time percentiles (ms) per controller, with same-run baselines and ratios."""
+
+    from ...control.factory import CONTROLLER_NAMES, make_controller
+    from ..evaluation import initial_conditions
+
+    models = default_models_dir()
+    ics = initial_conditions()
+    rng = np.random.default_rng(0)
+    out: dict = {}
+    built = {}
+    # every controller, and the exact search as the controller node runs it (solver_threads:=2)
+    rows = [(n, n, 1) for n in CONTROLLER_NAMES] + [("nlqr-exact/2-threads", "nlqr-exact", 2)]
+    for label, name, threads in rows:
+        ctl = built[label] = make_controller(name, models, PAPER_2D, threads=threads)
+        n = exact_repeat if name.startswith("nlqr-exact") or name == "nlqr-gp-kd" else repeat
+        states = [np.array(ics[i]) for i in rng.integers(0, len(ics), n)]
+        it = iter(states * 2)
+        ctl.solve(states[0])
+        t = timings(lambda ctl=ctl, it=it: ctl.solve(next(it), 0.14), n - 3)
+        out[label] = summary(t, 1e3, "ms")
+    law = built["deadbeat"].law
+    out["deadbeat_law_read"] = summary(timings(lambda: law([2.5, 1.075]), 2000), 1e3, "ms")
+    from ...learning.baselines import sklearn_p2_nlqr
+
+    p2_base = sklearn_p2_nlqr()
+    ex_base = _scipy_exact_baseline()
+    out["baseline_p2_sklearn_grid_brent"] = summary(timings(lambda: p2_base(np.array([2.5, 1.075])), 200), 1e3, "ms")
+    out["baseline_exact_solve_ivp_brent"] = summary(
+        timings(lambda: ex_base(np.array([2.5, 1.075])), baseline_repeat, warmup=1), 1e3, "ms")
+    out["ratio_p2_baseline_over_ours_p50"] = out["baseline_p2_sklearn_grid_brent"]["p50"] / out["nlqr-p2"]["p50"]
+    out["ratio_exact_baseline_over_ours_p50"] = (out["baseline_exact_solve_ivp_brent"]["p50"]
+                                                / out["nlqr-exact"]["p50"])
+    out["targets_p99_ms"] = {"nlqr-p2": 0.3, "nlqr-gp": 3.0, "nlqr-nn": 3.0, "nlqr-exact": 20.0,
+                             "deadbeat_law_read": 0.1}
+    return out
+
+
+def run(*, options: BenchOptions) -> dict:
+    """Return the section's results (the options do not concern it)."""
+    return bench_controller()

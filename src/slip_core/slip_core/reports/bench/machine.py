@@ -1,0 +1,84 @@
+"""Section machine: this machine's real-time floor without ROS (freezes, work after an idle gap, UDP round trip)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .options import BenchOptions
+from .timing import after_idle, summary
+
+
+def _fixed_work(data: np.ndarray) -> float:
+    """A fixed amount of work touching memory (sort 20,000 numbers) and the interpreter (5,000 additions)."""
+    acc = 0
+    for i in range(5000):
+        acc += i
+    return float(np.sort(data)[0]) + acc
+
+
+def _udp_echo(sock) -> None:
+    while True:
+        data, addr = sock.recvfrom(64)
+        sock.sendto(data, addr)
+        if data == b"q":
+            return
+
+
+def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> dict:
+    """Return this machine's real-time floor without ROS: scheduler freezes seen by a busy loop
+    (count per minute above 5/20/50/100 ms), a fixed piece of work back to back and after a gait-like
+    idle gap (and the slowdown), and a raw UDP loopback round trip after the same gap (all ms)."""
+    import multiprocessing
+    import socket
+
+    from ...sweeps.progress import progress as tqdm
+
+    gaps = []
+    t0 = last = time.perf_counter()
+    while last - t0 < seconds:
+        t = time.perf_counter()
+        if t - last > 0.002:
+            gaps.append(t - last)
+        last = t
+    g = np.array(gaps) * 1e3
+    per_min = 60.0 / seconds
+    out: dict = {"busy_loop_seconds": seconds,
+                 "freezes_per_minute": {f">{b}ms": float((g > b).sum() * per_min) for b in (5, 20, 50, 100)},
+                 "freeze_max_ms": float(g.max()) if g.size else 0.0,
+                 "frozen_share": float(g.sum() / (seconds * 1e3))}
+    # the same work back to back and after the gait's idle gap: caches and the CPU go cold while it sleeps
+    data = np.random.default_rng(0).random(20_000)
+    hot, cold = after_idle(lambda: _fixed_work(data), tasks, gap)
+    out["fixed_work_back_to_back"] = summary(hot, 1e3, "ms")
+    out[f"fixed_work_after_idle_{gap}s"] = summary(cold, 1e3, "ms")
+    out["after_idle_slowdown_p50"] = float(np.median(cold) / np.median(hot))
+    srv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    srv.bind(("127.0.0.1", 0))
+    echo = multiprocessing.get_context("fork").Process(target=_udp_echo, args=(srv,), daemon=True)
+    echo.start()
+    cli = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cli.settimeout(5.0)
+    rtt = np.empty(tasks)
+    try:
+        for i in tqdm(range(tasks), desc="UDP round trip after idle", unit="ping"):
+            time.sleep(gap)
+            t = time.perf_counter()
+            cli.sendto(b"x", srv.getsockname())
+            cli.recvfrom(64)
+            rtt[i] = time.perf_counter() - t
+        cli.sendto(b"q", srv.getsockname())
+    finally:
+        echo.join(2.0)
+        if echo.is_alive():
+            echo.terminate()
+        srv.close()
+        cli.close()
+    out[f"udp_round_trip_after_idle_{gap}s"] = summary(rtt, 1e3, "ms")
+    return out
+
+
+def run(*, options: BenchOptions) -> dict:
+    """Return the section's results (the options do not concern it)."""
+    return bench_machine()

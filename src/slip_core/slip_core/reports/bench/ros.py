@@ -1,0 +1,193 @@
+"""Section ros: real-time runs over ROS 2 against the transport floor measured in the same invocation."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from ...artifacts.files import default_models_dir
+from ...physics.params import PAPER_2D
+from .controller import bench_controller
+from .machine import bench_machine
+from .options import BenchOptions
+from .timing import after_idle, summary
+
+
+def _cpu_seconds(pid: int) -> float:
+    """Return user + system CPU time (s) used so far by process pid (Linux /proc)."""
+    import os
+
+    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+#: The real-time runs of the ros section: key, controller, model, controller parameters, record.
+#: The first five are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
+#: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording; the
+#: simulator's command window (at the earliest recent answer, the default, vs at the apex) and the exact search
+#: on two threads (the default) vs one, with nlqr-exact.
+ROS_RUNS = (
+    ("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
+    ("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "busy_poll", "answer": "worker"}, True),
+    ("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True},
+     True),
+    ("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}, True),
+    ("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, False),
+    ("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}, True),
+    ("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-exact/window-at-apex/record", "nlqr-exact", "2d", {"spin": "busy_poll"}, True),
+    ("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}, True),
+    ("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}, True))
+
+
+#: Simulator parameters of the runs that A/B a simulator setting against its default.
+SIM_OVERRIDES = {"nlqr-exact/window-at-apex/record": {"command_window": "apex"}}
+
+
+def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ()) -> dict:
+    """Return real-time end-to-end latency over ROS 2 for nlqr-p2 and nlqr-exact, the transport floor,
+    recording on vs off, and SingleThreaded vs Events executor (separate processes, real DDS)."""
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    from ...io.launcher import find_executable, ros_args, run_demo
+
+    models = default_models_dir()
+    tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
+    out: dict = {"steps_per_run": steps, "real_time_factor": rtf}
+    out["machine_floor"] = bench_machine()  # the same floor without ROS, in the same run
+    # transport floor: ping-pong between two processes, back to back and with the idle gaps of a gait,
+    # with the pong spun by the SingleThreadedExecutor and by rclpy's EventsExecutor
+    for ex, busy, configs in (("single", False, (("transport_round_trip", 1000, 0.0),
+                                                 ("transport_round_trip_after_idle_0.3s", 100, 0.3))),
+                              ("single", True, (("transport_round_trip_after_idle_0.3s_busy_poll", 100, 0.3),)),
+                              ("events", False, (("transport_round_trip_events_executor", 200, 0.0),))):
+        pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"),
+                                 *ros_args({"mode": "pong", "executor": ex, "busy": busy})],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            for key, count, period in configs:
+                rtt_file = os.path.join(tmp, f"rtt_{ex}_{busy}_{count}.json")
+                cpu0, t0 = _cpu_seconds(pong.pid), time.monotonic()
+                subprocess.run([find_executable("slip_bringup", "slip_ping"),
+                                *ros_args({"mode": "ping", "count": count, "out": rtt_file, "period": period,
+                                           "busy": busy})],
+                               check=True, timeout=600, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                pong_cpu = (_cpu_seconds(pong.pid) - cpu0) / (time.monotonic() - t0)
+                with open(rtt_file) as fh:
+                    raw = json.load(fh)
+                answered = np.array([v for v in raw if v is not None])
+                out[key] = summary(answered, 1e3, "ms") if answered.size else {}
+                out[key + "_delivery"] = {"sent": len(raw), "answered": int(answered.size),
+                                          "pong_cpu_share": round(pong_cpu, 3)}
+        finally:
+            pong.kill()  # the EventsExecutor pong does not react to SIGTERM
+            pong.wait()
+    out["machine"] = _floor_verdict(out)
+    runs = ROS_RUNS if not wanted else tuple(r for r in ROS_RUNS if r[0] in wanted or r[1] in wanted)
+    for key, ctl, model, ctl_params, rec in runs:
+        opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": ctl, "model": model, "steps": steps,
+                "initial_vx": 2.5 if model == "2d" else 8.2215, "initial_z": 1.075 if model == "2d" else 0.886,
+                "models_dir": models, "record": rec, "bags_dir": os.path.join(tmp, "bags"),
+                "run_dir": os.path.join(tmp, key.replace("/", "_")), "real_time_factor": rtf, "timeout": 7200.0,
+                "controller_params": dict(ctl_params),
+                "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
+                               "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **SIM_OVERRIDES.get(key, {})}}
+        freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
+        probe = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", freezes_file])
+        try:
+            s = run_demo(opts, progress=True)
+        finally:
+            probe.terminate()
+            probe.wait(timeout=30)
+        row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
+                                 "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
+                                 "timer_lateness_max_ms", "transport_margin_ms")}
+        row["stages_ms"] = s.get("stages", {})
+        row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
+        row["during_the_run"] = _misses_against_freezes(s.get("bag"), freezes_file)
+        out[key] = row
+    # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
+    # and against the same solve after the gait's idle gap (what the machine alone does to it)
+    bench_solve = bench_controller(repeat=300)
+    idle = {name: _solve_after_idle(name, models) for name in sorted({r[1] for r in runs if r[2] == "2d"})}
+    out["solve_after_idle_0.3s"] = idle
+    rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
+    for key, ctl, model, ctl_params, _ in runs:
+        row = out[key]
+        threads = int(ctl_params.get("solver_threads", 2))
+        bench_key = "nlqr-exact/2-threads" if ctl == "nlqr-exact" and threads == 2 else ctl
+        b = bench_solve.get(bench_key, {}).get("p50") if model == "2d" else None
+        if b and row.get("in_node_solve_p50_ms"):
+            row["in_node_over_bench_solve_p50"] = row["in_node_solve_p50_ms"] / b
+            row["in_node_over_solve_after_idle_p50"] = row["in_node_solve_p50_ms"] / idle[ctl]["after_idle"]["p50"]
+        if rtt_idle and row.get("latency_p99_ms"):
+            row["latency_p99_over_idle_round_trip_p99"] = row["latency_p99_ms"] / rtt_idle
+    if "nlqr-p2/busy_poll/record" in out and "nlqr-p2/busy_poll/no-record" in out:
+        out["recording_latency_p99_delta_ms"] = (out["nlqr-p2/busy_poll/record"]["latency_p99_ms"]
+                                                 - out["nlqr-p2/busy_poll/no-record"]["latency_p99_ms"])
+    out["targets"] = {"latency_p99_ms": {"nlqr-p2": 2.0, "nlqr-nn": 2.0, "deadbeat": 2.0, "nlqr-exact": 15.0},
+                      "in_node_over_bench_solve_p50": 1.5, "nlqr-p2 latency_p99_over_idle_round_trip_p99": 3.0,
+                      "controller_misses": 0}
+    return out
+
+
+def _solve_after_idle(name: str, models: str, n: int = 40, gap: float = 0.3) -> dict:
+    """Return a controller's solve times (ms) back to back and after ``gap`` s of sleep, on the paper's conditions."""
+    from ...control.factory import make_controller
+    from ..evaluation import initial_conditions
+
+    ctl = make_controller(name, models, PAPER_2D)
+    ics = initial_conditions()
+    states = iter([np.array(ics[i % len(ics)]) for i in range(3 * n + 10)])
+    hot, cold = after_idle(lambda: ctl.solve(next(states), 0.14), n, gap)
+    return {"back_to_back": summary(hot, 1e3, "ms"), "after_idle": summary(cold, 1e3, "ms"),
+            "slowdown_p50": float(np.median(cold) / np.median(hot))}
+
+
+def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
+    """Return the freeze probe's view of a run and whose each deadline miss was (the machine's or the stack's)."""
+    from ...io.bags import read_bag
+    from ...runtime.latency import time_to_seconds
+    from ...runtime.topics import APEX_STATE, STEP_OUTCOME, absolute
+    from ..freeze_probe import FREEZE_THRESHOLD, attribute_misses, read_freezes
+
+    try:
+        freezes = read_freezes(freezes_file)
+    except (OSError, ValueError, KeyError) as e:  # the probe died: say so, keep the run's figures
+        return {"probe": f"no probe output ({type(e).__name__}: {e})"}
+    out = {"probe_freezes": len(freezes), "probe_freeze_max_ms": max(((f.end - f.start) * 1e3 for f in freezes),
+                                                                     default=0.0),
+           "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
+    if bag:
+        msgs = read_bag(bag).messages
+        apexes = {int(a.step): a for a in msgs.get(absolute(APEX_STATE), [])}
+        missed = [int(o.step) for o in msgs.get(absolute(STEP_OUTCOME), []) if o.deadline_missed]
+        # a missed step's outcome carries no stamps: its window is the apex's, physical time to deadline
+        windows = [(time_to_seconds(apexes[k].apex_time), time_to_seconds(apexes[k].deadline)) for k in missed
+                   if k in apexes]
+        out["misses"] = attribute_misses(windows, freezes)
+        out["missed_steps"] = missed
+    return out
+
+
+def _floor_verdict(out: dict) -> dict:
+    """Return whether the machine was quiet in this invocation, from the floor it measured."""
+    m = out.get("machine_floor", {})
+    freeze = m.get("freeze_max_ms", 0.0)
+    quiet = freeze < 5.0
+    return {"quiet": quiet, "freeze_max_ms": freeze,
+            "verdict": "quiet: the targets apply as stated" if quiet else
+            f"freezing (busy loop saw a {freeze:.0f} ms freeze): judge the latencies as ratios to the floor"}
+
+
+def run(*, options: BenchOptions) -> dict:
+    """Return the section's results for the options' steps, real-time factor and runs."""
+    return bench_ros(options.ros_steps, options.ros_real_time_factor, options.ros_runs)

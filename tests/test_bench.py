@@ -1,0 +1,39 @@
+"""`slip bench` as a package: one registry of sections, typed options, and a section run end to end from the CLI."""
+
+import json
+import subprocess
+import sys
+from argparse import Namespace
+
+from slip_core.cli.main import build_parser
+from slip_core.reports.bench import SECTIONS, BenchOptions
+
+
+def _slip(*args):
+    return subprocess.run([sys.executable, "-m", "slip_core", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_every_registered_section_is_named_in_the_help_and_runs_with_typed_options():
+    bench = build_parser()._subparsers._group_actions[0].choices["bench"]
+    only = next(a for a in bench._actions if a.dest == "only").help
+    assert all(name in only for name in SECTIONS)
+    assert {n for n, s in SECTIONS.items() if s.starts_ros} == {"ros", "recording", "startup", "soak"}
+    args = bench.parse_args(["--ros-steps", "300", "--ros-runs", "nlqr-p2,deadbeat", "--startup-runs", "2"])
+    opts = BenchOptions.from_args(Namespace(**vars(args)))
+    assert opts == BenchOptions(ros_steps=300, ros_runs=("nlqr-p2", "deadbeat"), startup_runs=2)
+
+
+def test_an_unknown_section_is_one_line_naming_the_known_ones():
+    r = _slip("bench", "--only", "nope")
+    assert r.returncode != 0 and "unknown bench section(s) ['nope']; known:" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_surrogate_section_gives_ordered_percentiles_per_model():
+    r = _slip("bench", "--only", "surrogate", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(r.stdout)["surrogate"]
+    for name in ("p2", "gp", "nn"):
+        for kind in ("per_point_batch64", "single_call"):
+            t = res[f"{name}_{kind}"]
+            assert 0 < t["p50"] <= t["p90"] <= t["p99"] <= t["max"] and t["unit"] == "us"
