@@ -15,7 +15,7 @@ from .formatting import format_section
 from .options import BenchOptions
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Section:
     """One bench section: its name, what it times, whether it starts ROS 2 processes, and how to run it."""
 
@@ -27,16 +27,26 @@ class Section:
 
 #: Every section of ``slip bench``, in the order they run by default.
 SECTIONS: dict[str, Section] = {s.name: s for s in (
-    Section("step", "one exact step, the 1080-point dataset, the solve_ivp baseline", False, step.run),
-    Section("surrogate", "prediction time of each surrogate", False, surrogate.run),
-    Section("controller", "every controller's solve, with same-run baselines", False, controller.run),
-    Section("deadbeat3d", "the 3D law, controller and Newton continuation", False, deadbeat3d.run),
-    Section("machine", "the machine's real-time floor without ROS", False, machine.run),
-    Section("sweep", "the sweep engine's throughput and scaling", False, sweep.run),
-    Section("ros", "real-time runs over ROS 2 against the transport floor", True, ros.run),
-    Section("recording", "the recorder's effect on latency", True, recording.run),
-    Section("startup", "the controller node's time to ready and import closure", True, startup.run),
-    Section("soak", "a long recorded run: memory, CPU and bag bytes per step", True, soak.run),
+    Section(name="step", starts_ros=False, run=step.run,
+            description="one exact step, the 1080-point dataset, the solve_ivp baseline"),
+    Section(name="surrogate", starts_ros=False, run=surrogate.run,
+            description="prediction time of each surrogate"),
+    Section(name="controller", starts_ros=False, run=controller.run,
+            description="every controller's solve, with same-run baselines"),
+    Section(name="deadbeat3d", starts_ros=False, run=deadbeat3d.run,
+            description="the 3D law, controller and Newton continuation"),
+    Section(name="machine", starts_ros=False, run=machine.run,
+            description="the machine's real-time floor without ROS"),
+    Section(name="sweep", starts_ros=False, run=sweep.run,
+            description="the sweep engine's throughput and scaling"),
+    Section(name="ros", starts_ros=True, run=ros.run,
+            description="real-time runs over ROS 2 against the transport floor"),
+    Section(name="recording", starts_ros=True, run=recording.run,
+            description="the recorder's effect on latency"),
+    Section(name="startup", starts_ros=True, run=startup.run,
+            description="the controller node's time to ready and import closure"),
+    Section(name="soak", starts_ros=True, run=soak.run,
+            description="a long recorded run: memory, CPU and bag bytes per step"),
 )}
 
 

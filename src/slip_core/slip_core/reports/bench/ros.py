@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,29 +25,37 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-#: The real-time runs of the ros section: key, controller, model, controller parameters, record.
+class RosRun(NamedTuple):
+    """One real-time run of the ros section: its key, the controller and model, node parameters, recorded or not."""
+
+    key: str
+    controller: str
+    model: str
+    controller_params: dict
+    record: bool = True
+    sim_params: dict = {}  # the simulator's, where a run A/Bs a simulator setting against its default
+
+
+#: The real-time runs of the ros section.
 #: The first five are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
 #: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording; the
 #: simulator's command window (at the earliest recent answer, the default, vs at the apex) and the exact search
 #: on two threads (the default) vs one, with nlqr-exact.
 ROS_RUNS = (
-    ("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, True),
-    ("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}, True),
-    ("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "busy_poll", "answer": "worker"}, True),
-    ("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True},
-     True),
-    ("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}, True),
-    ("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, False),
-    ("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}, True),
-    ("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}, True),
-    ("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}, True),
-    ("nlqr-exact/window-at-apex/record", "nlqr-exact", "2d", {"spin": "busy_poll"}, True),
-    ("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}, True),
-    ("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}, True))
-
-
-#: Simulator parameters of the runs that A/B a simulator setting against its default.
-SIM_OVERRIDES = {"nlqr-exact/window-at-apex/record": {"command_window": "apex"}}
+    RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
+    RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
+    RosRun("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "busy_poll", "answer": "worker"}),
+    RosRun("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True}),
+    RosRun("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}),
+    RosRun("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, record=False),
+    RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
+    RosRun("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}),
+    RosRun("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}),
+    RosRun("nlqr-exact/window-at-apex/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
+           sim_params={"command_window": "apex"}),
+    RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
+    RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
+)
 
 
 def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ()) -> dict:
@@ -91,15 +100,15 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
             pong.kill()  # the EventsExecutor pong does not react to SIGTERM
             pong.wait()
     out["machine"] = _floor_verdict(out)
-    runs = ROS_RUNS if not wanted else tuple(r for r in ROS_RUNS if r[0] in wanted or r[1] in wanted)
-    for key, ctl, model, ctl_params, rec in runs:
+    runs = ROS_RUNS if not wanted else tuple(r for r in ROS_RUNS if r.key in wanted or r.controller in wanted)
+    for key, ctl, model, ctl_params, rec, sim_params in runs:
         opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": ctl, "model": model, "steps": steps,
                 "initial_vx": 2.5 if model == "2d" else 8.2215, "initial_z": 1.075 if model == "2d" else 0.886,
                 "models_dir": models, "record": rec, "bags_dir": os.path.join(tmp, "bags"),
                 "run_dir": os.path.join(tmp, key.replace("/", "_")), "real_time_factor": rtf, "timeout": 7200.0,
                 "controller_params": dict(ctl_params),
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
-                               "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **SIM_OVERRIDES.get(key, {})}}
+                               "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **sim_params}}
         freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
         probe = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", freezes_file])
         try:
@@ -117,10 +126,10 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
     # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
     # and against the same solve after the gait's idle gap (what the machine alone does to it)
     bench_solve = bench_controller(repeat=300)
-    idle = {name: _solve_after_idle(name, models) for name in sorted({r[1] for r in runs if r[2] == "2d"})}
+    idle = {name: _solve_after_idle(name, models) for name in sorted({r.controller for r in runs if r.model == "2d"})}
     out["solve_after_idle_0.3s"] = idle
     rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
-    for key, ctl, model, ctl_params, _ in runs:
+    for key, ctl, model, ctl_params, _, _ in runs:
         row = out[key]
         threads = int(ctl_params.get("solver_threads", 2))
         bench_key = "nlqr-exact/2-threads" if ctl == "nlqr-exact" and threads == 2 else ctl
