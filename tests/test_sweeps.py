@@ -293,9 +293,9 @@ def test_domain_sweep_resumes_and_matches_deadbeat_domain(tmp_path):
     assert r2.returncode == 0, r2.stderr
     dd = np.load(json.loads(r2.stdout)["data"])["distance"]
     s = SweepStore.read(out)
-    wave = s.array("domain", "wave").reshape(7, 7)
+    wave = s.array("branch-0", "wave").reshape(7, 7)
     np.testing.assert_array_equal(np.isfinite(dd), wave == 0)
-    np.testing.assert_allclose(dd[wave == 0], s.array("domain", "distance").reshape(7, 7)[wave == 0], rtol=0,
+    np.testing.assert_allclose(dd[wave == 0], s.array("branch-0", "distance").reshape(7, 7)[wave == 0], rtol=0,
                                atol=1e-12)
     r3 = slip("sweep", "domain", "--synergy", "E1", "--axes", "x,y", "--grid", "7x7", "--out", out, "--resume",
               "--json")

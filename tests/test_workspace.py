@@ -152,8 +152,9 @@ def test_bootstrap_repairs_broken_venv_marker(tmp_path):
     assert not (ws / ".venv.partial").exists()
 
 
-def test_scipy_stats_is_imported_only_in_learning():
-    """import-linter can forbid only top-level external packages, so scipy.stats is checked here, on the source."""
+def test_scipy_stats_is_imported_only_in_the_offline_layers():
+    """import-linter can forbid only top-level external packages, so scipy.stats (Sobol designs) is checked here,
+    on the source: only learning and sweeps, never the run-time path, may import it."""
     import ast
 
     pkg = os.path.join(ROOT, "src", "slip_core", "slip_core")
@@ -161,7 +162,7 @@ def test_scipy_stats_is_imported_only_in_learning():
     for d, _, files in os.walk(pkg):
         for f in files:
             path = os.path.join(d, f)
-            if not f.endswith(".py") or os.path.relpath(path, pkg).startswith("learning"):
+            if not f.endswith(".py") or os.path.relpath(path, pkg).startswith(("learning", "sweeps")):
                 continue
             for node in ast.walk(ast.parse(open(path, encoding="utf-8").read())):
                 names = ([a.name for a in node.names] if isinstance(node, ast.Import) else

@@ -1,6 +1,6 @@
 """A sweep's results on disk: a Zarr store with one chunk per task, resumable.
 
-Layout: one group per part of the sweep (a controller, a synergy), each holding 1-D or N-D arrays
+Layout: one group per part of the sweep (a controller, a branch of a law), each holding 1-D or N-D arrays
 chunked along the first axis exactly as the tasks cut the states, and a ``done`` array (one bool per
 task) written after the task's data.  The root's attributes hold the sweep's spec: its parameters,
 the code version and the model hashes.  Opening an existing store to resume requires the same spec,
