@@ -49,7 +49,7 @@ def cmd_basin(args: argparse.Namespace) -> None:
 
 def cmd_domain(args: argparse.Namespace) -> None:
     """Run or resume an N-D domain sweep of the 3D two-step deadbeat law; --plot writes the 2D slices."""
-    from ..reports.domain import plot_domain_slices
+    from ..reports.domain import plot_branch_figures, plot_domain_slices
     from ..sweeps.domain import DEFAULT_RANGES, DomainSpec, run_domain
     from ..sweeps.store import SweepStore
 
@@ -72,12 +72,13 @@ def cmd_domain(args: argparse.Namespace) -> None:
         raise CliError(f"--grid {args.grid!r}: expected sizes like 31x31x11") from None
     try:
         spec = DomainSpec(args.synergy, args.criteria, axes, tuple(ranges.get(a, (0.0, 0.0)) for a in axes), grid,
-                          chunk=args.chunk)
+                          chunk=args.chunk, branches=args.branches)
     except ValueError as e:
         raise CliError(str(e)) from None
     doc = run_domain(spec, args.out, engine=engine_from(args), resume=args.resume, progress=not args.json)
     if args.plot:
-        doc["plots"] = plot_domain_slices(SweepStore.read(args.out), args.plot)
+        store = SweepStore.read(args.out)
+        doc["plots"] = plot_domain_slices(store, args.plot) + plot_branch_figures(store, args.plot)
 
     def text(d):
         r = d["run"]
@@ -86,8 +87,57 @@ def cmd_domain(args: argparse.Namespace) -> None:
                  f"  {d['from_reference']} by continuation from the reference, {d['from_neighbours']} more from solved "
                  f"neighbours in {d['waves']} waves ({r['edges_tried']} edges tried, {r['seconds']:.1f} s, "
                  f"{r['store']})"]
+        if len(d["branches"]) > 1:
+            for b in d["branches"]:
+                lines.append(f"  branch {b['branch']}: {b['in_domain']} points, largest first-step distance "
+                             f"{b['max_distance']}" + (f" (seeded at {b['seed']})" if b.get("seed") else ""))
+            lines.append(f"  {d['in_any_branch']} points in some branch, {d['in_several_branches']} in several "
+                         "(there the law is not unique)")
         if d.get("plots"):
             lines.append("wrote " + ", ".join(d["plots"]))
+        return "\n".join(lines)
+
+    emit(args, doc, text)
+
+
+def cmd_branches(args: argparse.Namespace) -> None:
+    """Find every two-step deadbeat solution at one apex by a seeded multi-start; print them and the evidence."""
+    import numpy as np
+
+    from ..control.deadbeat3d import STATE_NAMES, Deadbeat3D
+    from ..sweeps.branches import BranchSearch, find_branches
+
+    try:
+        spec = BranchSearch(synergy=args.synergy, criteria=args.criteria, samples_log2=args.samples_log2,
+                            starts=args.starts, seed=args.seed)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    dx = np.zeros(5)
+    for item in args.perturb or []:
+        name, _, val = item.partition("=")
+        if name not in STATE_NAMES:
+            raise CliError(f"--perturb {item!r}: expected NAME=VALUE with NAME one of {', '.join(STATE_NAMES)}")
+        try:
+            dx[STATE_NAMES.index(name)] = float(val)
+        except ValueError:
+            raise CliError(f"--perturb {item!r}: expected a number after '='") from None
+    doc = find_branches(spec, x0=Deadbeat3D().x_star + dx, engine=engine_from(args), progress=not args.json)
+
+    def text(d):
+        e = d["evidence"]
+        lines = [f"{d['distinct_solutions']} distinct solution(s) of {args.synergy} ({args.criteria}) at the apex "
+                 f"{np.round(d['search']['apex'], 4).tolist()}: {e['converged']} of {e['polished']} polished starts "
+                 f"converged ({e['design_points']} design points, {100 * e['feasible_share']:.2f} % feasible, "
+                 f"{d['seconds']:.0f} s)"]
+        for b in d["branches"]:
+            sch = np.asarray(b["schedule"])
+            local = " (local)" if b["local"] else ""
+            lines.append(f"  branch {b['branch']}{local}: {b['starts']} starts, 2-norm after "
+                         f"step 1 {b['distance_after_first_step']:.4g}, residual {b['residual']:.1e}; theta "
+                         f"{np.round(sch[:, 0], 4).tolist()} rad, phi {np.round(sch[:, 1], 4).tolist()} rad, "
+                         f"k_d {np.round(sch[:, 3]).tolist()} N/m")
+        lines.append(f"  best residuals of the starts that did not converge: "
+                     f"{[round(r, 4) for r in e['best_unconverged_residuals']]}")
         return "\n".join(lines)
 
     emit(args, doc, text)
@@ -125,9 +175,25 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="an axis's perturbation range (m or m/s); defaults x=-1:1 y=-0.6:0.6 vx=-0.5:0.5 "
                         "vy=-0.5:0.5 z=-0.03:0.1")
     d.add_argument("--chunk", type=int, default=64, help="points per task")
+    d.add_argument("--branches", choices=("local", "all"), default="local",
+                   help="local: the branch of the reference schedule (default); all: also every other branch a "
+                        "multi-start finds at the reference or at a branch's boundary (the other sheet of a fold)")
     d.add_argument("--out", default="out/domain.zarr", help="the Zarr store of the results")
     d.add_argument("--resume", action="store_true", help="compute only what is missing from --out")
     d.add_argument("--plot", metavar="DIR", help="write one PNG per pair of axes into DIR")
     add_engine_options(d)
     add_json_option(d)
     d.set_defaults(fn=cmd_domain)
+
+    m = ss.add_parser("branches", help="every two-step deadbeat solution at one apex (a seeded multi-start)")
+    m.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1", help="the law's synergies (default E1)")
+    m.add_argument("--criteria", choices=("trajectory", "path"), default="trajectory",
+                   help="what is corrected (default trajectory)")
+    m.add_argument("--perturb", action="append", metavar="NAME=VALUE",
+                   help="perturb the reference apex, e.g. y=0.15 (m or m/s; default: the reference itself)")
+    m.add_argument("--samples-log2", type=int, default=17, help="the Sobol design has 2**N schedules (default 17)")
+    m.add_argument("--starts", type=int, default=512, help="lowest-residual feasible schedules polished (default 512)")
+    m.add_argument("--seed", type=int, default=0, help="seed of the scrambled Sobol design (default 0)")
+    add_engine_options(m)
+    add_json_option(m)
+    m.set_defaults(fn=cmd_branches)

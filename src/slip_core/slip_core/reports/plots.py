@@ -174,3 +174,80 @@ def plot_latency_breakdown(bd: dict, path: str) -> str:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+#: Shades per branch: the local branch in the paper's greens, the others in blues, purples, oranges.
+BRANCH_COLOURS = (("#66ff33", "#0b3d0b"), ("#7fd4ff", "#08306b"), ("#e0b3ff", "#3f007d"), ("#ffd27f", "#7f2704"))
+
+
+def _draw_two_steps(ax_top, ax_side, legs: list, label: str | None = None) -> None:
+    """Draw two steps' trajectories (flight blue, stance red, apexes blue circles, feet red asterisks)."""
+    for tr in legs:
+        p, ph = tr.position, tr.phase
+        for flight in (True, False):
+            m = (ph == 0) | (ph == 3) if flight else (ph == 1) | (ph == 2)
+            if m.any():
+                colour = "tab:blue" if flight else "tab:red"
+                ax_top.plot(p[m, 0], p[m, 1], ".", ms=1.2, color=colour)
+                if ax_side is not None:
+                    ax_side.plot(p[m, 0], p[m, 2], ".", ms=1.2, color=colour)
+        ax_top.plot(*tr.result.foot, "r*", ms=7)
+        for ax in (ax_top, ax_side):
+            if ax is not None:
+                ax.plot(p[0, 0], p[0, 1] if ax is ax_top else p[0, 2], "o", mfc="none", mec="tab:blue", ms=5)
+    last = legs[-1].position[-1]
+    ax_top.plot(last[0], last[1], "o", mfc="none", mec="tab:blue", ms=5, label=label)
+    if ax_side is not None:
+        ax_side.plot(last[0], last[2], "o", mfc="none", mec="tab:blue", ms=5)
+
+
+def plot_branches_slice(res: dict, path: str) -> str:
+    """Write Fig. 7 as the paper draws it: one shade per branch over the (x, y) slice, the overlap outlined,
+    and (right) five two-step trajectories from selected initial perturbations; return path."""
+    fig, (ax, at) = plt.subplots(1, 2, figsize=(15, 5.8), gridspec_kw={"width_ratios": [1.1, 1]})
+    x, y = res["x"], res["y"]
+    dmax = max((float(np.nanmax(d)) for d in res["distances"] if np.isfinite(d).any()), default=1.0)
+    for k in reversed(range(len(res["distances"]))):  # the local branch on top: the tongue occludes the rest
+        if not np.isfinite(res["distances"][k]).any():
+            continue
+        d = np.ma.masked_invalid(res["distances"][k].T)
+        cmap = LinearSegmentedColormap.from_list(f"branch{k}", BRANCH_COLOURS[k % len(BRANCH_COLOURS)])
+        im = ax.pcolormesh(x, y, d, cmap=cmap, shading="nearest", vmin=0.0, vmax=dmax)
+        fig.colorbar(im, ax=ax, pad=0.01, fraction=0.04,
+                     label=f"branch {k}{' (local)' if k == 0 else ''}: 2-norm after step 1")
+    if res.get("overlap") is not None and res["overlap"].any():
+        ax.contour(x, y, res["overlap"].T.astype(float), levels=[0.5], colors="k", linewidths=1.2)
+        ax.contourf(x, y, res["overlap"].T.astype(float), levels=[0.5, 1.5], colors="none", hatches=["///"])
+    ax.plot(0, 0, "k*", ms=12)
+    ax.set_xlabel("initial in-line perturbation x (m)")
+    ax.set_ylabel("initial lateral perturbation y (m)")
+    ax.set_title(f"two-step deadbeat law, synergies {res['synergy']}: one shade per branch\n"
+                 "hatched: several branches (the law is not unique); white: no law", fontsize=9)
+    for legs in res.get("trajectories", []):
+        _draw_two_steps(at, None, legs)
+    at.set_xlabel("x (m)")
+    at.set_ylabel("y (m)")
+    at.set_title("five corrections (blue: flight, red: stance, circles: apexes, *: feet)", fontsize=9)
+    at.set_aspect("equal", adjustable="datalim")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_two_maneuvers(res: dict, path: str) -> str:
+    """Write Fig. 8(b)/(c): two corrections of one initial apex, from two branches, top and side views."""
+    n = len(res["maneuvers"])
+    fig, axes = plt.subplots(2, n, figsize=(6.5 * n, 6.5), squeeze=False, sharex="col")
+    for j, m in enumerate(res["maneuvers"]):
+        _draw_two_steps(axes[0, j], axes[1, j], m["legs"])
+        axes[0, j].set_title(f"({'bc'[j] if j < 2 else j}) branch {m['branch']}: {m['caption']}\n"
+                             f"2-norm after step 1 {m['distance']:.3f}", fontsize=9)
+        axes[0, j].set_ylabel("y (m)")
+        axes[1, j].set_ylabel("z (m)")
+        axes[1, j].set_xlabel("x (m)")
+    fig.suptitle(f"two maneuvers from the same initial apex (perturbation {res['perturbation']})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

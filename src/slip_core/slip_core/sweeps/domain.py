@@ -9,11 +9,14 @@ once.  Waves run until no edge is left, so the sweep reaches solutions connected
 through the grid even where the straight segment fails.  A wave's results are written when the
 wave is complete: a kill loses at most the running wave, and a resumed sweep gives the same result.
 
-Each *branch* is continued on its own: a branch is a solution at the reference apex (its two-step
-schedule), the local one being the reference schedule itself, and every continuation of that branch
-starts from it.  ``branches`` holds their schedules (``sweeps.branches`` finds them by multi-start);
-the store has one part per branch (``branch-0`` is the local one), so a point belongs to every branch
-whose continuation reaches it.
+Each *branch* is continued on its own, into its own store part (``branch-0`` is the local one, the
+reference schedule's).  With ``branches="all"`` the sweep also looks for the others: a multi-start of
+the Newton solve at the reference apex (``sweeps.branches``), and at every boundary point of a branch a
+local multi-start around its schedule, which finds the other sheet of a fold.  Each new solution seeds
+a branch (its apex and schedule, kept in the store so a resumed sweep continues the same branches),
+continued from the seed along the straight segment to every grid point, then by the mesh exploration.
+A point belongs to every branch whose continuation reaches it with a schedule of its own: where a
+continuation lands on another branch's solution, the point stays that branch's only.
 """
 
 from __future__ import annotations
@@ -50,8 +53,9 @@ class DomainSpec:
     ranges: tuple[tuple[float, float], ...]
     grid: tuple[int, ...]
     chunk: int = DEFAULT_CHUNK
-    #: each branch's schedule at the reference apex (8 numbers: two steps of theta, phi, k_c, k_d); () = local only
-    branches: tuple[tuple[float, ...], ...] = ()
+    branches: str = "local"  # 'local': the branch of the reference schedule; 'all': every branch found
+    search_log2: int = 15  # branches='all': the reference multi-start scans 2**search_log2 schedules ...
+    search_starts: int = 128  # ... and polishes this many
 
     def __post_init__(self) -> None:
         if (self.synergy, self.criteria) not in SYNERGIES:
@@ -70,13 +74,8 @@ class DomainSpec:
                 raise ValueError(f"--range {a}={lo:g}:{hi:g}: expected lo <= hi within [-{b:g}, {b:g}]")
         if not 1 <= self.chunk <= 100_000:
             raise ValueError("--chunk must be in 1..100000")
-        if any(len(b) != 8 or not all(math.isfinite(v) for v in b) for b in self.branches):
-            raise ValueError("each branch is a two-step schedule of 8 finite numbers")
-
-    @property
-    def n_branches(self) -> int:
-        """Return how many branches are continued (1: the local one)."""
-        return max(1, len(self.branches))
+        if self.branches not in ("local", "all"):
+            raise ValueError(f"--branches {self.branches!r}: expected local or all")
 
     @property
     def n_points(self) -> int:
@@ -99,7 +98,6 @@ class DomainSpec:
         """Return the spec as plain JSON types."""
         d = asdict(self)
         d["axes"], d["ranges"], d["grid"] = list(self.axes), [list(r) for r in self.ranges], list(self.grid)
-        d["branches"] = [list(b) for b in self.branches]
         return d
 
 
@@ -124,11 +122,19 @@ def _solver() -> Deadbeat3D:
     return worker_cached("deadbeat3d", Deadbeat3D)
 
 
-def _branch_start(spec: DomainSpec, db: Deadbeat3D, branch: int):
-    """Return (apex, schedule) that branch's continuation starts from: the reference apex and its solution there."""
-    if not spec.branches:
-        return None  # the local branch: the reference schedule, as Deadbeat3D.solve starts by default
-    return db.x_star.copy(), np.asarray(spec.branches[branch], dtype=float).reshape(2, 4)
+#: At most this many branches per sweep (the local one included).
+MAX_BRANCHES = 4
+#: Local multi-start at a boundary point: steps along the Jacobian's most singular direction (where the other
+#: sheet of a fold lies), and random starts around the schedule with these spreads (scaled controls).
+BOUNDARY_STEPS = (0.03, 0.06, 0.1, 0.15, 0.2, 0.3)
+BOUNDARY_SPREADS, BOUNDARY_RANDOM = (0.03, 0.1, 0.2), 24
+
+
+def _branch_start(db: Deadbeat3D, seed) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return (apex, schedule) a branch's continuation starts from (None: the reference and its schedule)."""
+    if seed is None:
+        return None  # the local branch: Deadbeat3D.solve starts from the reference by default
+    return db.x_star + np.asarray(seed["perturbation"], dtype=float), np.asarray(seed["schedule"]).reshape(2, 4)
 
 
 def _solve(spec: DomainSpec, db: Deadbeat3D, x0: np.ndarray, start=None) -> tuple[bool, float, np.ndarray]:
@@ -139,10 +145,10 @@ def _solve(spec: DomainSpec, db: Deadbeat3D, x0: np.ndarray, start=None) -> tupl
     return False, math.nan, np.full(8, math.nan)
 
 
-def reference_chunk(spec: DomainSpec, i: int, branch: int = 0) -> dict[str, np.ndarray]:
-    """Return wave 0's arrays for task i of a branch: every point continued from the reference apex, in a worker."""
+def reference_chunk(spec: DomainSpec, i: int, seed: dict | None = None) -> dict[str, np.ndarray]:
+    """Return wave 0's arrays for task i of a branch: every point continued from its seed (default the reference)."""
     db = _solver()
-    start = _branch_start(spec, db, branch)
+    start = _branch_start(db, seed)
     a, b = i * spec.chunk, min(spec.n_points, (i + 1) * spec.chunk)
     d = spec.perturbations(np.arange(a, b))
     out = {"solved": np.zeros(b - a, bool), "distance": np.full(b - a, math.nan),
@@ -195,6 +201,37 @@ def frontier(spec: DomainSpec, solved: np.ndarray, tried: np.ndarray, wave: np.n
     return {p: [(q, d) for _, d, q in sorted(v)] for p, v in sorted(out.items())}
 
 
+def boundary_chunk(spec: DomainSpec, items: list) -> list[tuple[int, list[list[float]]]]:
+    """Return (point, [schedules (8,) of other solutions]) per item (point, its branch's schedule), in a worker.
+
+    A local multi-start: Levenberg-Marquardt from steps along the most singular direction of the residual's
+    Jacobian (near a fold the other sheet lies along it) and from seeded random perturbations of the
+    schedule (seed = the point's index, so the answer does not depend on the worker).
+    """
+    from .branches import levenberg_marquardt
+
+    db = _solver()
+    pb = db.problem(spec.synergy, spec.criteria, 0)
+    out = []
+    for p, sch in items:
+        x0 = db.x_star + spec.perturbations(np.array([p]))[0]
+        v_own = pb.free_of(np.asarray(sch))
+        rng = np.random.default_rng(p)
+        _, jac = pb.residual_jac(x0, v_own)
+        weak = np.linalg.svd(jac)[2][-1] if jac is not None else np.zeros_like(v_own)
+        starts = [v_own + sign * a * weak for a in BOUNDARY_STEPS for sign in (1.0, -1.0)]
+        starts += [v_own + rng.normal(0.0, BOUNDARY_SPREADS[i % len(BOUNDARY_SPREADS)], v_own.size)
+                   for i in range(BOUNDARY_RANDOM)]
+        found: list[np.ndarray] = []
+        for start in starts:
+            v, res, _it = levenberg_marquardt(pb, x0, start, 100, db.tol)
+            if res <= db.tol and np.max(np.abs(v - v_own)) > 1e-4 and all(np.max(np.abs(v - f)) > 1e-4
+                                                                          for f in found):
+                found.append(v)
+        out.append((int(p), [pb.to_schedule(v).ravel().tolist() for v in found]))
+    return out
+
+
 def run_domain(spec: DomainSpec, out: str, engine: Engine | None = None, resume: bool = False,
                progress: bool = True) -> dict:
     """Run (or resume) the domain sweep of every branch into the Zarr store ``out``; return its summary."""
@@ -202,23 +239,117 @@ def run_domain(spec: DomainSpec, out: str, engine: Engine | None = None, resume:
            "model": "3d"}
     engine = engine or Engine()
     t0 = time.perf_counter()
-    parts = [branch_part(k) for k in range(spec.n_branches)]
     edges, wave0 = 0, 0
     with engine.session():  # the cluster is reached (and its code checked) before the store is touched
-        store = SweepStore.open(out, doc, parts, domain_arrays(spec), resume=resume)
-        for k, part in enumerate(parts):
+        store = SweepStore.open(out, doc, [branch_part(0)], domain_arrays(spec), resume=resume)
+        seeds = [None] + list(store.group.attrs.get("branch_seeds", []))
+        if spec.branches == "all" and "reference_search" not in store.group.attrs:
+            seeds += _reference_seeds(spec, engine, progress)
+            store.group.attrs["reference_search"] = True
+            store.group.attrs["branch_seeds"] = seeds[1:]
+        k = 0
+        while k < len(seeds):
+            part = branch_part(k)
+            if part not in store.parts():
+                store.add_part(part, domain_arrays(spec))
             todo = store.missing(part)
             wave0 += len(todo)
-            label = f"domain, branch {k}, wave" if spec.n_branches > 1 else "domain, wave"
-            engine.run(reference_chunk, [(i, k) for i in todo], context=spec,
+            label = f"domain, branch {k}, wave" if spec.branches == "all" else "domain, wave"
+            engine.run(reference_chunk, [(i, seeds[k]) for i in todo], context=spec,
                        sizes=[store.bounds(i)[1] - store.bounds(i)[0] for i in todo], desc=f"{label} 0",
                        unit="point", progress=progress,
                        on_done=lambda j, v, part=part, todo=todo: store.write(part, todo[j], v))
             edges += _explore(spec, store, part, engine, label, progress)
+            _keep_own_solutions(store, k)
+            key = f"boundary_searched:{part}"
+            if spec.branches == "all" and not store.group.attrs.get(key) and len(seeds) < MAX_BRANCHES:
+                new = _boundary_seeds(spec, store, k, engine, progress)
+                seeds += new[: MAX_BRANCHES - len(seeds)]
+                store.group.attrs["branch_seeds"] = seeds[1:]
+                store.group.attrs[key] = True
+            k += 1
     summary = summarise_domain(store)
     summary["run"] = {"seconds": time.perf_counter() - t0, "wave0_tasks_run": wave0, "edges_tried": edges,
                       "store": out}
     return summary
+
+
+def _reference_seeds(spec: DomainSpec, engine: Engine, progress: bool) -> list[dict]:
+    """Return a seed per non-local solution at the reference apex (multi-start; the E1/E2/G trajectory laws)."""
+    from .branches import BranchSearch, find_branches
+
+    try:
+        search = BranchSearch(synergy=spec.synergy, criteria=spec.criteria, samples_log2=spec.search_log2,
+                              starts=spec.search_starts)
+    except ValueError:  # no two-step law under these criteria: no multi-start
+        return []
+    found = find_branches(search, engine=engine, progress=progress)
+    return [{"perturbation": [0.0] * 5, "schedule": list(np.ravel(b["schedule"])), "found": "reference"}
+            for b in found["branches"] if not b["local"]]
+
+
+def _boundary_seeds(spec: DomainSpec, store: SweepStore, k: int, engine: Engine, progress: bool) -> list[dict]:
+    """Return a seed per solution of another sheet found at the boundary points of branch k (one per point)."""
+    solved = store.array(branch_part(k), "solved")
+    sch = store.array(branch_part(k), "schedule")
+    grid = np.asarray(spec.grid)
+    sub = np.stack(np.unravel_index(np.arange(spec.n_points), spec.grid), axis=1)
+    boundary = []
+    for p in np.flatnonzero(solved):
+        for a in range(len(grid)):
+            for d in (-1, 1):
+                q = sub[p].copy()
+                q[a] += d
+                if 0 <= q[a] < grid[a] and not solved[np.ravel_multi_index(q, spec.grid)]:
+                    boundary.append(int(p))
+                    break
+            else:
+                continue
+            break
+    items = [(p, sch[p].tolist()) for p in boundary]
+    chunks = [items[a:a + 8] for a in range(0, len(items), 8)]
+    results: list = [None] * len(chunks)
+    engine.run(boundary_chunk, [(c,) for c in chunks], context=spec, sizes=[len(c) for c in chunks],
+               desc=f"domain, branch {k}, other sheets at its boundary", unit="point", progress=progress,
+               on_done=results.__setitem__)
+    known = [store.array(branch_part(j), "schedule") for j in range(k + 1)]  # what every branch so far has there
+    scale = np.tile([1.0, 1.0, 1e4, 1e4], 2)
+    others = {}
+    for p, found in itertools.chain.from_iterable(results):
+        for f in found:
+            if all(not np.all(np.abs((np.asarray(f) - s[p]) / scale) < 1e-4) for s in known):
+                others.setdefault(p, f)
+    # one seed: the boundary point farthest from the reference along the grid, whose other sheet is then
+    # continued over the whole slice (further seeds come from that branch's own boundary)
+    if not others:
+        return []
+    p = max(sorted(others), key=lambda q: float(np.linalg.norm(spec.perturbations(np.array([q]))[0])))
+    return [{"perturbation": spec.perturbations(np.array([p]))[0].tolist(), "schedule": others[p],
+             "found": f"boundary of branch {k} at grid point {p}"}]
+
+
+def _keep_own_solutions(store: SweepStore, k: int) -> None:
+    """Unmark the points of branch k whose schedule is an earlier branch's there (the same solution)."""
+    if k == 0:
+        return
+    part = branch_part(k)
+    mine = store.array(part, "schedule")
+    wave = store.array(part, "wave")
+    same = np.zeros(wave.size, bool)
+    for j in range(k):
+        theirs = store.array(branch_part(j), "schedule")
+        scale = np.tile([1.0, 1.0, 1e4, 1e4], 2)
+        close = np.all(np.abs((mine - theirs) / scale) < 1e-4, axis=1)
+        same |= close & (wave >= 0)
+    if same.any():
+        g = store.group[part]
+        for name, fill in (("solved", False), ("distance", math.nan), ("wave", -1)):
+            a = store.array(part, name)
+            a[same] = fill
+            g[name][:] = a
+        s = store.array(part, "schedule")
+        s[same] = math.nan
+        g["schedule"][:] = s
 
 
 def _explore(spec: DomainSpec, store: SweepStore, part: str, engine: Engine, label: str, progress: bool) -> int:
@@ -267,6 +398,8 @@ def summarise_domain(store: SweepStore) -> dict:
                     "waves": int(store.group.attrs.get(f"waves_done:{part}", 0)),
                     "max_distance": float(np.nanmax(dist)) if np.isfinite(dist).any() else None})
     per.sort(key=lambda b: b["branch"])
+    for b, seed in zip(per[1:], store.group.attrs.get("branch_seeds", [])):
+        b["seed"] = seed.get("found", "")
     m = np.array(member) if member else np.zeros((0, 0), bool)
     local = per[0] if per else {}
     return {"synergy": spec["synergy"], "criteria": spec["criteria"], "axes": spec["axes"], "grid": spec["grid"],

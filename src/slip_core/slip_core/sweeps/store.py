@@ -76,13 +76,17 @@ class SweepStore:
         g = zarr.open_group(path, mode="w")
         store = cls(g, spec)
         for part in parts:
-            pg = g.create_group(part)
-            for a in arrays:
-                pg.create_array(a.name, shape=(store.n_states, *a.inner), chunks=(store.chunk, *a.inner),
-                                dtype=a.dtype, fill_value=a.fill)
-            pg.create_array("done", shape=(store.n_chunks,), chunks=(1,), dtype="bool", fill_value=False)
+            store.add_part(part, arrays)
         g.attrs["spec"] = spec
         return store
+
+    def add_part(self, part: str, arrays: Sequence[ArraySpec]) -> None:
+        """Add a part (a branch found during the sweep) with its arrays, all at their fill values."""
+        pg = self.group.create_group(part)
+        for a in arrays:
+            pg.create_array(a.name, shape=(self.n_states, *a.inner), chunks=(self.chunk, *a.inner), dtype=a.dtype,
+                            fill_value=a.fill)
+        pg.create_array("done", shape=(self.n_chunks,), chunks=(1,), dtype="bool", fill_value=False)
 
     @classmethod
     def read(cls, path: str) -> SweepStore:
