@@ -1,11 +1,11 @@
-"""Every two-step deadbeat branch: the seeded multi-start finds verified solutions, the same whatever order the
-workers finish in, and finds the other sheet of a fold where one exists; a domain sweep keeps one part per branch."""
+"""Every two-step deadbeat branch: the seeded multi-start finds verified solutions, the same whatever the task
+split, and finds the other sheet of a fold where one exists; a domain sweep keeps one part per branch."""
 
 import numpy as np
 import pytest
 
 from slip_core.control.deadbeat3d import Deadbeat3D
-from slip_core.sweeps.branches import BranchSearch, box_of, design, find_branches, levenberg_marquardt
+from slip_core.sweeps.branches import BranchSearch, box_of, design, find_branches, levenberg_marquardt, scan_chunk
 from slip_core.sweeps.domain import DomainSpec, boundary_chunk, run_domain, summarise_domain
 from slip_core.sweeps.engine import Engine
 
@@ -30,15 +30,19 @@ def test_the_design_is_seeded_and_inside_the_box():
     assert not np.array_equal(design(BranchSearch(samples_log2=8, starts=8, seed=4), pb, 0, 10), a[:10])
 
 
-def test_the_multi_start_gives_verified_solutions_and_the_same_answer_twice(engine):
+def test_the_multi_start_gives_verified_solutions_whatever_the_task_split(engine):
     spec = BranchSearch(synergy="E1", samples_log2=12, starts=48, seed=0, chunk=1024)
     one = find_branches(spec, engine=engine, progress=False)
-    two = find_branches(spec, engine=engine, progress=False)
-    strip = lambda r: {k: v for k, v in r.items() if k != "seconds"}  # noqa: E731
-    assert strip(one) == strip(two)
     assert one["branches"] and one["branches"][0]["local"]  # the reference schedule is among them
     assert all(b["residual"] <= 1e-10 for b in one["branches"])
     assert one["evidence"]["polished"] == 48 and 0 < one["evidence"]["feasible_share"] < 1
+    # the starts polished depend on the seed only: the scan cut into other tasks ranks the same schedules
+    context = (spec, Deadbeat3D().gait, Deadbeat3D().x_star)
+    whole = scan_chunk(context, 0, spec.samples)
+    parts = [scan_chunk(context, a, a + 256) for a in range(0, spec.samples, 256)][::-1]  # finished in reverse
+    idx = np.concatenate([p[0] for p in parts])
+    res = np.concatenate([p[1] for p in parts])
+    np.testing.assert_array_equal(res[np.argsort(idx)], whole[1])
 
 
 def test_next_to_a_fold_the_local_search_finds_the_other_sheet():
