@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -71,7 +72,9 @@ def design(spec: BranchSearch, pb: DeadbeatProblem, a: int, b: int) -> np.ndarra
     if a:
         s.fast_forward(a)
     lo, hi = box_of(pb)
-    return lo + s.random(b - a) * (hi - lo)
+    with warnings.catch_warnings():  # a slice of the 2**n design: its balance is the whole design's, not the slice's
+        warnings.filterwarnings("ignore", message="The balance properties of Sobol", category=UserWarning)
+        return lo + s.random(b - a) * (hi - lo)
 
 
 def scan_chunk(context: tuple, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
