@@ -44,7 +44,7 @@ def plot_domain_slices(store: SweepStore, out_dir: str) -> list[str]:
     spec = store.spec
     axes, grid = spec["axes"], spec["grid"]
     pts = [np.linspace(lo, hi, n) for (lo, hi), n in zip(spec["ranges"], grid)]
-    dist = store.array(branch_part(0), "distance").reshape(grid)  # the local branch (Fig. 7: plot_fig7)
+    dist = store.array(branch_part(0), "distance").reshape(grid)  # the local branch (every branch: plot_branch_figures)
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for a, b in itertools.combinations(range(len(axes)), 2):

@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..control.deadbeat3d import STATE_NAMES, SYNERGIES, Deadbeat3D
+from .branches import BranchSearch, find_branches, levenberg_marquardt
 from .engine import Engine, code_version, worker_cached
 from .store import ArraySpec, SweepStore
 
@@ -122,6 +123,8 @@ def _solver() -> Deadbeat3D:
     return worker_cached("deadbeat3d", Deadbeat3D)
 
 
+#: Units the schedules are compared in: rad for the angles, 1e4 N/m for the stiffnesses.
+SCHEDULE_SCALE = np.tile([1.0, 1.0, 1e4, 1e4], 2)
 #: At most this many branches per sweep (the local one included).
 MAX_BRANCHES = 4
 #: Local multi-start at a boundary point: steps along the Jacobian's most singular direction (where the other
@@ -208,8 +211,6 @@ def boundary_chunk(spec: DomainSpec, items: list) -> list[tuple[int, list[list[f
     Jacobian (near a fold the other sheet lies along it) and from seeded random perturbations of the
     schedule (seed = the point's index, so the answer does not depend on the worker).
     """
-    from .branches import levenberg_marquardt
-
     db = _solver()
     pb = db.problem(spec.synergy, spec.criteria, 0)
     out = []
@@ -276,8 +277,6 @@ def run_domain(spec: DomainSpec, out: str, engine: Engine | None = None, resume:
 
 def _reference_seeds(spec: DomainSpec, engine: Engine, progress: bool) -> list[dict]:
     """Return a seed per non-local solution at the reference apex (multi-start; the E1/E2/G trajectory laws)."""
-    from .branches import BranchSearch, find_branches
-
     try:
         search = BranchSearch(synergy=spec.synergy, criteria=spec.criteria, samples_log2=spec.search_log2,
                               starts=spec.search_starts)
@@ -313,11 +312,10 @@ def _boundary_seeds(spec: DomainSpec, store: SweepStore, k: int, engine: Engine,
                desc=f"domain, branch {k}, other sheets at its boundary", unit="point", progress=progress,
                on_done=results.__setitem__)
     known = [store.array(branch_part(j), "schedule") for j in range(k + 1)]  # what every branch so far has there
-    scale = np.tile([1.0, 1.0, 1e4, 1e4], 2)
     others = {}
     for p, found in itertools.chain.from_iterable(results):
         for f in found:
-            if all(not np.all(np.abs((np.asarray(f) - s[p]) / scale) < 1e-4) for s in known):
+            if not any(same_schedule(np.asarray(f), s[p]) for s in known):
                 others.setdefault(p, f)
     # one seed: the boundary point farthest from the reference along the grid, whose other sheet is then
     # continued over the whole slice (further seeds come from that branch's own boundary)
@@ -326,6 +324,11 @@ def _boundary_seeds(spec: DomainSpec, store: SweepStore, k: int, engine: Engine,
     p = max(sorted(others), key=lambda q: float(np.linalg.norm(spec.perturbations(np.array([q]))[0])))
     return [{"perturbation": spec.perturbations(np.array([p]))[0].tolist(), "schedule": others[p],
              "found": f"boundary of branch {k} at grid point {p}"}]
+
+
+def same_schedule(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return True where two (rows of) 8-number schedules are one solution: within 1e-4 rad and 1 N/m."""
+    return np.all(np.abs((np.asarray(a) - np.asarray(b)) / SCHEDULE_SCALE) < 1e-4, axis=-1)
 
 
 def _keep_own_solutions(store: SweepStore, k: int) -> None:
@@ -337,10 +340,7 @@ def _keep_own_solutions(store: SweepStore, k: int) -> None:
     wave = store.array(part, "wave")
     same = np.zeros(wave.size, bool)
     for j in range(k):
-        theirs = store.array(branch_part(j), "schedule")
-        scale = np.tile([1.0, 1.0, 1e4, 1e4], 2)
-        close = np.all(np.abs((mine - theirs) / scale) < 1e-4, axis=1)
-        same |= close & (wave >= 0)
+        same |= same_schedule(mine, store.array(branch_part(j), "schedule")) & (wave >= 0)
     if same.any():
         g = store.group[part]
         for name, fill in (("solved", False), ("distance", math.nan), ("wave", -1)):
