@@ -15,6 +15,7 @@ from ros2_cli import RunningLaunch, require_ros2_tools, retry, ros2, stop_daemon
 
 from conftest import MODELS
 from slip_core.io.bags import bag_info, read_bag
+from slip_core.reports.freeze_probe import FreezeProbe, misses_against_freezes
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -242,13 +243,19 @@ def test_ctrl_c_exits_0_and_the_bag_holds_every_step_with_fallbacks_exactly_when
 
 # -------------------------------------------------------------------------------- namespaces
 def test_two_namespaced_launches_in_one_domain_are_two_independent_runs(tmp_path):
-    runs = {ns: RunningLaunch(tmp_path, steps="20", namespace=ns, bags_dir=str(tmp_path / "bags"), run_id=ns,
-                              markers="false", models_dir=MODELS) for ns in ("hopper1", "hopper2")}
-    try:
-        codes = {ns: r.wait(240) for ns, r in runs.items()}
-    finally:
-        for r in runs.values():
-            r.stop()
+    # Two whole stacks (six nodes, two launches) on what may be a 2-core machine is twice the load the stack's
+    # real-time figures are for: on this VM their apex->command ran up to 73 ms of the 116 ms deadline at real time.
+    # This test is about independence, so it runs the gait at half speed (a 232 ms deadline), and a miss is allowed
+    # only where the freeze probe beside them saw the machine stop inside that step's window (the stack's own rule).
+    with FreezeProbe(tmp_path / "freezes.json") as probe:
+        runs = {ns: RunningLaunch(tmp_path, steps="20", namespace=ns, bags_dir=str(tmp_path / "bags"), run_id=ns,
+                                  markers="false", models_dir=MODELS, real_time_factor="0.5")
+                for ns in ("hopper1", "hopper2")}
+        try:
+            codes = {ns: r.wait(240) for ns, r in runs.items()}
+        finally:
+            for r in runs.values():
+                r.stop()
     for ns, run in runs.items():
         assert codes[ns] == 0 and "[ERROR]" not in run.output(), run.output()[-3000:]
         bag = str(tmp_path / "bags" / ns)
@@ -259,11 +266,13 @@ def test_two_namespaced_launches_in_one_domain_are_two_independent_runs(tmp_path
         outs = sorted(c.messages["/slip/step_outcome"], key=lambda o: o.step)
         assert [o.step for o in outs] == list(range(20))
         assert {m.run_id for m in c.messages["/slip/apex_state"] + outs} == {ns}  # no message crossed
-        assert not any(o.deadline_missed for o in outs)
+        seen = misses_against_freezes(bag, probe.path)
+        why = [line for line in run.output().splitlines() if re.search("missed|no time left|slow answer", line)]
+        assert seen.get("misses", {}).get("stack") == 0, (seen, why)
         r = subprocess.run(["slip", "bag", "analyze", bag, "--json"], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         d = json.loads(r.stdout)
-        assert d["steps"] == 20 and d["deadline_misses"] == 0
+        assert d["steps"] == 20 and d["deadline_misses"] == seen["misses"]["misses"]
 
 
 # -------------------------------------------------------------------------------- ros2 run, bad values

@@ -13,7 +13,9 @@ and stop it with SIGTERM: it then writes OUT (JSON).
 from __future__ import annotations
 
 import json
+import os
 import signal
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -67,6 +69,48 @@ def attribute_misses(windows: list[tuple[float, float]], freezes: list[Freeze]) 
     """Return how many of the missed steps' windows the machine froze in, and how many are the stack's."""
     machine = sum(machine_caused(w, freezes) for w in windows)
     return {"misses": len(windows), "machine": machine, "stack": len(windows) - machine}
+
+
+class FreezeProbe:
+    """The probe in a process of its own for the length of a ``with`` block; its freezes go to ``path``."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = os.fspath(path)
+        self._proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> FreezeProbe:
+        self._proc = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", self.path])
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._proc is not None:
+            self._proc.terminate()
+            self._proc.wait(timeout=30)
+
+
+def misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
+    """Return the probe's view of a recorded run and whose each deadline miss was (the machine's or the stack's)."""
+    from ..io.bags import read_bag
+    from ..runtime.latency import time_to_seconds
+    from ..runtime.topics import APEX_STATE, STEP_OUTCOME, absolute
+
+    try:
+        freezes = read_freezes(freezes_file)
+    except (OSError, ValueError, KeyError) as e:  # the probe died: say so, keep the run's figures
+        return {"probe": f"no probe output ({type(e).__name__}: {e})"}
+    out = {"probe_freezes": len(freezes), "probe_freeze_max_ms": max(((f.end - f.start) * 1e3 for f in freezes),
+                                                                     default=0.0),
+           "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
+    if bag:
+        msgs = read_bag(bag).messages
+        apexes = {int(a.step): a for a in msgs.get(absolute(APEX_STATE), [])}
+        missed = [int(o.step) for o in msgs.get(absolute(STEP_OUTCOME), []) if o.deadline_missed]
+        # a missed step's outcome carries no stamps: its window is the apex's, physical time to deadline
+        windows = [(time_to_seconds(apexes[k].apex_time), time_to_seconds(apexes[k].deadline)) for k in missed
+                   if k in apexes]
+        out["misses"] = attribute_misses(windows, freezes)
+        out["missed_steps"] = missed
+    return out
 
 
 if __name__ == "__main__":

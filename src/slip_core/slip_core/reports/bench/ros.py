@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from typing import NamedTuple
 
@@ -67,6 +66,7 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
     import tempfile
 
     from ...io.launcher import find_executable, ros_args, run_demo
+    from ..freeze_probe import FreezeProbe, misses_against_freezes
 
     models = default_models_dir()
     tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
@@ -110,18 +110,14 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
                                "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **sim_params}}
         freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
-        probe = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", freezes_file])
-        try:
+        with FreezeProbe(freezes_file):
             s = run_demo(opts, progress=True)
-        finally:
-            probe.terminate()
-            probe.wait(timeout=30)
         row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
                                  "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
                                  "timer_lateness_max_ms", "transport_margin_ms")}
         row["stages_ms"] = s.get("stages", {})
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
-        row["during_the_run"] = _misses_against_freezes(s.get("bag"), freezes_file)
+        row["during_the_run"] = misses_against_freezes(s.get("bag"), freezes_file)
         out[key] = row
     # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
     # and against the same solve after the gait's idle gap (what the machine alone does to it)
@@ -159,32 +155,6 @@ def _solve_after_idle(name: str, models: str, n: int = 40, gap: float = 0.3) -> 
     hot, cold = after_idle(lambda: ctl.solve(next(states), 0.14), n, gap)
     return {"back_to_back": summary(hot, 1e3, "ms"), "after_idle": summary(cold, 1e3, "ms"),
             "slowdown_p50": float(np.median(cold) / np.median(hot))}
-
-
-def _misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
-    """Return the freeze probe's view of a run and whose each deadline miss was (the machine's or the stack's)."""
-    from ...io.bags import read_bag
-    from ...runtime.latency import time_to_seconds
-    from ...runtime.topics import APEX_STATE, STEP_OUTCOME, absolute
-    from ..freeze_probe import FREEZE_THRESHOLD, attribute_misses, read_freezes
-
-    try:
-        freezes = read_freezes(freezes_file)
-    except (OSError, ValueError, KeyError) as e:  # the probe died: say so, keep the run's figures
-        return {"probe": f"no probe output ({type(e).__name__}: {e})"}
-    out = {"probe_freezes": len(freezes), "probe_freeze_max_ms": max(((f.end - f.start) * 1e3 for f in freezes),
-                                                                     default=0.0),
-           "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
-    if bag:
-        msgs = read_bag(bag).messages
-        apexes = {int(a.step): a for a in msgs.get(absolute(APEX_STATE), [])}
-        missed = [int(o.step) for o in msgs.get(absolute(STEP_OUTCOME), []) if o.deadline_missed]
-        # a missed step's outcome carries no stamps: its window is the apex's, physical time to deadline
-        windows = [(time_to_seconds(apexes[k].apex_time), time_to_seconds(apexes[k].deadline)) for k in missed
-                   if k in apexes]
-        out["misses"] = attribute_misses(windows, freezes)
-        out["missed_steps"] = missed
-    return out
 
 
 def _floor_verdict(out: dict) -> dict:
