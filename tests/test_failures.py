@@ -26,5 +26,6 @@ def test_generated_message_class_carries_the_same_constants():
 
 def test_numba_kernel_codes_come_from_the_enum():
     codes = {v for k, v in vars(dynamics).items() if re.fullmatch(r"_[A-Z_]+", k) and isinstance(v, int)}
-    assert codes == {int(f) for f in Failure}
+    # every code but the engine's own (a foot that slips: the map's foot is pinned) is the map kernel's
+    assert codes == {int(f) for f in Failure} - {int(Failure.FOOT_SLIPPED)}
     assert all(f.detail for f in Failure)

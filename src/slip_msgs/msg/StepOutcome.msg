@@ -9,6 +9,7 @@ uint8 NO_TOUCHDOWN=5         # apex too low for the leg angle
 uint8 LEG_COLLAPSED=6        # body reached the foot
 uint8 NON_FINITE=7           # non-finite state or control
 uint8 STANCE_TIMEOUT=8       # no lift-off within the stance time limit
+uint8 FOOT_SLIPPED=9         # the foot slid along the ground in stance (an engine plant: friction mu)
 
 std_msgs/Header header
 uint64 step

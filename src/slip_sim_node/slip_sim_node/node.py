@@ -246,8 +246,8 @@ class SlipSim(Node):
         self.publish_outcome(out, r.stamps)
         if self.markers and self._viz_apex is not None:  # after the outcome: off the step's critical path
             state, apex_time = self._viz_apex
-            self.frames.add(step_frames(state, out.control, self.cfg.params, self.marker_rate), apex_time,
-                            self.loop.cfg.real_time_factor, out.step)
+            frames = step_frames(state, out.control, self.cfg.params, self.marker_rate, self.cfg.plant)
+            self.frames.add(frames, apex_time, self.loop.cfg.real_time_factor, out.step)
             self._commanded[out.step] = out.control
         if self.progress_path:
             with open(self.progress_path, "w", encoding="ascii") as fh:

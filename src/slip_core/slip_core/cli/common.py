@@ -83,8 +83,10 @@ def add_json_option(p: argparse.ArgumentParser) -> None:
 def add_plant_option(p: argparse.ArgumentParser) -> None:
     """Add --plant NAME=VALUE[,...] (the true hopper's deviations from the model; slip_core.physics.plant)."""
     p.add_argument("--plant", action="append", metavar="NAME=VALUE",
-                   help="a plant that is not the model, e.g. c=40,mass=1.1 (names: c, mass, leg, k, angle_noise, "
-                        "k_noise, delay, sense_x, sense_vx, sense_y, sense_vy, sense_z, ground, seed); default: none")
+                   help="a plant that is not the model, e.g. c=40,mass=1.1 or engine=mujoco,foot_mass=0.05,mu=0.8 "
+                        "(names: c, mass, leg, k, angle_noise, k_noise, delay, sense_x, sense_vx, sense_y, sense_vy, "
+                        "sense_z, ground, seed; engine=exact|mujoco with foot_mass, mu, contact (s), dt (s)); "
+                        "default: none")
 
 
 def plant_from(args: argparse.Namespace):

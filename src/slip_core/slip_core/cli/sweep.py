@@ -143,6 +143,41 @@ def cmd_branches(args: argparse.Namespace) -> None:
     emit(args, doc, text)
 
 
+def cmd_engine(args: argparse.Namespace) -> None:
+    """Step the paper's grid on the MuJoCo hopper and the exact map; print the agreement and the apex errors."""
+    import os
+
+    from ..physics.engine import EngineSettings
+    from ..reports.engine_map import DEFAULT_SETTINGS, compare_on_grid
+    from ..reports.plots import plot_engine_map
+
+    try:
+        settings = tuple(EngineSettings(**{k: float(v) for k, _, v in (kv.partition("=") for kv in item.split(","))})
+                         for item in args.setting) if args.setting else DEFAULT_SETTINGS
+    except (TypeError, ValueError) as e:
+        raise CliError(f"--setting: {e} (expected NAME=VALUE,... with NAME one of foot_mass, mu, contact, dt, "
+                       f"foot_radius, slip_limit)") from None
+    doc = compare_on_grid(settings, engine=engine_from(args), progress=not args.json)
+    if args.plot:
+        os.makedirs(args.plot, exist_ok=True)
+        doc["plot"] = plot_engine_map(doc, os.path.join(args.plot, "engine-vs-exact.png"))
+
+    def text(d):
+        lines = [f"the MuJoCo hopper against the exact map on the {d['grid']}: {d['exact_successes']} exact successes "
+                 f"({d['seconds']:.0f} s)",
+                 f"{'foot':>7s} {'mu':>5s} {'contact':>8s} {'dt':>7s} {'successes':>9s} {'same class':>10s} "
+                 f"{'|dvx| med/max':>15s} {'|dz| med/max':>17s}  exact successes it fails"]
+        for r in d["settings"]:
+            s = r["settings"]
+            lines.append(f"{s['foot_mass']:7.4g} {s['mu']:5.3g} {s['contact'] * 1e3:6.3g}ms {s['dt'] * 1e3:5.3g}ms "
+                         f"{r['successes']:9d} {r['same_class']:10d} "
+                         f"{r['dvx_ms']['median']:7.4f}/{r['dvx_ms']['max']:.4f} "
+                         f"{r['dz_m']['median']:8.5f}/{r['dz_m']['max']:.5f}  {r['exact_successes_failed'] or '-'}")
+        return "\n".join(lines)
+
+    emit(args, doc, text)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the sweep verb and its basin and domain sub-verbs."""
     p = sub.add_parser("sweep", help="basins of attraction and deadbeat domains on Dask (Zarr results, --resume)")
@@ -197,3 +232,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_engine_options(m)
     add_json_option(m)
     m.set_defaults(fn=cmd_branches)
+
+    e = ss.add_parser("engine", help="the MuJoCo hopper's step map against the exact one on the paper's grid")
+    e.add_argument("--setting", action="append", metavar="NAME=VALUE,...",
+                   help="one engine setting per option, e.g. foot_mass=0.001,contact=0.0005,dt=5e-5 (foot_mass: share "
+                        "of the mass; contact, dt: s); default: five from the default hopper to a 0.01 %% foot")
+    e.add_argument("--plot", metavar="DIR", help="write engine-vs-exact.png into DIR")
+    add_engine_options(e)
+    add_json_option(e)
+    e.set_defaults(fn=cmd_engine)

@@ -17,6 +17,7 @@ class Failure(IntEnum):
     LEG_COLLAPSED = 6  # body reached the foot (leg shorter than collapse_ratio * l0)
     NON_FINITE = 7  # NaN or inf in the state or the control
     STANCE_TIMEOUT = 8  # no lift-off within the stance time limit
+    FOOT_SLIPPED = 9  # the foot slid along the ground in stance (an engine plant's friction; never the map)
 
     @property
     def detail(self) -> str:
@@ -34,4 +35,5 @@ _DETAIL = {
     Failure.LEG_COLLAPSED: "leg collapsed: the body reached the foot",
     Failure.NON_FINITE: "non-finite state or control",
     Failure.STANCE_TIMEOUT: "no lift-off within the stance time limit",
+    Failure.FOOT_SLIPPED: "the foot slipped: friction could not hold the leg force",
 }

@@ -13,16 +13,23 @@ Every option is off by default, and with all of them off :meth:`Plant.step` is t
   component (m, m/s);
 - ``ground`` (m): uneven ground, a height uniform in [-ground, +ground] for every step's touchdown;
 - ``seed``: the seed of all of the above.  Draws depend only on (seed, step index), so a run and
-  its offline re-run see the same noise.
+  its offline re-run see the same noise;
+- ``engine``: ``exact`` (the map, default) or ``mujoco``, the hopper in a physics engine
+  (:mod:`slip_core.physics.engine`), with ``foot_mass`` (share of the mass in the foot), ``mu``
+  (friction), ``contact`` (contact time constant, s) and ``dt`` (engine step, s).  The options above
+  apply on top of either.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import asdict, dataclass, fields, replace
+from functools import lru_cache
 
 import numpy as np
 
+from .engine import ENGINES, EngineSettings
 from .maps import StepResult, step
 from .params import SlipParams
 
@@ -30,7 +37,11 @@ from .params import SlipParams
 OPTION_FIELDS = {"c": "damping", "mass": "mass_scale", "leg": "leg_length_scale", "k": "stiffness_scale",
                  "angle_noise": "angle_noise", "k_noise": "stiffness_noise", "delay": "delay",
                  "sense_x": "sense_x", "sense_vx": "sense_vx", "sense_y": "sense_y", "sense_vy": "sense_vy",
-                 "sense_z": "sense_z", "ground": "ground", "seed": "seed"}
+                 "sense_z": "sense_z", "ground": "ground", "seed": "seed", "engine": "engine",
+                 "foot_mass": "foot_mass", "mu": "mu", "contact": "contact", "dt": "dt"}
+#: The options that build the engine's hopper (EngineSettings fields), and the ones that are not numbers.
+ENGINE_FIELDS = ("foot_mass", "mu", "contact", "dt")
+_TEXT, _INTEGER = ("engine",), ("seed",)
 #: Random streams of a step (one generator per purpose, so one option never shifts another's draws).
 _ACTUATION, _SENSING, _GROUND = 0, 1, 2
 
@@ -53,10 +64,20 @@ class Plant:
     sense_z: float = 0.0
     ground: float = 0.0  # m, half-range of the ground height
     seed: int = 0
+    engine: str = "exact"  # the map itself, or "mujoco"
+    foot_mass: float = EngineSettings.foot_mass  # the engine's hopper (EngineSettings), unused by the map
+    mu: float = EngineSettings.mu
+    contact: float = EngineSettings.contact  # s
+    dt: float = EngineSettings.dt  # s
 
     def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"plant engine={self.engine!r}: expected one of {', '.join(ENGINES)}")
+        self.engine_settings()  # the engine's own checks (foot mass, contact against dt, ...)
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name in _TEXT or f.name in ENGINE_FIELDS:
+                continue
             if f.name == "seed":
                 if not isinstance(v, int) or not 0 <= v < 2**32:
                     raise ValueError(f"plant seed must be an integer in [0, 2^32), got {v!r}")
@@ -86,7 +107,7 @@ class Plant:
                     raise ValueError(f"--plant {part!r}: expected NAME=VALUE with NAME one of "
                                      f"{', '.join(OPTION_FIELDS)}")
                 try:
-                    kw[OPTION_FIELDS[name]] = int(value) if name == "seed" else float(value)
+                    kw[OPTION_FIELDS[name]] = _typed(name, value)
                 except ValueError:
                     raise ValueError(f"--plant {part!r}: {value!r} is not a number") from None
         return cls(**kw)
@@ -97,7 +118,7 @@ class Plant:
         bad = set(values) - set(OPTION_FIELDS)
         if bad:
             raise ValueError(f"unknown plant options {sorted(bad)}; known: {', '.join(OPTION_FIELDS)}")
-        return cls(**{OPTION_FIELDS[n]: (int(v) if n == "seed" else float(v)) for n, v in values.items()})
+        return cls(**{OPTION_FIELDS[n]: _typed(n, v) for n, v in values.items()})
 
     def option_values(self) -> dict:
         """Return {NAME: value} of every option (the inverse of from_options)."""
@@ -128,7 +149,7 @@ class Plant:
     def options(self) -> str:
         """Return the non-default options as 'NAME=VALUE,...' ('' for the model itself)."""
         default = Plant()
-        return ",".join(f"{n}={getattr(self, f):g}" for n, f in OPTION_FIELDS.items()
+        return ",".join(f"{n}={_text(getattr(self, f))}" for n, f in OPTION_FIELDS.items()
                         if getattr(self, f) != getattr(default, f))
 
     @property
@@ -136,13 +157,23 @@ class Plant:
         """Return True when the plant is the nominal model (every option at its default)."""
         return replace(self, seed=0) == Plant()
 
+    def engine_settings(self) -> EngineSettings:
+        """Return the engine's hopper settings of these options (used when engine is not 'exact')."""
+        return EngineSettings(foot_mass=self.foot_mass, mu=self.mu, contact=self.contact, dt=self.dt)
+
+    def prepare(self, nominal: SlipParams) -> None:
+        """Build what the first step would otherwise build (an engine plant's compiled model, in this thread)."""
+        if self.engine != "exact":
+            engine_hopper(self.true_params(nominal), self.engine_settings())
+
     def sensing(self) -> tuple[float, float, float, float, float]:
         """Return the sensing sigmas (x, vx, y, vy, z)."""
         return (self.sense_x, self.sense_vx, self.sense_y, self.sense_vy, self.sense_z)
 
     def true_params(self, nominal: SlipParams) -> SlipParams:
         """Return the physical parameters of the true hopper for a nominal model."""
-        if self.off:
+        if replace(self, seed=0, engine="exact", foot_mass=Plant.foot_mass, mu=Plant.mu, contact=Plant.contact,
+                   dt=Plant.dt).off:
             return nominal
         return nominal.with_(mass=nominal.mass * self.mass_scale,
                              leg_length=nominal.leg_length * self.leg_length_scale,
@@ -178,7 +209,11 @@ class Plant:
         s = _state5(state)
         h = self.ground_height(k)
         s[4] -= h
-        r = step(s, self.applied(control, k, nominal), self.true_params(nominal))
+        if self.engine == "exact":
+            r = step(s, self.applied(control, k, nominal), self.true_params(nominal))
+        else:
+            hopper = engine_hopper(self.true_params(nominal), self.engine_settings())
+            r = hopper.step(s, self.applied(control, k, nominal))
         if h != 0.0 and r.success:
             apex = r.apex.copy()
             apex[4] += h
@@ -193,6 +228,30 @@ class Plant:
             return s
         noise = sig * self._rng(k, _SENSING).normal(0.0, 1.0, 5)
         return s + (noise[[1, 4]] if s.shape == (2,) else noise)
+
+
+def engine_hopper(params: SlipParams, settings: EngineSettings):
+    """Return this thread's engine hopper for these parameters (built once: an MJCF compile takes milliseconds)."""
+    return _hopper(params, settings, threading.get_ident())
+
+
+@lru_cache(maxsize=16)
+def _hopper(params: SlipParams, settings: EngineSettings, thread: int):
+    from .engine import MujocoHopper
+
+    return MujocoHopper(params, settings)
+
+
+def _typed(name: str, value) -> str | int | float:
+    """Return an option's value as its field's type (str, int or float; ValueError when it is none)."""
+    if name in _TEXT:
+        return str(value)
+    return int(value) if name in _INTEGER else float(value)
+
+
+def _text(value) -> str:
+    """Return an option's value as written in 'NAME=VALUE'."""
+    return value if isinstance(value, str) else f"{value:g}"
 
 
 def _state5(state) -> np.ndarray:

@@ -251,3 +251,29 @@ def plot_two_maneuvers(res: dict, path: str) -> str:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_engine_map(doc: dict, path: str) -> str:
+    """Write the apex error against the foot mass share, one line per contact setting (PNG); return the path."""
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+    by_contact: dict = {}
+    for r in doc["settings"]:
+        s = r["settings"]
+        by_contact.setdefault((s["contact"], s["dt"]), []).append(r)
+    for (c, dt), rs in sorted(by_contact.items(), reverse=True):
+        rs = sorted(rs, key=lambda r: r["settings"]["foot_mass"])
+        fm = [r["settings"]["foot_mass"] for r in rs]
+        label = f"contact {c * 1e3:g} ms, dt {dt * 1e3:g} ms"
+        ax[0].loglog(fm, [r["dvx_ms"]["median"] for r in rs], "o-", label=label)
+        ax[1].loglog(fm, [r["dz_m"]["median"] for r in rs], "o-", label=label)
+    ax[0].set_title("|vx engine - vx exact| at the next apex, median (m/s)")
+    ax[1].set_title("|z engine - z exact| at the next apex, median (m)")
+    for a in ax:
+        a.set_xlabel("foot mass / total mass")
+        a.grid(True, which="both", alpha=0.3)
+        a.legend(fontsize=8)
+    fig.suptitle(f"MuJoCo hopper against the exact map, paper grid ({doc['exact_successes']} exact successes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

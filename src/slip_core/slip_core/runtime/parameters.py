@@ -163,6 +163,13 @@ SIM_PARAMETERS = (
     P("plant.ground", 0.0, "uneven ground: each step's ground height is uniform in +-this, m", 0.0, 0.1),
     P("plant.seed", 0, "seed of the plant's noise and ground (draws depend on the seed and the step only)",
       0, 2**31 - 1),
+    # the hopper in a physics engine instead of the exact map (slip_core.physics.engine)
+    P("plant.engine", "exact", "'exact' (the analytic map) or 'mujoco' (the hopper in MuJoCo: a foot with mass, "
+                               "soft contact, friction)", choices=("exact", "mujoco")),
+    P("plant.foot_mass", 0.05, "engine: share of the hopper's mass in the foot", 1e-5, 0.45),
+    P("plant.mu", 0.8, "engine: friction coefficient, foot on ground", 1e-3, 10.0),
+    P("plant.contact", 0.002, "engine: contact time constant, s (smaller is stiffer; at least 2 dt)", 1e-5, 0.1),
+    P("plant.dt", 1e-4, "engine: time step, s", 1e-6, 1e-3),
 )
 
 

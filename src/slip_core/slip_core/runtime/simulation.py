@@ -133,6 +133,7 @@ class Simulator:
 
     def __init__(self, config: SimConfig) -> None:
         self.cfg = config
+        config.plant.prepare(config.params)  # an engine plant compiles its model now, not in the first step
         self.state = np.asarray(config.initial_state, dtype=float).copy()
         self.sensed = self.state.copy()  # the last published apex, as sensed
         self.step_index = 0

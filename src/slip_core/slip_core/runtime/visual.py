@@ -16,6 +16,7 @@ import numpy as np
 
 from ..physics.maps import trajectory
 from ..physics.params import SlipParams
+from ..physics.plant import Plant, engine_hopper
 
 #: Default frame rate of the markers, frames per simulated second.
 MARKER_RATE = 60.0
@@ -38,11 +39,14 @@ def leg_direction(touchdown_angle: float, azimuth: float) -> np.ndarray:
 
 
 def step_frames(state, control: tuple[float, float, float, float], params: SlipParams,
-                rate: float = MARKER_RATE) -> list[Frame]:
+                rate: float = MARKER_RATE, plant: Plant | None = None) -> list[Frame]:
     """Return the frames of one step from apex ``state`` (x, vx, y, vy, z) under ``control``, every 1/rate s.
 
-    A step that fails is drawn up to where it ended (touchdown or lift-off).
+    A step that fails is drawn up to where it ended (touchdown or lift-off).  On an engine plant the
+    frames are the engine's own trajectory (the foot where the engine has it), not the map's.
     """
+    if plant is not None and plant.engine != "exact":
+        return engine_frames(state, control, params, plant, rate)
     tr = trajectory(state, control, params)
     if tr.t.size == 0:
         return []
@@ -63,6 +67,26 @@ def step_frames(state, control: tuple[float, float, float, float], params: SlipP
         else:
             foot = body + params.leg_length * leg_direction(0.0, 0.0)  # ascending: the leg swung back under
         frames.append(Frame(float(t), tuple(float(v) for v in body), tuple(float(v) for v in foot), stance))
+    return frames
+
+
+def engine_frames(state, control: tuple[float, float, float, float], params: SlipParams, plant: Plant,
+                  rate: float = MARKER_RATE) -> list[Frame]:
+    """Return the frames of one step of the plant's engine hopper (its recorded trajectory), every 1/rate s."""
+    s = np.asarray(state, dtype=float).ravel()
+    if s.size == 2:
+        s = np.array([0.0, s[0], 0.0, 0.0, s[1]])
+    _, tr = engine_hopper(plant.true_params(params), plant.engine_settings()).step(s, control, record=True)
+    if tr.t.size < 2:
+        return []
+    frames = []
+    for t in np.arange(0.0, float(tr.t[-1]) + 1e-12, 1.0 / rate):
+        i = int(np.clip(np.searchsorted(tr.t, t), 1, tr.t.size - 1))
+        w = 0.0 if tr.t[i] == tr.t[i - 1] else float(np.clip((t - tr.t[i - 1]) / (tr.t[i] - tr.t[i - 1]), 0.0, 1.0))
+        body = (1 - w) * tr.body[i - 1] + w * tr.body[i]
+        foot = (1 - w) * tr.foot[i - 1] + w * tr.foot[i]
+        frames.append(Frame(float(t), tuple(float(v) for v in body), tuple(float(v) for v in foot),
+                            int(tr.phase[i]) in (1, 2)))
     return frames
 
 
