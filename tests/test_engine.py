@@ -124,3 +124,31 @@ def test_the_engine_is_a_plant_option_with_a_one_line_refusal_for_bad_values():
                      ("contact=0.0001", "at least 2 dt"), ("mu=0", "positive")]:
         with pytest.raises(ValueError, match=why):
             Plant.parse(bad)
+
+
+@pytest.mark.ros
+def test_the_simulator_node_steps_the_engine_records_the_plant_and_draws_the_engines_trajectory(tmp_path):
+    from pathlib import Path
+
+    from ros_tools import demo
+    from rosbags.highlevel import AnyReader
+
+    from slip_core.io.step_records import read_steps
+
+    plant = {"plant.engine": "mujoco", "plant.foot_mass": 0.05, "plant.mu": 0.8}
+    s = demo(tmp_path, steps=5, record=True, lockstep=True, sim_params={"markers": True, **plant})
+    assert s["steps"] == 5 and s["falls"] == 0 and s["deadline_misses"] == 0
+    steps = read_steps([s["bag"]])
+    assert steps.plant == Plant(engine="mujoco")  # the bag records the plant, and the learner reads it back
+    # every recorded step is the engine's own: the same hop offline, from the apex and the command it applied (the
+    # node's hop starts at its own x, this one at 0: a rounding of 1e-14 m, far below what moves an event by a step)
+    p = steps.plant
+    for k, (x, u, nxt) in enumerate(zip(steps.states, steps.controls, steps.next_states)):
+        assert p.step(x, u, PAPER_2D, k).apex_2d == pytest.approx(nxt, abs=1e-9)
+    # the markers draw the engine's trajectory: in stance the foot is where the engine has it, not at z = 0
+    with AnyReader([Path(s["bag"])]) as r:
+        conn = [c for c in r.connections if c.topic == "/slip/markers"]
+        arrays = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=conn)]
+    feet = np.array([[a.markers[2].pose.position.x, a.markers[2].pose.position.z] for a in arrays])
+    grounded = feet[feet[:, 1] < 0.01]
+    assert len(grounded) > 10 and np.all(grounded[:, 1] > 0.0)  # the contact sphere's centre, above the ground

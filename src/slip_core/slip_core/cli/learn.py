@@ -17,7 +17,7 @@ def cmd_learn(args: argparse.Namespace) -> None:
         cfg = LearnConfig(plant_from(args), controller=args.controller,
                           models=tuple(m.strip() for m in args.models.split(",") if m.strip()), rounds=args.rounds,
                           steps_per_round=args.steps_per_round, explore_sigma=args.explore_sigma,
-                          explore_sigma_k=args.explore_sigma_k, seed=args.seed,
+                          explore_sigma_k=args.explore_sigma_k, seed=args.seed, oracle=args.oracle,
                           initial_vx=tuple(float(v) for v in args.initial_vx.split(",") if v.strip()))
     except ValueError as e:
         raise CliError(str(e)) from None
@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_plant_option(p)
     p.add_argument("--controller", default="nlqr-p2-kd", help="the NLQR run and evaluated (default nlqr-p2-kd)")
     p.add_argument("--models", default="p2-kd", help="the surrogates fitted each round (default p2-kd)")
+    p.add_argument("--oracle", default="nlqr-exact-kd@plant",
+                   help="the ceiling evaluated once: nlqr-exact-kd@plant (default), nlqr-exact@plant or deadbeat@plant "
+                        "(on an engine plant nlqr-exact@plant is ~5x cheaper)")
     p.add_argument("--rounds", type=int, default=4, help="record-fit-evaluate rounds (default 4)")
     p.add_argument("--steps-per-round", type=int, default=500, help="steps recorded per round (default 500)")
     p.add_argument("--explore-sigma", type=float, default=0.02, help="dither on the touchdown angle, rad")

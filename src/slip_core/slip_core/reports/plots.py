@@ -259,11 +259,11 @@ def plot_engine_map(doc: dict, path: str) -> str:
     by_contact: dict = {}
     for r in doc["settings"]:
         s = r["settings"]
-        by_contact.setdefault((s["contact"], s["dt"]), []).append(r)
-    for (c, dt), rs in sorted(by_contact.items(), reverse=True):
+        by_contact.setdefault((s["contact"], s["dt"], s["mu"]), []).append(r)
+    for (c, dt, mu), rs in sorted(by_contact.items(), reverse=True):
         rs = sorted(rs, key=lambda r: r["settings"]["foot_mass"])
         fm = [r["settings"]["foot_mass"] for r in rs]
-        label = f"contact {c * 1e3:g} ms, dt {dt * 1e3:g} ms"
+        label = f"contact {c * 1e3:g} ms, dt {dt * 1e3:g} ms, mu {mu:g}"
         ax[0].loglog(fm, [r["dvx_ms"]["median"] for r in rs], "o-", label=label)
         ax[1].loglog(fm, [r["dz_m"]["median"] for r in rs], "o-", label=label)
     ax[0].set_title("|vx engine - vx exact| at the next apex, median (m/s)")

@@ -54,6 +54,7 @@ ROS_RUNS = (
            sim_params={"command_window": "apex"}),
     RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
+    RosRun("nlqr-p2/engine/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params={"plant.engine": "mujoco"}),
 )
 
 
@@ -116,6 +117,7 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
                                  "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
                                  "timer_lateness_max_ms", "transport_margin_ms")}
         row["stages_ms"] = s.get("stages", {})
+        row["sim_callbacks_ms"] = s.get("sim_callbacks_ms", {})  # 'deadline' holds the step: the plant's cost per hop
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
         row["during_the_run"] = misses_against_freezes(s.get("bag"), freezes_file)
         out[key] = row

@@ -1,4 +1,4 @@
-"""Section step: one exact 2D step, the 1080-point dataset, and scipy's solve_ivp as the baseline."""
+"""Section step: one exact 2D step, the 1080-point dataset, scipy's solve_ivp as the baseline, and one engine hop."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from .timing import summary, timings
 
 
 def bench_step(repeat: int = 2000, baseline_repeat: int = 30) -> dict:
-    """Return timings of one exact 2D step, the 1080-point dataset and the scipy baseline."""
+    """Return timings of one exact 2D step, the 1080-point dataset, the scipy baseline and one MuJoCo hop."""
     from ...learning.datasets import paper_grid
     from ...physics.maps import step, step_batch
     from ...physics.reference import reference_step
@@ -39,7 +39,13 @@ def bench_step(repeat: int = 2000, baseline_repeat: int = 30) -> dict:
         errs_ours.append(np.max(np.abs(res.apex[i, [1, 4]] - ref[[1, 4]]) / scale))
         errs_base.append(np.max(np.abs(b12[[1, 4]] - ref[[1, 4]]) / scale))
     so, sb = summary(ours), summary(base)
+    from ...physics.engine import MujocoHopper
+
+    hopper = MujocoHopper(p)  # the default engine hopper (5 % foot, mu 0.8, 2 ms contact, dt 0.1 ms)
+    s5 = (0.0, 2.5, 0.0, 0.0, 1.1)
+    engine = timings(lambda: hopper.step(s5, (np.radians(25.0), 0.0, p.stiffness, p.stiffness)), 20, warmup=1)
     return {
+        "engine_hop_2d": summary(engine, 1e3, "ms"),
         "step_2d": so,
         "dataset_1080": summary(grid, 1.0, "s"),
         "baseline_solve_ivp_dop853_rtol1e-12": sb,
