@@ -152,3 +152,17 @@ def test_the_simulator_node_steps_the_engine_records_the_plant_and_draws_the_eng
     feet = np.array([[a.markers[2].pose.position.x, a.markers[2].pose.position.z] for a in arrays])
     grounded = feet[feet[:, 1] < 0.01]
     assert len(grounded) > 10 and np.all(grounded[:, 1] > 0.0)  # the contact sphere's centre, above the ground
+
+
+def test_the_3d_push_table_runs_the_exact_maps_schedule_on_the_engine():
+    from slip_core.reports.push_recovery import push_recovery
+
+    d = push_recovery((0.2,), {"light": "engine=mujoco,mu=10,foot_mass=0.01", "default": "engine=mujoco"})
+    row = d["rows"][0]
+    assert row["solved"] and row["exact"]["error"] < 1e-8  # deadbeat on its own map: corrected in two steps
+    light = row["light"]
+    # on the engine the schedule meets the engine's own bias (the gait is the map's fixed point, not the engine's);
+    # it still corrects the push: closer than the uncorrected gait from the same pushed apex
+    assert light["error"] < light["uncorrected_error"]
+    assert d["unpushed_gait_error"]["light"]["error"] > 0.0
+    assert row["default"]["failure"] == "step 1: FOOT_SLIPPED"  # at 8 m/s a 5 % foot skids on mu = 0.8

@@ -106,6 +106,43 @@ def cmd_domain(args: argparse.Namespace) -> None:
                              f"{d['data']}")
 
 
+def cmd_push_table(args: argparse.Namespace) -> None:
+    """Solve the two-step deadbeat for each lateral push on the exact map and run it on the plants; print the table."""
+    from ..reports.push_recovery import DEFAULT_PLANTS, push_recovery
+
+    try:
+        pushes = tuple(float(v) for v in args.pushes.split(",") if v.strip())
+        plants = (dict(p.split(":", 1) for p in args.plants.split(";") if p.strip()) if args.plants
+                  else DEFAULT_PLANTS)
+        doc = push_recovery(pushes, plants, args.synergy)
+    except ValueError as e:
+        raise CliError(f"{e} (--plants 'LABEL:NAME=VALUE,...;LABEL:...', --pushes V,V,...)") from None
+
+    def text(d):
+        labels = list(d["plants"])
+        lines = [f"two-step deadbeat ({d['synergy']}, trajectory) after a lateral push: apex error after two steps "
+                 f"(2-norm, m and m/s), corrected / uncorrected gait"]
+        lines.append(f"{'push vy':>8s}  " + "  ".join(f"{lb:>28s}" for lb in labels))
+        for r in d["rows"]:
+            if not r["solved"]:
+                lines.append(f"{r['push_vy']:8.3f}  no schedule: {r['reason']}")
+                continue
+            cells = []
+            for lb in labels:
+                c = r[lb]
+                a = c["failure"] or f"{c['error']:.3g}"
+                b = c["uncorrected_failure"] or f"{c['uncorrected_error']:.3g}"
+                cells.append(f"{a + ' / ' + b:>28s}")
+            lines.append(f"{r['push_vy']:8.3f}  " + "  ".join(cells))
+        bias = d["unpushed_gait_error"]
+        cells = [bias[lb]["failure"] or format(bias[lb]["error"], ".3g") for lb in labels]
+        lines.append(f"{'no push':>8s}  " + "  ".join(f"{c:>28s}" for c in cells)
+                     + "  (the plant's own bias: the gait, unpushed)")
+        return "\n".join(lines)
+
+    emit(args, doc, text)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the deadbeat verbs."""
     p = sub.add_parser("deadbeat", help="solve a 3D two-step deadbeat schedule (Carver et al.)")
@@ -121,6 +158,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"wall-time bound of the Newton continuation, s (default {DEFAULT_TIME_LIMIT:g})")
     add_json_option(p)
     p.set_defaults(fn=cmd_deadbeat)
+
+    p = sub.add_parser("deadbeat-push", help="the 3D two-step push recovery on other plants (the MuJoCo hopper)")
+    p.add_argument("--pushes", default="0.05,0.1,0.2,0.3", help="lateral pushes, m/s on vy (default 0.05,0.1,0.2,0.3)")
+    p.add_argument("--plants", metavar="LABEL:OPTIONS;...",
+                   help="plants beside the exact map, e.g. 'engine:engine=mujoco;stiff:engine=mujoco,mu=10' "
+                        "(default: the engine hopper, without slip, and with a 1 %% foot)")
+    p.add_argument("--synergy", choices=("E1", "E2", "G"), default="E1", help="the law's synergies (default E1)")
+    add_json_option(p)
+    p.set_defaults(fn=cmd_push_table)
 
     p = sub.add_parser("deadbeat-domain", help="domain map of a 3D deadbeat law over an (x, y) slice (Fig. 7/9)")
     p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1",

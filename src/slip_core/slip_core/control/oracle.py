@@ -97,9 +97,10 @@ class EngineNLQR(Controller):
     bounded = False
     #: Half-width of the engine search around the analytic answer, per control (rad, N/m).
     HALF_WIDTH = (math.radians(4.0), 2_000.0)
-    #: The engine search: 17 candidates per control, then 2 x 9 (a 0.5 deg grid, then ~0.01 deg).
+    #: The engine search: 17 candidates per control, then 2 x 9 (a 0.5 deg grid, then ~0.01 deg); on (theta, k_d)
+    #: 9 x 3, then 2 x (5 x 3): 57 engine hops a solve (an engine hop is ~60 ms: 3-4 s a solve, offline).
     SEARCH = ZoomSearch(points=(17, 9, 9))
-    SEARCH_2U = ZoomSearch(points=((17, 5), (9, 5), (9, 5)))
+    SEARCH_2U = ZoomSearch(points=((9, 3), (5, 3), (5, 3)))
 
     def __init__(self, reg: Regulator, name: str, predict, analytic: NLQR) -> None:
         self.reg, self.name, self._predict = reg, name, predict
