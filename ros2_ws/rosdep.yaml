@@ -51,3 +51,10 @@ python3-zarr-pip:
   ubuntu:
     pip:
       packages: [zarr]
+python3-mujoco-core-pip:
+  debian:
+    pip:
+      packages: [mujoco-core]
+  ubuntu:
+    pip:
+      packages: [mujoco-core]

@@ -18,6 +18,7 @@ KEYS = {
     "jsonschema": "python3-jsonschema", "threadpoolctl": "python3-threadpoolctl",
     "mcap": "python3-mcap-pip", "mcap_ros2": "python3-mcap-ros2-support-pip", "hdrh": "python3-hdrhistogram-pip",
     "imageio_ffmpeg": "python3-imageio-ffmpeg-pip", "dask": "python3-dask-distributed-pip", "zarr": "python3-zarr-pip",
+    "mujoco": "python3-mujoco-core-pip",
 }
 PACKAGES = ("slip_core", "slip_sim_node", "slip_controller_node", "slip_bringup")
 

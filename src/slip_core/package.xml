@@ -23,6 +23,7 @@
   <exec_depend>python3-imageio-ffmpeg-pip</exec_depend>
   <exec_depend>python3-dask-distributed-pip</exec_depend>
   <exec_depend>python3-zarr-pip</exec_depend>
+  <exec_depend>python3-mujoco-core-pip</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
   <test_depend>python3-rosbags-pip</test_depend>
