@@ -172,9 +172,8 @@ class Plant:
 
     def true_params(self, nominal: SlipParams) -> SlipParams:
         """Return the physical parameters of the true hopper for a nominal model."""
-        if replace(self, seed=0, engine="exact", foot_mass=Plant.foot_mass, mu=Plant.mu, contact=Plant.contact,
-                   dt=Plant.dt).off:
-            return nominal
+        if (self.damping, self.mass_scale, self.leg_length_scale, self.stiffness_scale) == (0.0, 1.0, 1.0, 1.0):
+            return nominal  # the same object: the map's and the engine's caches see the nominal parameters
         return nominal.with_(mass=nominal.mass * self.mass_scale,
                              leg_length=nominal.leg_length * self.leg_length_scale,
                              stiffness=nominal.stiffness * self.stiffness_scale, damping=self.damping)
