@@ -74,6 +74,8 @@ def test_the_foot_slips_where_the_friction_cone_cannot_hold_the_leg():
 def test_the_engine_answers_bad_and_impossible_steps_with_a_failure_code():
     h = MujocoHopper(PAPER_2D)
     assert h.step([0.0, math.nan, 0.0, 0.0, 1.0], _control(20.0)).failure == Failure.NON_FINITE
+    assert h.step(_state(2.0, 1.0), _control(20.0, k=-1.0)).failure == Failure.NON_FINITE  # as step_batch's rows
+    assert h.step([2.5, 1.1], _control(25.0)).apex_2d == pytest.approx(h.step(_state(2.5, 1.1), _control(25.0)).apex_2d)
     assert h.step(_state(2.0, 0.5), _control(20.0)).failure == Failure.NO_TOUCHDOWN  # apex below the leg
     r = h.step(_state(0.5, 1.0), _control(50.0, k=20_000.0))  # far forward at walking speed: thrown back
     assert r.failure in (Failure.FELL_BACKWARD, Failure.FOOT_SLIPPED)

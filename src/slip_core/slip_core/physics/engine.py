@@ -154,7 +154,6 @@ class MujocoHopper:
         self._q_body = int(m.jnt_qposadr[jid["x"]])  # x, y, z follow
         self._v_body = int(m.jnt_dofadr[jid["x"]])
         self._q_hip = int(m.jnt_qposadr[jid["hip"]])  # quaternion, 4
-        self._v_hip = int(m.jnt_dofadr[jid["hip"]])  # 3
         self._q_spring = int(m.jnt_qposadr[jid["spring"]])
         self._v_spring = int(m.jnt_dofadr[jid["spring"]])
         self._j_spring = jid["spring"]
@@ -170,6 +169,8 @@ class MujocoHopper:
         """
         mj, m, d, p, e = self._mj, self.model, self.data, self.params, self.engine
         s = np.asarray(state, dtype=float).ravel()
+        if s.size == 2:  # (vx, z)
+            s = np.array([0.0, s[0], 0.0, 0.0, s[1]])
         theta, phi, kc, kd = (float(v) for v in control)
         trace: list[tuple] = []
         ev = {"t_td": math.nan, "t_b": math.nan, "t_lo": math.nan, "foot": (math.nan, math.nan), "min_leg": math.nan}
@@ -186,8 +187,9 @@ class MujocoHopper:
             if record:
                 trace.append((d.time, *d.xpos[self._body], *d.xpos[self._foot_body], phase))
 
-        if not np.all(np.isfinite(s)) or not all(math.isfinite(v) for v in (theta, phi, kc, kd)):
-            return result(Failure.NON_FINITE)
+        if not np.all(np.isfinite(s)) or not all(math.isfinite(v) for v in (theta, phi, kc, kd)) \
+                or not (abs(theta) < 0.5 * math.pi and kc > 0.0 and kd > 0.0) or s.size != 5:
+            return result(Failure.NON_FINITE)  # as step_batch answers a row it cannot take
         l0, g, r_foot = p.leg_length, p.gravity, e.foot_radius
         # descent: the body and the leg at rest length fall as one rigid piece and nothing touches, so the
         # engine's state just before the contact is written in closed form (the engine would only add its
