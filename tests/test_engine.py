@@ -168,3 +168,19 @@ def test_the_3d_push_table_runs_the_exact_maps_schedule_on_the_engine():
     assert light["error"] < light["uncorrected_error"]
     assert d["unpushed_gait_error"]["light"]["error"] > 0.0
     assert row["default"]["failure"] == "step 1: FOOT_SLIPPED"  # at 8 m/s a 5 % foot skids on mu = 0.8
+
+
+def test_the_markers_draw_the_step_the_plant_took_without_stepping_the_engine_again(monkeypatch):
+    from slip_core.physics.plant import engine_hopper
+    from slip_core.runtime.visual import engine_frames
+
+    p, s, u = Plant(engine="mujoco"), _state(2.5, 1.1), _control(25.0)
+    first = engine_frames(s, u, PAPER_2D, p)  # a step of its own, and from now on the hopper keeps its traces
+    hopper = engine_hopper(PAPER_2D, p.engine_settings())
+    assert hopper.keep_trace and first
+    p.step(s, u, PAPER_2D, 0)  # the simulator's step
+    monkeypatch.setattr(hopper, "step", lambda *a, **k: pytest.fail("the markers stepped the engine again"))
+    again = engine_frames(s, u, PAPER_2D, p)
+    assert again == first  # the same engine steps: the same frames
+    stance = [f for f in again if f.stance]
+    assert stance and all(0.0 < f.foot[2] < 0.01 for f in stance)  # the engine's foot, on its contact sphere

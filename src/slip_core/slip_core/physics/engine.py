@@ -160,6 +160,10 @@ class MujocoHopper:
         self._foot_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "foot")
         self._body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "body")
         self._full = mujoco.mjtState.mjSTATE_INTEGRATION  # what mj_getState must keep to re-take a chunk
+        #: When True every step records its trace and keeps it in ``last`` (the simulator's markers then draw
+        #: the step it took instead of stepping it again).
+        self.keep_trace = False
+        self.last: tuple[tuple, EngineTrace] | None = None  # ((state, control), trace) of the last step
 
     # ------------------------------------------------------------------ one step
     def step(self, state, control, record: bool = False) -> StepResult | tuple[StepResult, EngineTrace]:
@@ -173,18 +177,22 @@ class MujocoHopper:
             s = np.array([0.0, s[0], 0.0, 0.0, s[1]])
         theta, phi, kc, kd = (float(v) for v in control)
         trace: list[tuple] = []
+        recording = record or self.keep_trace
         ev = {"t_td": math.nan, "t_b": math.nan, "t_lo": math.nan, "foot": (math.nan, math.nan), "min_leg": math.nan}
 
         def result(code: Failure, apex=None, t_apex=math.nan):
             r = StepResult(code, np.full(5, np.nan) if apex is None else np.asarray(apex, dtype=float), ev["t_td"],
                            ev["t_b"], ev["t_lo"], t_apex, ev["foot"], ev["min_leg"])
-            if not record:
+            if not recording:
                 return r
             a = np.array(trace, dtype=float).reshape(-1, 8)
-            return r, EngineTrace(a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7].astype(int))
+            tr = EngineTrace(a[:, 0], a[:, 1:4], a[:, 4:7], a[:, 7].astype(int))
+            if self.keep_trace:
+                self.last = ((tuple(s.tolist()), (theta, phi, kc, kd)), tr)
+            return (r, tr) if record else r
 
         def sample(phase: int) -> None:
-            if record:
+            if recording:
                 trace.append((d.time, *d.xpos[self._body], *d.xpos[self._foot_body], phase))
 
         if not np.all(np.isfinite(s)) or not all(math.isfinite(v) for v in (theta, phi, kc, kd)) \
@@ -198,7 +206,7 @@ class MujocoHopper:
         if s[4] - l0 * math.cos(theta) < 0.0 or clearance < 0.0:
             return result(Failure.NO_TOUCHDOWN)
         t_free = max(0.0, math.sqrt(2.0 * clearance / g) - 2.0 * e.dt)
-        if record:
+        if recording:
             for tt in np.linspace(0.0, t_free, max(2, int(t_free / 0.01))):
                 self._place(s, theta, phi, tt)
                 sample(0)
@@ -277,7 +285,7 @@ class MujocoHopper:
         z += l0
         t_up = vz / g  # < 0 when the apex came within the last engine steps: back to it
         apex = np.array([x + vx * t_up, vx, y + vy * t_up, vy, z + vz * t_up - 0.5 * g * t_up * t_up])
-        if record:
+        if recording:
             dz = d.xpos[self._foot_body] - d.xpos[self._body]
             t0 = float(d.time)
             for tt in np.linspace(0.0, t_up, max(2, int(abs(t_up) / 0.01)))[1:]:

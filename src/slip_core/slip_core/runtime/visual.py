@@ -72,11 +72,21 @@ def step_frames(state, control: tuple[float, float, float, float], params: SlipP
 
 def engine_frames(state, control: tuple[float, float, float, float], params: SlipParams, plant: Plant,
                   rate: float = MARKER_RATE) -> list[Frame]:
-    """Return the frames of one step of the plant's engine hopper (its recorded trajectory), every 1/rate s."""
+    """Return the frames of one step of the plant's engine hopper (its recorded trajectory), every 1/rate s.
+
+    The first call steps the engine again and asks the hopper (this thread's) to keep each step's trace;
+    after that the step the plant just took is drawn without a second engine run.
+    """
     s = np.asarray(state, dtype=float).ravel()
     if s.size == 2:
         s = np.array([0.0, s[0], 0.0, 0.0, s[1]])
-    _, tr = engine_hopper(plant.true_params(params), plant.engine_settings()).step(s, control, record=True)
+    hopper = engine_hopper(plant.true_params(params), plant.engine_settings())
+    key = (tuple(s.tolist()), tuple(float(v) for v in control))
+    if hopper.last is not None and hopper.last[0] == key:  # the step the plant just took: draw it as it was
+        tr = hopper.last[1]
+    else:
+        _, tr = hopper.step(s, control, record=True)
+        hopper.keep_trace = True  # from now on each step keeps its trace for the markers
     if tr.t.size < 2:
         return []
     frames = []

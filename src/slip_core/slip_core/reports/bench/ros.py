@@ -66,7 +66,7 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
     import subprocess
     import tempfile
 
-    from ...io.launcher import find_executable, ros_args, run_demo
+    from ...io.launcher import find_executable, process_usage, ros_args, run_demo
     from ..freeze_probe import FreezeProbe, misses_against_freezes
 
     models = default_models_dir()
@@ -111,13 +111,22 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
                                "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **sim_params}}
         freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
+        usage: list[tuple[int, float]] = []  # (steps done, the simulator's CPU seconds)
+
+        def monitor(n: int, launch, usage=usage) -> None:
+            sim = [p for p in launch.procs if p.name == "sim" and p.popen.poll() is None]
+            if n > 0 and sim:
+                usage.append((n, process_usage(sim[0].popen.pid)[1]))
+
         with FreezeProbe(freezes_file):
-            s = run_demo(opts, progress=True)
+            s = run_demo(opts, progress=True, monitor=monitor)
         row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
                                  "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
                                  "timer_lateness_max_ms", "transport_margin_ms")}
         row["stages_ms"] = s.get("stages", {})
         row["sim_callbacks_ms"] = s.get("sim_callbacks_ms", {})  # 'deadline' holds the step: the plant's cost per hop
+        if len(usage) >= 2 and usage[-1][0] > usage[0][0]:  # the simulator's CPU per step (busy-poll included)
+            row["sim_cpu_ms_per_step"] = round(1e3 * (usage[-1][1] - usage[0][1]) / (usage[-1][0] - usage[0][0]), 3)
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
         row["during_the_run"] = misses_against_freezes(s.get("bag"), freezes_file)
         out[key] = row
