@@ -35,11 +35,14 @@ class RosRun(NamedTuple):
     sim_params: dict = {}  # the simulator's, where a run A/Bs a simulator setting against its default
 
 
+#: The simulator's parameters of a run on the MuJoCo plant.
+ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
 #: The first five are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
 #: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording; the
 #: simulator's command window (at the earliest recent answer, the default, vs at the apex) and the exact search
-#: on two threads (the default) vs one, with nlqr-exact.
+#: on two threads (the default) vs one, with nlqr-exact. The last two step the MuJoCo plant in the simulator
+#: (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
@@ -54,7 +57,8 @@ ROS_RUNS = (
            sim_params={"command_window": "apex"}),
     RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
-    RosRun("nlqr-p2/engine/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params={"plant.engine": "mujoco"}),
+    RosRun("nlqr-p2/engine/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params=ENGINE),
+    RosRun("nlqr-p2-kd/engine/record", "nlqr-p2-kd", "2d", {"spin": "busy_poll"}, sim_params=ENGINE),
 )
 
 
@@ -132,7 +136,10 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
         out[key] = row
     # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
     # and against the same solve after the gait's idle gap (what the machine alone does to it)
-    bench_solve = bench_controller(repeat=300)
+    try:  # every controller of the models dir; a dir of a few models (e.g. fitted to bags) has not all of them
+        bench_solve = bench_controller(repeat=300)
+    except ValueError as e:
+        bench_solve, out["bench_solve"] = {}, f"not measured: {e}"
     idle = {name: _solve_after_idle(name, models) for name in sorted({r.controller for r in runs if r.model == "2d"})}
     out["solve_after_idle_0.3s"] = idle
     rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
