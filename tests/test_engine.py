@@ -33,7 +33,8 @@ def test_the_model_is_written_from_the_same_parameters_as_the_map():
     e = EngineSettings(foot_mass=0.05, mu=0.7, contact=0.003, dt=2e-4)
     m = mujoco.MjModel.from_xml_string(hopper_mjcf(p, e))
     assert m.opt.timestep == e.dt and m.opt.gravity[2] == -p.gravity
-    assert sum(m.body_mass) == pytest.approx(p.mass, rel=1e-9)  # body + nearly massless leg + foot
+    # body + nearly massless leg + foot: three float64 terms written with repr, so a few ulp of 100 kg at most
+    assert sum(m.body_mass) == pytest.approx(p.mass, rel=1e-12)
     foot = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "foot")
     assert m.body_mass[foot] == pytest.approx(0.05 * p.mass)
     j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "spring")

@@ -230,32 +230,37 @@ class MujocoHopper:
         compressing = True
         rest = -self.REST_TOLERANCE * l0  # the leg counts as at rest length above this compression
         chunk = self.CHUNK
+
+        def failed(q: float) -> Failure | None:
+            """Return the stance failure the engine is in now (None while the stance goes on)."""
+            if not math.isfinite(q):
+                return Failure.NON_FINITE
+            if d.xpos[self._body, 2] < 0.0:
+                return Failure.BODY_BELOW_GROUND
+            if q <= collapse:
+                return Failure.LEG_COLLAPSED
+            if d.time > t_max:
+                return Failure.STANCE_TIMEOUT
+            if math.hypot(d.xpos[self._foot_body, 0] - foot0[0], d.xpos[self._foot_body, 1] - foot0[1]) > slip:
+                return Failure.FOOT_SLIPPED
+            return None
+
         while True:
             if chunk > 1:
                 mj.mj_getState(m, d, state0, self._full)
             mj.mj_step(m, d, nstep=chunk)
             q, qd = float(d.qpos[qs]), float(d.qvel[vs])
-            bad = (d.xpos[self._body, 2] < 0.0 or q <= collapse or d.time > t_max
-                   or math.hypot(d.xpos[self._foot_body, 0] - foot0[0], d.xpos[self._foot_body, 1] - foot0[1]) > slip
-                   or not math.isfinite(q))
+            failure = failed(q)
             event = (qd >= 0.0) if compressing else (d.ncon == 0 and q >= rest)
-            if chunk > 1 and (bad or event):
+            if chunk > 1 and (failure is not None or event):
                 mj.mj_setState(m, d, state0, self._full)
                 chunk = 1
                 continue
             min_leg = min(min_leg, l0 + q)
             ev["min_leg"] = min_leg
             sample(1 if compressing else 2)
-            if not math.isfinite(q):
-                return result(Failure.NON_FINITE)
-            if d.xpos[self._body, 2] < 0.0:
-                return result(Failure.BODY_BELOW_GROUND)
-            if q <= collapse:
-                return result(Failure.LEG_COLLAPSED)
-            if d.time > t_max:
-                return result(Failure.STANCE_TIMEOUT)
-            if math.hypot(d.xpos[self._foot_body, 0] - foot0[0], d.xpos[self._foot_body, 1] - foot0[1]) > slip:
-                return result(Failure.FOOT_SLIPPED)
+            if failure is not None:
+                return result(failure)
             if compressing and qd >= 0.0:
                 compressing = False
                 ev["t_b"] = float(d.time)
