@@ -200,8 +200,9 @@ def test_the_recorder_takes_topics_by_list_or_records_them_all(tmp_path):
     launch.start("rec-all", "slip_bringup", "slip_recorder", {"bag_dir": bags["all"]})
     launch.start("rec-regex", "slip_bringup", "slip_recorder", {"bag_dir": bags["regex"], "topic_regex": "_b$"})
     try:
-        subprocess.run([sys.executable, f"{HELPERS}/talker.py", "4", "/chatter_a", "/chatter_b"], timeout=60,
-                       check=True)
+        # each topic has two recorders (the list or the regex one, and the record-everything one)
+        subprocess.run([sys.executable, f"{HELPERS}/talker.py", "4", "/chatter_a", "/chatter_b", "--subscribers=2"],
+                       timeout=120, check=True)
     finally:
         launch.stop()
     got = {k: read_bag(v) for k, v in bags.items()}
