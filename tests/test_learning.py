@@ -97,16 +97,19 @@ def test_bags_of_different_plants_are_refused_in_one_line(bags, tmp_path):
 def test_slip_learn_one_short_round_in_lockstep(tmp_path):
     """One round: a recorded, explored lockstep run on a damped plant, p2-kd fitted to it, evaluated on the plant."""
     out = tmp_path / "learn"
+    # the theta-only oracle: the default (theta, k_d) one searches 9x the candidates and is what
+    # tests/test_plant.py covers; this test is about the loop
     r = subprocess.run([sys.executable, "-m", "slip_core", "learn", "--plant", "c=40", "--rounds", "1",
-                        "--steps-per-round", "40", "--initial-vx", "2.2", "--out", str(out), "--json"],
+                        "--steps-per-round", "40", "--initial-vx", "2.2", "--out", str(out), "--json",
+                        "--oracle", "nlqr-exact@plant"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     c = json.loads(r.stdout)
     assert c["plant"] == "c=40" and len(c["rounds"]) == 1 and c["initial_vx"] == [2.2]
     row = c["rounds"][0]
     assert row["recorded_steps"] == 40 and 0.0 <= row["stabilized_pct"] <= 100.0
-    assert c["oracle"]["name"] == "nlqr-exact-kd@plant"
-    assert c["oracle"]["converged_pct"] > c["paper_models"]["converged_pct"]  # the plant is not the model
+    assert c["oracle"]["name"] == "nlqr-exact@plant"
+    assert c["oracle"]["stabilized_pct"] > c["paper_models"]["stabilized_pct"]  # the plant is not the model
     assert (out / "curve.png").stat().st_size > 10_000
     assert json.loads((out / "curve.json").read_text())["rounds"][0]["recorded_steps"] == 40
     from slip_core.artifacts.manifest import read_manifest

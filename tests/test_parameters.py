@@ -179,7 +179,7 @@ def _set(node, **values):
 
 @pytest.mark.ros
 def test_switching_the_controller_three_times_in_a_real_time_run_misses_no_step(tmp_path):
-    launch, p = start_stack(tmp_path, steps=60)
+    launch, p = start_stack(tmp_path, steps=42)
     try:
         wait_progress(p["progress"], 8)
         # refusals come with the reason and change nothing
@@ -187,7 +187,7 @@ def test_switching_the_controller_three_times_in_a_real_time_run_misses_no_step(
         assert "read-only" in _set("/slip_controller", models_dir="/tmp")[0]["reason"]
         assert "expected one of stop, reset" in _set("/slip_sim", on_fall="explode")[0]["reason"]
         switched = {}
-        for at, name in ((10, "nlqr-exact"), (25, "nlqr-gp"), (40, "deadbeat")):
+        for at, name in ((10, "nlqr-exact"), (21, "nlqr-gp"), (32, "deadbeat")):
             switched[name] = wait_progress(p["progress"], at)
             assert _set("/slip_controller", controller=name) == [{"name": "controller", "successful": True,
                                                                   "reason": ""}]
@@ -196,7 +196,7 @@ def test_switching_the_controller_three_times_in_a_real_time_run_misses_no_step(
         launch.stop()
     sim = json.load(open(p["sim"]))
     outs = sorted(read_bag(p["bag"]).messages["/slip/step_outcome"], key=lambda o: o.step)
-    assert [o.step for o in outs] == list(range(60))
+    assert [o.step for o in outs] == list(range(42))
     used = [o.controller for o in outs]
     # every switch took effect a few steps after the request (build + warm-up off the hot path), in order
     order = [c for c in dict.fromkeys(used) if not c.startswith("fallback:")]

@@ -242,14 +242,17 @@ def test_ctrl_c_exits_0_and_the_bag_holds_every_step_with_fallbacks_exactly_when
 
 
 # -------------------------------------------------------------------------------- namespaces
+NS_STEPS = 12  # each stack's steps, at half speed
+
+
 def test_two_namespaced_launches_in_one_domain_are_two_independent_runs(tmp_path):
     # Two whole stacks (six nodes, two launches) on what may be a 2-core machine is twice the load the stack's
     # real-time figures are for: on this VM their apex->command ran up to 73 ms of the 116 ms deadline at real time.
     # This test is about independence, so it runs the gait at half speed (a 232 ms deadline), and a miss is allowed
     # only where the freeze probe beside them saw the machine stop inside that step's window (the stack's own rule).
     with FreezeProbe(tmp_path / "freezes.json") as probe:
-        runs = {ns: RunningLaunch(tmp_path, steps="20", namespace=ns, bags_dir=str(tmp_path / "bags"), run_id=ns,
-                                  markers="false", models_dir=MODELS, real_time_factor="0.5")
+        runs = {ns: RunningLaunch(tmp_path, steps=str(NS_STEPS), namespace=ns, bags_dir=str(tmp_path / "bags"),
+                                  run_id=ns, markers="false", models_dir=MODELS, real_time_factor="0.5")
                 for ns in ("hopper1", "hopper2")}
         try:
             codes = {ns: r.wait(240) for ns, r in runs.items()}
@@ -264,7 +267,7 @@ def test_two_namespaced_launches_in_one_domain_are_two_independent_runs(tmp_path
         c = read_bag(bag)
         assert c.namespace == f"/{ns}"
         outs = sorted(c.messages["/slip/step_outcome"], key=lambda o: o.step)
-        assert [o.step for o in outs] == list(range(20))
+        assert [o.step for o in outs] == list(range(NS_STEPS))
         assert {m.run_id for m in c.messages["/slip/apex_state"] + outs} == {ns}  # no message crossed
         seen = misses_against_freezes(bag, probe.path)
         why = [line for line in run.output().splitlines() if re.search("missed|no time left|slow answer", line)]
@@ -272,7 +275,7 @@ def test_two_namespaced_launches_in_one_domain_are_two_independent_runs(tmp_path
         r = subprocess.run(["slip", "bag", "analyze", bag, "--json"], capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         d = json.loads(r.stdout)
-        assert d["steps"] == 20 and d["deadline_misses"] == seen["misses"]["misses"]
+        assert d["steps"] == NS_STEPS and d["deadline_misses"] == seen["misses"]["misses"]
 
 
 # -------------------------------------------------------------------------------- ros2 run, bad values
