@@ -238,3 +238,63 @@ def test_a_probe_warms_without_changing_the_controllers_state(ctls, name):
     assert np.array_equal(ctl._warm, before)
     ctl.solve(np.array([2.3, 1.06]), 1e-9)  # the same solve without probe moves the warm start
     assert not np.array_equal(ctl._warm, before)
+
+
+def _search_problem(a):
+    """The paper's regulator with a synthetic map: x_next = x0 + (a(theta), 0), every control feasible; counts rows."""
+    reg = paper_regulator(PAPER_2D)
+    rows = []
+
+    def evaluate(grid):
+        rows.append(len(grid))
+        x = np.tile(reg.x0, (len(grid), 1))
+        x[:, 0] += a(grid[:, 0])
+        return x, np.ones(len(grid), dtype=bool)
+
+    return reg, evaluate, rows
+
+
+def test_local_first_search_answers_a_single_basin_locally_as_the_global_search_would():
+    """A warm start in the basin: the local stage is certified, with far fewer map rows than the global search,
+    and its cost is the global's to within the final grid's resolution (the bound below, not a printed value)."""
+    from slip_core.control.nlqr import EXACT_GLOBAL_SEARCH, EXACT_SEARCH
+
+    th_m, slope = math.radians(25.0), 3.0
+    reg, evaluate, rows = _search_problem(lambda th: slope * (th - th_m))
+    local = EXACT_SEARCH.run(evaluate, reg, 0.0, math.inf, np.array([math.radians(24.0)]))
+    local_rows = sum(rows)
+    rows.clear()
+    glob = EXACT_GLOBAL_SEARCH.run(evaluate, reg, 0.0, math.inf, None)
+    assert local.local and not glob.local
+    assert local_rows < sum(rows) / 2
+    # J'' = 2 (slope^2 + R); each answer is within half a final cell of the minimiser, so J - J_min <= J'' cell^2 / 8
+    cell = EXACT_GLOBAL_SEARCH.first_spacing(reg.bounds)[0] * (2 / 15) ** 3
+    bound = 2 * (slope**2 + 0.1) * cell**2 / 8
+    assert abs(local.cost - glob.cost) <= 2 * bound + 1e-15
+
+
+@pytest.mark.parametrize("warm_deg,why", [(45.0, "a better basin elsewhere"), (12.0, "the best is past the local box")])
+def test_local_first_search_goes_global_when_the_local_answer_is_not_certified(warm_deg, why):
+    """Two basins (theta 25 and 45 deg, the first cheaper): from 45 deg the scan sees the better one; from 12 deg
+    the local box's best is its edge.  Either way the global search runs and finds 25 deg."""
+    from slip_core.control.nlqr import EXACT_GLOBAL_SEARCH, EXACT_SEARCH
+
+    t1, t2 = math.radians(25.0), math.radians(45.0)
+    reg, evaluate, _ = _search_problem(lambda th: 3.0 * (th - t1) * (th - t2))
+    out = EXACT_SEARCH.run(evaluate, reg, 0.0, math.inf, np.array([math.radians(warm_deg)]))
+    glob = EXACT_GLOBAL_SEARCH.run(evaluate, reg, 0.0, math.inf, None)
+    assert not out.local, why
+    assert abs(math.degrees(out.u[0]) - 25.0) < 1.0
+    assert out.cost <= glob.cost + 1e-12
+
+
+def test_exact_nlqr_counts_its_local_and_global_solves(models_dir):
+    """The first solve has no warm start (global); near the gait the next ones are certified locally."""
+    ctl = make_controller("nlqr-exact", models_dir, PAPER_2D)
+    x = np.array([2.5, 1.075])
+    for _ in range(4):
+        cmd = ctl.solve(x, math.inf)
+        x = step(x, cmd.control(), PAPER_2D).apex_2d
+    stats = ctl.stats()
+    assert stats["global_searches"] >= 1 and stats["local_certified"] >= 1
+    assert stats["global_searches"] + stats["local_certified"] == 4

@@ -5,7 +5,10 @@ solver evaluates a batch of candidate controls in one model call, then zooms: ea
 the neighbourhood of the best candidate (one cell either side) with the same number of points, so
 the resolution shrinks geometrically while the time stays fixed and predictable; the previous
 step's answer is added as a candidate (warm start).  A narrow feasible window of the exact map
-(0.6 deg at (1.0, 0.95)) is found because the first grid is finer than it.
+(0.6 deg at (1.0, 0.95)) is found because the first grid is finer than it.  On the exact map the search
+is local first (``LocalFirstSearch``): along a trajectory the answer moves little from apex to apex, so a
+small grid around the warm start, checked against a coarse scan of the whole box, answers most apexes,
+and the whole grid runs only where that check fails.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -21,6 +25,17 @@ from ..physics.params import RegulatorWeights
 from .command import Command, Controller, as_fallback
 from .reference import ConstantControl
 from .regulator import Regulator, valid_state
+
+
+class SearchResult(NamedTuple):
+    """What a search returns: the best control, its predicted state and cost, the stages run of those planned."""
+
+    u: np.ndarray | None
+    x: np.ndarray | None
+    cost: float
+    stages: int
+    planned: int
+    local: bool = False  # a LocalFirstSearch answered from its certified local stage
 
 
 @dataclass(frozen=True)
@@ -36,8 +51,8 @@ class ZoomSearch:
     points: tuple[int | tuple[int, ...], ...] = (128, 32, 32)
 
     def run(self, evaluate, reg: Regulator, t0: float, budget: float, warm: np.ndarray | None,
-            bounds: np.ndarray | None = None):
-        """Return (u, x_pred, cost, stages_done) minimising reg.cost over evaluate's predictions."""
+            bounds: np.ndarray | None = None) -> SearchResult:
+        """Return the SearchResult minimising reg.cost over evaluate's predictions in the box (default reg.bounds)."""
         box = reg.bounds if bounds is None else bounds
         lo, hi = box[:, 0].copy(), box[:, 1].copy()
         if warm is not None and not (np.all(warm >= lo) and np.all(warm <= hi)):
@@ -69,13 +84,76 @@ class ZoomSearch:
             cell = (hi - lo) / (n - 1)
             lo = np.maximum(box[:, 0], best_u - cell)
             hi = np.minimum(box[:, 1], best_u + cell)
-        return best_u, best_x, best_j, done
+        return SearchResult(best_u, best_x, best_j, done, len(self.points))
+
+    def first_spacing(self, box: np.ndarray) -> np.ndarray:
+        """Return the first stage's grid spacing per control over the box (the controls' units)."""
+        n = np.broadcast_to(np.asarray(self.points[0], dtype=int), (box.shape[0],))
+        return (box[:, 1] - box[:, 0]) / np.maximum(n - 1, 1)
+
+
+@dataclass(frozen=True)
+class LocalFirstSearch:
+    """A warm-started local stage first; the global zoom search only where the local answer is not certified.
+
+    The local stage grids ``cells`` of the global first stage's cells either side of the warm start, at
+    that spacing (so it is as fine as the global grid there), then zooms with the global's later stages.
+    Its answer is *certified* when (1) it lies inside the local box, not on an edge the admissible box
+    continues beyond, and (2) no point of a coarse scan of the whole box (``scan`` points per control)
+    costs less.  Otherwise the global search runs, warm-started from the better of the two.  The
+    certificate is a test, not a proof: a better minimum narrower than the scan's spacing and outside the
+    local box is missed (docs/reproduction.md measures how often the answer differs from the global one).
+    """
+
+    global_search: ZoomSearch
+    cells: int = 8
+    scan: int | tuple[int, ...] = 16
+
+    @property
+    def points(self) -> tuple[int | tuple[int, ...], ...]:
+        """Return the global search's stages (what a budget-cut message counts)."""
+        return self.global_search.points
+
+    def run(self, evaluate, reg: Regulator, t0: float, budget: float, warm: np.ndarray | None,
+            bounds: np.ndarray | None = None) -> SearchResult:
+        """Return the certified local SearchResult (``local`` True), else the global search's."""
+        box = reg.bounds if bounds is None else bounds
+        if warm is None or not (np.all(warm >= box[:, 0]) and np.all(warm <= box[:, 1])):
+            return self.global_search.run(evaluate, reg, t0, budget, warm, box)
+        h = self.global_search.first_spacing(box)
+        lo = np.maximum(box[:, 0], warm - self.cells * h)
+        hi = np.minimum(box[:, 1], warm + self.cells * h)
+        local_box = np.column_stack([lo, hi])
+        n_local = tuple(int(n) for n in np.maximum(2, np.round((hi - lo) / np.where(h > 0, h, 1.0)).astype(int) + 1))
+        first = ZoomSearch(points=(n_local,)).run(evaluate, reg, t0, budget, None, local_box)
+        if first.u is None or not math.isfinite(first.cost):
+            return self.global_search.run(evaluate, reg, t0, budget, warm, box)
+        coarse = ZoomSearch(points=(self.scan,)).run(evaluate, reg, t0, math.inf, None, box)
+        if coarse.cost < first.cost or not self._inside(first.u, local_box, box, h):
+            better = coarse.u if coarse.cost < first.cost else first.u
+            return self.global_search.run(evaluate, reg, t0, budget, better, box)
+        # certified: zoom around it as the global search's later stages would (one cell either side)
+        cell = (hi - lo) / (np.asarray(n_local) - 1)
+        zoom_box = np.column_stack([np.maximum(box[:, 0], first.u - cell), np.minimum(box[:, 1], first.u + cell)])
+        rest = ZoomSearch(points=self.global_search.points[1:])
+        fine = rest.run(evaluate, reg, t0, budget, first.u, zoom_box) if rest.points else first
+        best = fine if fine.cost <= first.cost else first
+        return SearchResult(best.u, best.x, best.cost, 1 + fine.stages if rest.points else 1, len(self.points), True)
+
+    @staticmethod
+    def _inside(u: np.ndarray, local_box: np.ndarray, box: np.ndarray, h: np.ndarray) -> bool:
+        """Return True if u is not an edge point of the local box where the admissible box goes on past it."""
+        open_lo = local_box[:, 0] > box[:, 0]
+        open_hi = local_box[:, 1] < box[:, 1]
+        clear_lo = ~open_lo | (u > local_box[:, 0] + 0.5 * h)
+        clear_hi = ~open_hi | (u < local_box[:, 1] - 0.5 * h)
+        return bool(np.all(clear_lo) and np.all(clear_hi))
 
 
 class NLQR(Controller):
     """One-step NLQR on a model of the step map, with a declared fallback for states it cannot answer."""
 
-    state_fields = ("_warm",)
+    state_fields = ("_warm", "searches")
 
     def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch, *,
                  fallback: Controller, state_size: int = 2, bounded: bool = True, model=None) -> None:
@@ -89,6 +167,7 @@ class NLQR(Controller):
         self._in_domain = domain_check
         self.fallback = fallback
         self._warm: np.ndarray | None = None
+        self.searches = {True: 0, False: 0}  # solves answered locally (True) and globally (False)
 
     def reset(self) -> None:
         """Forget the warm start (and the fallback's)."""
@@ -107,14 +186,20 @@ class NLQR(Controller):
         if box is None:
             return as_fallback(self.fallback, s, self.name, "no touchdown angle reaches the ground from this apex",
                                t0, budget)
-        u, x_pred, j, done = self.search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, self._warm,
-                                             box)
-        if u is None or not math.isfinite(j):
+        found = self.search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, self._warm, box)
+        if found.u is None or not math.isfinite(found.cost):
             return as_fallback(self.fallback, s, self.name, "no feasible control found", t0, budget)
-        self._warm = u
-        n = len(self.search.points)
-        reason = f"budget: best of {done} of {n} search stages" if done < n else ""
-        return self.reg.command(self.name, u, x_pred, j, t0, reason=reason)
+        self._warm = found.u
+        self.searches[found.local] += 1
+        cut = found.stages < found.planned
+        reason = f"budget: best of {found.stages} of {found.planned} search stages" if cut else ""
+        return self.reg.command(self.name, found.u, found.x, found.cost, t0, reason=reason)
+
+    def stats(self) -> dict[str, int]:
+        """Return how many solves a local-first search certified locally and how many went global (else none)."""
+        if not isinstance(self.search, LocalFirstSearch):
+            return {}
+        return {"local_certified": self.searches[True], "global_searches": self.searches[False]}
 
 
 def surrogate_predictor(model):
@@ -159,10 +244,14 @@ def surrogate_predictor_3d(model, lane: list[float]):
 SURROGATE_SEARCH = ZoomSearch(points=(128, 32, 32))
 #: Two controls (theta, k_d): 16 x 16, then 4 x (8 x 8): ~0.03 deg and ~7 N/m.
 SURROGATE_SEARCH_2U = ZoomSearch(points=(16, 8, 8, 8, 8))
-#: Exact NLQR: 160 candidates first (0.35 deg apart, finer than the narrowest feasible window,
-#: 0.6 deg at (1.0, 0.95)), then 3 x 16: resolution ~1e-3 deg.
-EXACT_SEARCH = ZoomSearch(points=(160, 16, 16, 16))
+#: Exact NLQR's global search: 160 candidates first (0.35 deg apart, finer than the narrowest feasible
+#: window, 0.6 deg at (1.0, 0.95)), then 3 x 16: resolution ~1e-3 deg.
+EXACT_GLOBAL_SEARCH = ZoomSearch(points=(160, 16, 16, 16))
+#: Exact NLQR: 17 candidates around the warm start at the global grid's spacing, certified against a
+#: 16-point scan of the whole box, then 3 x 16; the global search where the certificate fails.
+EXACT_SEARCH = LocalFirstSearch(EXACT_GLOBAL_SEARCH, cells=8, scan=16)
 #: Exact NLQR on (theta, k_d): 160 angles (finer than the 0.6 deg window) x 9 stiffnesses, then 3 x (16 x 8).
+#: Global only: local-first converged one condition fewer in slip eval (20.0 against 21.1 %) and saved 16 %.
 EXACT_SEARCH_2U = ZoomSearch(points=((160, 9), (16, 8), (16, 8), (16, 8)))
 #: 3D NLQR weights on (vx, y, vy, z): the paper's 1 and 100 per unit of speed and of length.
 Q_3D = (1.0, 100.0, 1.0, 100.0)

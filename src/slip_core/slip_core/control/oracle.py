@@ -26,7 +26,7 @@ from ..physics.plant import Plant, engine_hopper
 from .command import Command, Controller, as_fallback
 from .deadbeat2d import Deadbeat2D
 from .lqr import OneStepLQR
-from .nlqr import EXACT_SEARCH, EXACT_SEARCH_2U, NLQR, ZoomSearch, exact_predictor
+from .nlqr import EXACT_GLOBAL_SEARCH, EXACT_SEARCH_2U, NLQR, ZoomSearch, exact_predictor
 from .regulator import Regulator, paper_regulator, valid_state
 
 ORACLE_NAMES = ("nlqr-exact@plant", "nlqr-exact-kd@plant", "deadbeat@plant")
@@ -40,7 +40,8 @@ def make_oracle(name: str, nominal: SlipParams, plant: Plant, enforce_touchdown:
         names = ("touchdown_angle", "stiffness_decompression") if kd else ("touchdown_angle",)
         reg = paper_regulator(nominal, names, enforce_touchdown=enforce_touchdown)
         truth = replace(reg, params=true)  # the same target and weights, the true map to predict with
-        analytic = NLQR(truth, name, exact_predictor(truth), lambda s: True, EXACT_SEARCH_2U if kd else EXACT_SEARCH,
+        search = EXACT_SEARCH_2U if kd else EXACT_GLOBAL_SEARCH  # the ceiling: always the whole grid
+        analytic = NLQR(truth, name, exact_predictor(truth), lambda s: True, search,
                         fallback=OneStepLQR(paper_regulator(nominal, enforce_touchdown=enforce_touchdown)),
                         bounded=False)
         if plant.engine == "exact":
@@ -126,7 +127,7 @@ class EngineNLQR(Controller):
         half = np.asarray(self.HALF_WIDTH[:len(u0)])
         local = np.column_stack([np.maximum(box[:, 0], u0 - half), np.minimum(box[:, 1], u0 + half)])
         search = self.SEARCH if len(u0) == 1 else self.SEARCH_2U
-        u, x_pred, j, _ = search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, u0, local)
+        u, x_pred, j = search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, u0, local)[:3]
         if u is None or not math.isfinite(j):
             return first
         return self.reg.command(self.name, u, x_pred, j, t0)

@@ -68,8 +68,51 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
     out["ratio_p2_baseline_over_ours_p50"] = out["baseline_p2_sklearn_grid_brent"]["p50"] / out["nlqr-p2"]["p50"]
     out["ratio_exact_baseline_over_ours_p50"] = (out["baseline_exact_solve_ivp_brent"]["p50"]
                                                 / out["nlqr-exact"]["p50"])
+    out["nlqr-exact_search_ab"] = exact_search_ab(models)
     out["targets_p99_ms"] = {"nlqr-p2": 0.3, "nlqr-gp": 3.0, "nlqr-nn": 3.0, "nlqr-exact": 20.0,
                              "deadbeat_law_read": 0.1}
+    return out
+
+
+def exact_search_ab(models: str, steps: int = 5) -> dict:
+    """Return nlqr-exact's solve times (ms) along its own rollouts from the paper's conditions, as the node sees
+    apexes: the local-first search (the default) against the global grid alone, alternated state by state."""
+    import math
+
+    from ...control.factory import make_controller
+    from ...control.nlqr import EXACT_GLOBAL_SEARCH
+    from ...physics.maps import step_batch
+    from ..evaluation import initial_conditions
+
+    local = make_controller("nlqr-exact", models, PAPER_2D)
+    glob = make_controller("nlqr-exact", models, PAPER_2D)
+    glob.search = EXACT_GLOBAL_SEARCH
+    times: dict[str, list[float]] = {"local_first": [], "global": []}
+    cost_gap = []
+    local.solve(np.array([2.5, 1.075]))
+    glob.solve(np.array([2.5, 1.075]))
+    for ic in initial_conditions():
+        local.reset()
+        glob.reset()
+        x = np.array(ic, dtype=float)
+        for _ in range(steps):
+            a, b = local.solve(x, math.inf), glob.solve(x, math.inf)
+            times["local_first"].append(a.solve_time)
+            times["global"].append(b.solve_time)
+            cost_gap.append(a.predicted_cost - b.predicted_cost)
+            if a.fallback:
+                break
+            res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
+            if res.codes[0] != 0:
+                break
+            x = res.apex_2d[0]
+    out = {k: summary(np.array(v), 1e3, "ms") for k, v in times.items()}
+    out["ratio_p50"] = out["global"]["p50"] / out["local_first"]["p50"]
+    out["ratio_p99"] = out["global"]["p99"] / out["local_first"]["p99"]
+    out["searches"] = local.stats()
+    gap = np.array(cost_gap)
+    out["cost_local_minus_global"] = {"max": float(gap.max()), "min": float(gap.min()),
+                                      "worse_by_over_1e-9": int(np.sum(gap > 1e-9))}
     return out
 
 
