@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 from typing import NamedTuple
 
 import numpy as np
@@ -35,11 +36,15 @@ class RosRun(NamedTuple):
     sim_params: dict = {}  # the simulator's, where a run A/Bs a simulator setting against its default
 
 
+#: SCHED_FIFO priority of both nodes in the fifo run (ros2_control's controller manager uses 50; the recorder
+#: stays on the normal scheduler, niced: it comes last).
+RT_PRIORITY = 50
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
-#: The first five are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
+#: The first nine are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
 #: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording; the
+#: real-time scheduling of both nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the
 #: simulator's command window (at the earliest recent answer, the default, vs at the apex) and the exact search
 #: on two threads (the default) vs one, with nlqr-exact. The last two step the MuJoCo plant in the simulator
 #: (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
@@ -50,6 +55,12 @@ ROS_RUNS = (
     RosRun("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True}),
     RosRun("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}),
     RosRun("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, record=False),
+    RosRun("nlqr-p2/fifo/record", "nlqr-p2", "2d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
+           sim_params={"sched_priority": RT_PRIORITY}),
+    RosRun("nlqr-p2/mlock/record", "nlqr-p2", "2d", {"spin": "busy_poll", "lock_memory": True},
+           sim_params={"lock_memory": True}),
+    RosRun("nlqr-p2/affinity/record", "nlqr-p2", "2d", {"spin": "busy_poll", "cpu_affinity": "1"},
+           sim_params={"cpu_affinity": "0"}),
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
     RosRun("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}),
@@ -156,10 +167,53 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
     if "nlqr-p2/busy_poll/record" in out and "nlqr-p2/busy_poll/no-record" in out:
         out["recording_latency_p99_delta_ms"] = (out["nlqr-p2/busy_poll/record"]["latency_p99_ms"]
                                                  - out["nlqr-p2/busy_poll/no-record"]["latency_p99_ms"])
-    out["targets"] = {"latency_p99_ms": {"nlqr-p2": 2.0, "nlqr-nn": 2.0, "deadbeat": 2.0, "nlqr-exact": 15.0},
-                      "in_node_over_bench_solve_p50": 1.5, "nlqr-p2 latency_p99_over_idle_round_trip_p99": 3.0,
-                      "controller_misses": 0}
+    out["targets"] = judge_targets(out)
     return out
+
+
+#: Issue 25's targets over real-time runs: the apex-to-command tail as multiples of the idle-gap round trip
+#: of the same invocation (the fast 2D controllers), the stages in ms, nlqr-exact's p99 in ms.
+FAST_2D = ("nlqr-p2", "nlqr-nn", "deadbeat")
+TARGETS = {"latency_p99_over_idle_round_trip_p99": 2.0, "latency_max_over_idle_round_trip_p99": 4.0,
+           "sim_timer_p99_ms": 1.0, "in_controller_p99_ms": 1.5, "in_controller_p99_ms_3d": 5.0,
+           "nlqr_exact_latency_p99_ms": 15.0, "stack_misses": 0}
+
+
+def judge_targets(out: dict) -> dict:
+    """Return, per run of this invocation, each target that applies to it: the value, the limit and met or not."""
+    rtt = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
+    verdicts: dict = {"limits": TARGETS, "floor": out.get("machine", {}).get("verdict", "not measured"),
+                      "idle_round_trip_p99_ms": rtt}
+    for r in ROS_RUNS:
+        row = out.get(r.key)
+        if not isinstance(row, dict) or r.sim_params.get("plant.engine"):
+            continue
+        stages = row.get("stages_ms", {})
+        checks: dict = {}
+        check = partial(_check, checks)
+        if r.model == "2d" and r.controller in FAST_2D and rtt:
+            check("latency_p99_over_idle_round_trip_p99", row.get("latency_p99_ms", 0.0) / rtt,
+                  TARGETS["latency_p99_over_idle_round_trip_p99"])
+            check("latency_max_over_idle_round_trip_p99", row.get("latency_max_ms", 0.0) / rtt,
+                  TARGETS["latency_max_over_idle_round_trip_p99"])
+        check("sim_timer_p99_ms", stages.get("sim_timer", {}).get("p99"), TARGETS["sim_timer_p99_ms"])
+        in_controller = stages.get("in_controller", {}).get("p99")
+        if r.model == "3d":
+            check("in_controller_p99_ms", in_controller, TARGETS["in_controller_p99_ms_3d"])
+        elif r.controller in FAST_2D:
+            check("in_controller_p99_ms", in_controller, TARGETS["in_controller_p99_ms"])
+        if r.controller == "nlqr-exact":
+            check("latency_p99_ms", row.get("latency_p99_ms"), TARGETS["nlqr_exact_latency_p99_ms"])
+        stack = row.get("during_the_run", {}).get("misses", {}).get("stack")
+        check("stack_misses", stack, TARGETS["stack_misses"])
+        verdicts[r.key] = checks
+    return verdicts
+
+
+def _check(checks: dict, name: str, value, limit: float) -> None:
+    """Put a target's value, limit and verdict into checks (nothing when the run did not measure it)."""
+    if value is not None:
+        checks[name] = {"value": round(float(value), 3), "limit": limit, "met": bool(value <= limit)}
 
 
 def _solve_after_idle(name: str, models: str, n: int = 40, gap: float = 0.3) -> dict:
