@@ -210,3 +210,14 @@ def test_switching_the_controller_three_times_in_a_real_time_run_misses_no_step(
     # this 2-core VM, at most once in the run (seen: the apex before a swap, "no time left when the apex
     # arrived"); the swaps themselves miss nothing (above)
     assert sim["deadline_misses"] <= 1 and sim["falls"] == 0, sim
+
+
+def test_slip_demo_takes_a_number_for_a_text_parameter_as_ros2_run_does():
+    """`--controller-param cpu_affinity=1` reads 1 as a number; the node (and so the check) takes its text."""
+    ok = subprocess.run([sys.executable, "-m", "slip_core", "demo", "--check", "--controller-param", "cpu_affinity=1",
+                         "--sim-param", "cpu_affinity=0", "--json"], capture_output=True, text=True, timeout=120)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["controller_params"] == {"cpu_affinity": 1}
+    bad = subprocess.run([sys.executable, "-m", "slip_core", "demo", "--check", "--controller-param",
+                          "cpu_affinity=x9"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "cpu_affinity" in bad.stderr, bad.stderr

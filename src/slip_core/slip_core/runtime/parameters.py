@@ -82,16 +82,30 @@ def P(name: str, default, description: str, lo: float | None = None, hi: float |
     return Param(name=name, default=default, description=description, lo=lo, hi=hi, choices=choices, dynamic=dynamic)
 
 
+def as_startup_value(p: Param, v):
+    """Return v as the node takes it at start-up: an integer for a number is that number, a number for a text
+    its text (``-p cpu_affinity:=1``: ROS reads a number where the table wants '1')."""
+    if isinstance(p.default, float) and isinstance(v, int) and not isinstance(v, bool):
+        return float(v)
+    if isinstance(p.default, str) and isinstance(v, (int, float)) and not isinstance(v, bool):
+        return str(v)
+    return v
+
+
 def check_overrides(params: tuple[Param, ...], values: dict, node: str) -> list[str]:
-    """Return one line per value that the node would refuse (unknown name, wrong type, out of range)."""
+    """Return one line per value that the node would refuse at start-up (unknown name, wrong type, out of range,
+    or a rule across entries, e.g. a cpu_affinity that names no CPU)."""
     known = {p.name: p for p in params}
     out = []
     for k, v in values.items():
         p = known.get(k)
         if p is None:
             out.append(f"{node}: unknown parameter {k!r}")
-        elif why := p.check(v):
+        elif why := p.check(as_startup_value(p, v)):
             out.append(f"{node}: {why}")
+    if not out:
+        whole = {p.name: as_startup_value(p, values.get(p.name, p.default)) for p in params}
+        out += [f"{node}: {why}" for rule in CROSS_CHECKS.get(node, ()) if (why := rule(whole))]
     return out
 
 
@@ -266,11 +280,7 @@ def startup_values(params: tuple[Param, ...], overrides: dict, node: str) -> dic
     """
     values, bad = {}, []
     for p in params:
-        v = overrides.get(p.name, p.default)
-        if isinstance(p.default, float) and isinstance(v, int) and not isinstance(v, bool):
-            v = float(v)
-        elif isinstance(p.default, str) and isinstance(v, (int, float)) and not isinstance(v, bool):
-            v = str(v)  # `-p cpu_affinity:=1` or `-p run_id:=7`: ROS reads a number, the table wants its text
+        v = as_startup_value(p, overrides.get(p.name, p.default))
         if why := p.check(v):
             bad.append(why)
         values[p.name] = v
