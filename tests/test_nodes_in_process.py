@@ -73,6 +73,30 @@ def test_the_controller_node_answers_each_apex_and_applies_a_change_at_the_next(
         node.destroy_node()
 
 
+def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_warming_solves(ros):
+    from slip_controller_node.node import SlipController
+
+    _start({"controller": "nlqr-p2", "models_dir": MODELS, "autostart": "false"})
+    node = SlipController()
+    try:
+        node.trigger_configure()
+        node.trigger_activate()
+        _caught(node.pub_cmd)
+        node.on_apex(_apex(0, 2.3, 1.06))
+        node.keep_solver_warm(0.0)  # the hot window (timeout 0): a warming solve of the last apex
+        late = _apex(1, 2.3, 1.06)
+        t = time.time()
+        _stamp(late.header.stamp, t - 0.006)  # published 6 ms ago, while a 4 ms diagnostics publish ran
+        node.cb_log.ran("diagnostics", t - 0.005, t - 0.001)
+        node.on_apex(late)
+        d = node.summary()
+        assert d["late_apex_causes"]["diagnostics"]["n"] == 1
+        assert d["late_apex_causes"]["diagnostics"]["max"] >= 5.0  # ms: at least the 6 ms less the wait's start
+        assert d["callbacks_ms"]["keep_warm"]["n"] == 1
+    finally:
+        node.destroy_node()
+
+
 def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_a_miss(ros, tmp_path):
     from slip_sim_node.node import SlipSim
 

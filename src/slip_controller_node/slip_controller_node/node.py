@@ -37,6 +37,7 @@ from slip_core.control.exploration import Exploration
 from slip_core.control.factory import fallback_for, make_controller, warm_up
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
+from slip_core.runtime.apex_clock import CallbackLog
 from slip_core.runtime.latency import set_time
 from slip_core.runtime.monitoring import DeadlineMonitor, freeze_heap, ignore_further_interrupts
 from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, StartupRefused, ros_descriptor, startup_values
@@ -57,6 +58,10 @@ QOS = QoSProfile(depth=topics.STACK_QOS.depth, reliability=ReliabilityPolicy.REL
 
 
 PARAMETERS = [(p.name, p.default, ros_descriptor(p, rcl_msg)) for p in CONTROLLER_PARAMETERS]
+
+
+#: An apex that reaches the apex callback later than this after it was published (s) is put down to what ran.
+APEX_DELIVERY_LATE = 0.001
 
 
 class SlipController(LifecycleNode):
@@ -95,7 +100,9 @@ class SlipController(LifecycleNode):
         self._endpoints: list = []
         self.configure_error = ""  # why the last configure failed ('' when it did not)
         self._summary_written = False
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        # every callback timed; an apex that reaches on_apex late names what ran since it was published
+        self.cb_log = CallbackLog(late_threshold=APEX_DELIVERY_LATE)
+        self.add_on_set_parameters_callback(self.cb_log.timed("parameters", self._on_set_parameters, time.time))
 
     # ------------------------------------------------------------------ lifecycle
     def _build(self, name: str):
@@ -120,7 +127,8 @@ class SlipController(LifecycleNode):
         warm_up(self.fallback, self.model)
         self.pub_cmd = self.create_publisher(TouchdownCommand, topics.TOUCHDOWN_COMMAND, QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
-        self._watchdog = self.create_timer(1.0, self._on_watchdog, autostart=False)
+        self._watchdog = self.create_timer(1.0, self.cb_log.timed("watchdog", self._on_watchdog, time.time),
+                                           autostart=False)
         self.runner = SolveRunner(self.ctl, self.fallback, self._publish, self._arm_watchdog,
                                   TransportMargin(self.tuning.transport_margin), monitor, now=self._now,
                                   inline=None if self.answer_mode == "auto" else self.answer_mode == "inline",
@@ -130,9 +138,12 @@ class SlipController(LifecycleNode):
         self.switch = ControllerSwitch(self._build, model=self.model)
         self._endpoints = [
             self.pub_cmd, self.pub_diag, self._watchdog,
-            self.create_subscription(ApexState, topics.APEX_STATE, self.on_apex, QOS),
-            self.create_subscription(Float64, topics.LANE_CHANGE, self.on_lane_change, QOS),
-            self.create_timer(s.diagnostics_period, self.publish_diagnostics)]
+            self.create_subscription(ApexState, topics.APEX_STATE, self.cb_log.timed("apex", self.on_apex, time.time),
+                                     QOS),
+            self.create_subscription(Float64, topics.LANE_CHANGE,
+                                     self.cb_log.timed("lane_change", self.on_lane_change, time.time), QOS),
+            self.create_timer(s.diagnostics_period, self.cb_log.timed("diagnostics", self.publish_diagnostics,
+                                                                      time.time))]
         mode = "inline" if self.runner.inline else "worker + watchdog"
         self.get_logger().info(f"slip_controller configured: {self.name} ({self.model}, {mode}, spin "
                                f"{self.spin_mode}), models {s.models_dir}")
@@ -229,6 +240,7 @@ class SlipController(LifecycleNode):
             else:
                 state = [float(msg.vx), float(msg.z)]
             step_k = int(msg.step)
+            self.cb_log.attribute(stamp, received)  # what the apex waited behind, if it came late
         except Exception as e:  # noqa: BLE001 - a malformed message must not kill the node
             self.get_logger().error(f"bad apex message ignored: {e}")
             self.monitor.counts["bad_inputs"] += 1
@@ -245,7 +257,9 @@ class SlipController(LifecycleNode):
         """Before an executor wait of ``timeout`` s: solve the last apex again when warming is due (no trace left)."""
         ready = self.warm_up and self.active and self.last_state is not None
         if self.warming.due(timeout, ready):
+            t0 = time.time()
             probe(self.ctl, self.last_state, self.warming.budget)  # warm the caches, change no state
+            self.cb_log.ran("keep_warm", t0, time.time())
 
     def _arm_watchdog(self, budget: float) -> None:
         self._watchdog.cancel()
@@ -307,6 +321,7 @@ class SlipController(LifecycleNode):
         d["spin"] = self.spin_mode
         d["inactive_apexes"] = str(self.inactive_apexes)
         d.update((k, str(v)) for k, v in self.ctl.stats().items())
+        d.update(self.cb_log.summary())  # late_apex_causes and callbacks_ms: {name: {p50, p99, ..., max, n}}
         return d
 
     def publish_diagnostics(self) -> None:
@@ -314,7 +329,13 @@ class SlipController(LifecycleNode):
         level, message = self.monitor.level()
         st = DiagnosticStatus(name=f"slip_controller: {self.name}", hardware_id=self.name, level=bytes([level]),
                               message=message)
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in self.summary().items()]
+        d = self.summary()
+        nested = {k: d.pop(k, {}) for k in ("late_apex_causes", "callbacks_ms")}
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in d.items()]
+        st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
+                      for k, v in nested["late_apex_causes"].items()]
+        st.values += [KeyValue(key=f"callback_{k}_p99_ms", value=str(v["p99"]))
+                      for k, v in nested["callbacks_ms"].items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]

@@ -125,13 +125,7 @@ class SlipSim(Node):
 
     def _timed(self, name: str, fn):
         """Return fn wrapped so that each run is logged with its start and end (CallbackLog)."""
-        def run(*args):
-            t0 = time.time()
-            try:
-                return fn(*args)
-            finally:
-                self.cb_log.ran(name, t0, time.time())
-        return run
+        return self.cb_log.timed(name, fn, time.time)
 
     def _deferrable(self, name: str, fn):
         """Return fn skipped when it would still run at an apex's guard (it runs at its next period instead)."""

@@ -65,7 +65,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
         + "".join(f"    {k:16s} p50 {f(v.get('p50'))}  p99 {f(v.get('p99'))}  p99.9 {f(v.get('p99.9'))}  "
                   f"max {f(v.get('max'))}\n" for k, v in s.get("stages", {}).items())
         + "".join(f"  late apexes behind {k}: {v['n']} (max {f(v['max'])})\n"
-                  for k, v in s.get("late_apex_causes", {}).items()) +
+                  for k, v in s.get("late_apex_causes", {}).items())
+        + "".join(f"  apexes the controller took up late, behind {k}: {v['n']} (max {f(v['max'])})\n"
+                  for k, v in s.get("controller_late_apex_causes", {}).items()) +
         f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
         f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))

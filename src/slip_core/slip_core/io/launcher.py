@@ -214,6 +214,8 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
         "transport_margin_ms": fl(c.get("transport_margin_ms")),
         "stages": s.get("stages", {}),
         "late_apex_causes": s.get("late_apex_causes", {}), "sim_callbacks_ms": s.get("callbacks_ms", {}),
+        "controller_late_apex_causes": c.get("late_apex_causes", {}),
+        "controller_callbacks_ms": c.get("callbacks_ms", {}),
         "overruns": {k[len("overruns_"):]: int(v) for k, v in c.items() if k.startswith("overruns_")},
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }

@@ -4,13 +4,15 @@ The simulator knows each apex's time exactly (the step map gives it), so the las
 is waited on the clock (:class:`ApexClock`), outside the executor: no timer dispatch, no other
 callback in the way. Its other callbacks (markers, diagnostics) do not start in the ``guard`` before
 an apex. :class:`CallbackLog` keeps what ran on the executor and when, so a late apex names the
-callback it waited behind. The node passes times in, so both are tested with a fake clock.
+callback it waited behind (the simulator's apex, and the controller's apex callback after the apex
+was published). The node passes times in, so both are tested with a fake clock.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from .latency import LatencyHistogram
@@ -64,6 +66,16 @@ class CallbackLog:
         if len(self._recent) > self.window:
             self._recent.popleft()
         self.busy.setdefault(name, LatencyHistogram()).add(end - start)
+
+    def timed(self, name: str, fn: Callable, clock: Callable[[], float]) -> Callable:
+        """Return fn wrapped so that each run is recorded under ``name``, timed by ``clock`` (s)."""
+        def run(*args):
+            t0 = clock()
+            try:
+                return fn(*args)
+            finally:
+                self.ran(name, t0, clock())
+        return run
 
     def attribute(self, due: float, happened: float) -> str:
         """Return (and count) what a late event waited behind: the callback that overlapped [due, happened] most."""

@@ -140,6 +140,9 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
                                  "timer_lateness_max_ms", "transport_margin_ms")}
         row["stages_ms"] = s.get("stages", {})
         row["sim_callbacks_ms"] = s.get("sim_callbacks_ms", {})  # 'deadline' holds the step: the plant's cost per hop
+        row["late_apex_causes"] = s.get("late_apex_causes", {})
+        row["controller_callbacks_ms"] = s.get("controller_callbacks_ms", {})
+        row["controller_late_apex_causes"] = s.get("controller_late_apex_causes", {})
         if len(usage) >= 2 and usage[-1][0] > usage[0][0]:  # the simulator's CPU per step (busy-poll included)
             row["sim_cpu_ms_per_step"] = round(1e3 * (usage[-1][1] - usage[0][1]) / (usage[-1][0] - usage[0][0]), 3)
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
