@@ -155,7 +155,7 @@ class NLQR(Controller):
 
     state_fields = ("_warm", "searches")
 
-    def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch, *,
+    def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch | LocalFirstSearch, *,
                  fallback: Controller, state_size: int = 2, bounded: bool = True, model=None) -> None:
         self.reg, self.name, self.search = reg, name, search
         self.model = model  # the surrogate it solves on (None: the exact map)
