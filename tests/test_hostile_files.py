@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from slip_core.artifacts.laws import load_law, load_law_3d
+from slip_core.artifacts.laws import load_branch_table_3d, load_law, load_law_3d
 from slip_core.artifacts.manifest import ModelFileError, read_manifest
 from slip_core.artifacts.registry import verify_models
 from slip_core.artifacts.schemas import MAX_DEPTH, DocumentError, json_depth, yaml_depth
@@ -299,6 +299,7 @@ CONTROLLER_LOADERS = {
     "nn-kd": lambda d, e: load_model("nn-kd", d),
     "deadbeat-2d": lambda d, e: load_law("deadbeat-2d", d),
     "deadbeat-3d": lambda d, e: load_law_3d(d),
+    "deadbeat-3d-branches": lambda d, e: load_branch_table_3d(d),
 }
 
 

@@ -1,4 +1,5 @@
-"""Deadbeat laws as files: the 2D table (bilinear interpolation) and the 3D first-step polynomial.
+"""Deadbeat laws as files: the 2D table (bilinear interpolation), the 3D first-step polynomial, and the
+stored solutions of the 3D law's other branches (nearest-neighbour warm starts).
 
 The laws are tabulated offline (``slip_core.learning.laws``) and read here, through the manifest's
 checked load, with no pickle and no solver: the run-time path only interpolates.
@@ -6,6 +7,7 @@ checked load, with no pickle and no solver: the run-time path only interpolates.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,7 +15,7 @@ from numba import njit
 
 from ..physics.params import SlipParams
 from .manifest import ModelFileError, checked_npz
-from .schemas import LAW_FORMAT_2D
+from .schemas import BRANCHES_FORMAT_3D, LAW_FORMAT_2D
 from .schemas import LAW_FORMAT_3D as _LAW_FORMAT_3D
 
 LAW_FORMAT = LAW_FORMAT_2D
@@ -28,6 +30,12 @@ LAW_INPUTS = ("vx", "y", "vy", "z")
 #: no two-step correction at the sprinter gait, whose apex is only 2.4 cm above touchdown height).
 LAW_BOX = np.array([[-0.3, 0.3], [-0.04, 0.04], [-0.3, 0.3], [-0.003, 0.02]])  # m/s, m, m/s, m
 LAW_DEGREE = 3
+#: The stored solutions of the 3D path law's other branches (``slip train --deadbeat-branches``).
+BRANCHES_NAME_3D = "deadbeat-3d-branches"
+BRANCHES_KIND_3D = "deadbeat-branches"
+#: The box the other branches are tabulated over, and the 3D push evaluation draws from: wider than LAW_BOX
+#: on every side, into the apexes where the local branch has no two-step law (m/s, m, m/s, m).
+BRANCH_BOX = np.array([[-0.5, 0.5], [-0.1, 0.1], [-0.5, 0.5], [-0.01, 0.03]])
 
 
 @njit(cache=True, nogil=True)
@@ -129,3 +137,66 @@ def load_law_3d(models_dir: str, name: str = LAW_NAME_3D) -> DeadbeatLaw3D:
                              np.asarray(h["x_star"]))
     except (KeyError, TypeError, ValueError) as err:
         raise ModelFileError(f"model file {e['file']}: not a 3D deadbeat law ({type(err).__name__}: {err})") from None
+
+
+@dataclass
+class BranchTable3D:
+    """Stored two-step solutions of the 3D path law's branches other than the local one, for warm starts.
+
+    Row i is a solved apex, as its deviation from the reference (vx, y, vy, z; m/s, m, m/s, m), its
+    exact two-step schedule (2, 4), its branch number (1, 2, ...; 0 is the local branch, the law's) and
+    the Jacobian of the law's residual in the scaled free controls there (for the chord method).
+    """
+
+    deltas: np.ndarray  # (M, 4)
+    schedules: np.ndarray  # (M, 2, 4)
+    branch: np.ndarray  # (M,) int
+    jacobians: np.ndarray  # (M, targets, free controls)
+    box: np.ndarray  # (4, 2): the tabulated box; distances are scaled by its spans
+    x_star: np.ndarray
+
+    @property
+    def branches(self) -> tuple[int, ...]:
+        """Return the branch numbers the table holds, in order."""
+        return tuple(int(b) for b in np.unique(self.branch))
+
+    def offset(self, state: np.ndarray, lane_y: float = 0.0) -> np.ndarray:
+        """Return the apex (x, vx, y, vy, z) as the table's deviation (vx, y, vy, z) from the reference."""
+        s = np.asarray(state, dtype=float).ravel()
+        return np.array([s[1] - self.x_star[1], s[2] - lane_y, s[3], s[4] - self.x_star[4]])
+
+    def nearest(self, state: np.ndarray, branch: int, lane_y: float = 0.0,
+                radius: float = math.inf) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """Return (schedule (2, 4), Jacobian, scaled distance) of the branch's stored solution nearest the apex.
+
+        None when the branch has no stored solution within ``radius`` (distance in units of the box's spans).
+        """
+        rows = np.flatnonzero(self.branch == branch)
+        s = np.asarray(state, dtype=float).ravel()
+        if rows.size == 0 or s.size != 5 or not np.all(np.isfinite(s)):
+            return None
+        d = np.linalg.norm((self.deltas[rows] - self.offset(s, lane_y)) / (self.box[:, 1] - self.box[:, 0]), axis=1)
+        k = int(np.argmin(d))
+        i = rows[k]
+        return (self.schedules[i].copy(), self.jacobians[i].copy(), float(d[k])) if d[k] <= radius else None
+
+
+def load_branch_table_3d(models_dir: str, name: str = BRANCHES_NAME_3D) -> BranchTable3D:
+    """Return the 3D law's other branches from models_dir, verified against the manifest (no pickle)."""
+    e, h, raw = checked_npz(models_dir, name, (BRANCHES_KIND_3D,), BRANCHES_FORMAT_3D,
+                            "a table of the 3D law's branches", "(run `slip train --deadbeat-branches`)")
+    try:
+        deltas = np.asarray(raw["deltas"], dtype=float)
+        schedules = np.asarray(raw["schedules"], dtype=float)
+        branch = np.asarray(raw["branch"], dtype=np.int64)
+        jacobians = np.asarray(raw["jacobians"], dtype=float)
+        m = len(deltas)
+        if deltas.ndim != 2 or deltas.shape[1] != 4 or schedules.shape != (m, 2, 4) or branch.shape != (m,) \
+                or jacobians.ndim != 3 or jacobians.shape[0] != m \
+                or not all(np.all(np.isfinite(a)) for a in (deltas, schedules, jacobians)):
+            raise ValueError("expected deltas (M, 4), schedules (M, 2, 4), branch (M,) and jacobians (M, r, f), "
+                             "all finite")
+        return BranchTable3D(deltas, schedules, branch, jacobians, np.asarray(h["box"], dtype=float),
+                             np.asarray(h["x_star"], dtype=float))
+    except (KeyError, TypeError, ValueError) as err:
+        raise ModelFileError(f"model file {e['file']}: not a branch table ({type(err).__name__}: {err})") from None

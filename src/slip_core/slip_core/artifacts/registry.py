@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from ..physics.params import SlipParams
-from .laws import LAW_KIND_2D, LAW_KIND_3D, load_law, load_law_3d
+from .laws import BRANCHES_KIND_3D, LAW_KIND_2D, LAW_KIND_3D, load_branch_table_3d, load_law, load_law_3d
 from .manifest import ModelFileError, read_manifest
 from .surrogate import KINDS, load_model
 
@@ -19,6 +19,7 @@ LOADERS: dict[str, Callable[[str, str, dict], object]] = {
     **{k: _surrogate for k in KINDS},
     LAW_KIND_2D: lambda name, d, e: load_law(name, d),
     LAW_KIND_3D: lambda name, d, e: load_law_3d(d, name),
+    BRANCHES_KIND_3D: lambda name, d, e: load_branch_table_3d(d, name),
 }
 
 

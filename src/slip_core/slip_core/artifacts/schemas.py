@@ -20,6 +20,7 @@ MANIFEST_FORMAT = "slip-models/1"
 SURROGATE_FORMAT = "slip-surrogate/1"
 LAW_FORMAT_2D = "slip-deadbeat-law/1"
 LAW_FORMAT_3D = "slip-deadbeat-poly/1"
+BRANCHES_FORMAT_3D = "slip-deadbeat-branches/1"
 
 #: Size limits in bytes, checked before a document is read into a parser.
 MAX_MANIFEST_BYTES = 4 << 20
@@ -110,6 +111,15 @@ HEADER_SCHEMAS: dict[str, dict] = {
                        "box": {**_INTERVALS, "minItems": 4, "maxItems": 4},
                        "x_star": {**_VECTOR, "minItems": 5, "maxItems": 5},
                        "u_star": {**_VECTOR, "minItems": 4, "maxItems": 4}},
+    },
+    BRANCHES_FORMAT_3D: {
+        "type": "object",
+        "required": ["format", "kind", "params", "box", "x_star", "u_star", "branches"],
+        "properties": {**_HEADER_BASE, "format": {"const": BRANCHES_FORMAT_3D},
+                       "box": {**_INTERVALS, "minItems": 4, "maxItems": 4},
+                       "x_star": {**_VECTOR, "minItems": 5, "maxItems": 5},
+                       "u_star": {**_VECTOR, "minItems": 4, "maxItems": 4},
+                       "branches": {"type": "array", "maxItems": 64, "items": {"type": "object"}}},
     },
 }
 

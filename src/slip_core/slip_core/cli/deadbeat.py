@@ -1,4 +1,5 @@
-"""``slip deadbeat`` and ``slip deadbeat-domain``: Carver et al.'s 3D two-step deadbeat control."""
+"""``slip deadbeat``, ``deadbeat-push``, ``deadbeat-pushes`` and ``deadbeat-domain``: Carver et al.'s 3D two-step
+deadbeat control."""
 
 from __future__ import annotations
 
@@ -143,6 +144,34 @@ def cmd_push_table(args: argparse.Namespace) -> None:
     emit(args, doc, text)
 
 
+def cmd_branch_pushes(args: argparse.Namespace) -> None:
+    """Count the seeded pushes each 3D deadbeat controller corrects in two steps, local branch against all."""
+    from ..artifacts.files import default_models_dir
+    from ..artifacts.manifest import ModelFileError
+    from ..reports.branch_pushes import branch_pushes
+
+    if not 1 <= args.pushes <= 100_000:
+        raise CliError(f"--pushes {args.pushes}: expected 1..100000")
+    try:
+        doc = branch_pushes(args.models_dir or default_models_dir(), args.pushes, args.seed)
+    except ModelFileError as e:
+        raise CliError(str(e)) from None
+
+    def text(d):
+        lines = [f"{d['pushes']} pushes (seed {d['seed']}), uniform over vx, y, vy, z in {d['box']} around the "
+                 f"sprinter's apex; corrected = apex after two steps within {d['corrected_tol']:g} of the reference"]
+        for name, c in d["controllers"].items():
+            paths = ", ".join(f"{p} {n}" for p, n in c["first_step_answered_by"].items())
+            lines.append(f"  {name:26s} {c['corrected']:4d} corrected ({100 * c['share']:5.1f} %)   first step by: "
+                         f"{paths}")
+        if "only_with_all_branches" in d:
+            lines.append(f"  corrected only with all branches: {d['only_with_all_branches']}; "
+                         f"corrected locally but not with all branches: {d['lost_with_all_branches']}")
+        return "\n".join(lines)
+
+    emit(args, doc, text)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the deadbeat verbs."""
     p = sub.add_parser("deadbeat", help="solve a 3D two-step deadbeat schedule (Carver et al.)")
@@ -167,6 +196,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--synergy", choices=("E1", "E2", "G"), default="E1", help="the law's synergies (default E1)")
     add_json_option(p)
     p.set_defaults(fn=cmd_push_table)
+
+    p = sub.add_parser("deadbeat-pushes", help="seeded random pushes of the 3D sprinter: how many each deadbeat "
+                                               "controller corrects in two steps, local branch against all branches")
+    p.add_argument("--pushes", type=int, default=200, help="how many pushes (default 200)")
+    p.add_argument("--seed", type=int, default=1, help="seed of the pushes (default 1; the branch table used 0)")
+    p.add_argument("--models-dir", help="models directory (default: $SLIP_MODELS or ./models)")
+    add_json_option(p)
+    p.set_defaults(fn=cmd_branch_pushes)
 
     p = sub.add_parser("deadbeat-domain", help="domain map of a 3D deadbeat law over an (x, y) slice (Fig. 7/9)")
     p.add_argument("--synergy", choices=("E1", "E2", "G", "E1s"), default="E1",

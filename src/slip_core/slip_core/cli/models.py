@@ -17,6 +17,10 @@ def cmd_train(args: argparse.Namespace) -> None:
 
     out = args.out or default_models_dir()
     result: dict = {"models_dir": out}
+    if args.deadbeat_branches and (args.models or args.dataset or args.from_bags or args.deadbeat):
+        raise CliError("--deadbeat-branches only tabulates the 3D law's other branches; "
+                       "it does not combine with --models, --dataset, --from-bags or --deadbeat")
+    args.deadbeat_only = args.deadbeat_only or args.deadbeat_branches
     if not args.deadbeat_only:
         names = args.models.split(",") if args.models else [s.name for s in DEFAULT_SPECS]
         known = {s.name: s for s in DEFAULT_SPECS}
@@ -57,10 +61,14 @@ def cmd_train(args: argparse.Namespace) -> None:
                                     "n_train": e["n_train"], "fit_seconds": e["fit_seconds"]}
                                 for n, e in entries.items()}
             result["paper_comparison"] = paper_accuracy_table(entries)
-        if args.deadbeat or args.deadbeat_only:
+        if (args.deadbeat or args.deadbeat_only) and not args.deadbeat_branches:
             from ..learning.laws import train_deadbeat_law
 
             result["deadbeat"] = train_deadbeat_law(out, model=args.model, progress=not args.json, engine=engine)
+        if args.deadbeat_branches:
+            from ..learning.laws import train_branch_table_3d
+
+            result["deadbeat_branches"] = train_branch_table_3d(out, progress=not args.json, engine=engine)
 
     def text(d):
         lines = [f"models written to {d['models_dir']}"]
@@ -73,6 +81,12 @@ def cmd_train(args: argparse.Namespace) -> None:
             for r in d["paper_comparison"]:
                 lines.append(f"    {r['model']:3s} vx {r['vx_ours']:5.1f} % (paper {r['vx_paper']:.0f} %)   "
                              f"z {r['z_ours']:5.1f} % (paper {r['z_paper']:.0f} %)")
+        if d.get("deadbeat_branches"):
+            b = d["deadbeat_branches"]
+            per = ", ".join(f"branch {r['branch']}: {r['stored']}" for r in b["branches"])
+            lines.append(f"  3D law: {b['solutions_at_reference']} solutions at the reference; {b['n_stored']} "
+                         f"solutions of the other branches stored over {b['n_samples']} apexes ({per}), "
+                         f"file {b['file']}")
         if d.get("deadbeat"):
             db = d["deadbeat"]
             lines.append(f"  deadbeat law {db['name']}: {db['n_solved']}/{db['n_points']} points solved, "
@@ -96,11 +110,13 @@ def cmd_models(args: argparse.Namespace) -> None:
 
     def text(res):
         lines = [f"{len(res['models'])} artefacts in {res['dir']}"]
+        wn = max([10] + [len(str(r["name"])) for r in res["models"]])
+        wk = max([9] + [len(str(r["kind"])) for r in res["models"]])
         for r in res["models"]:
             status = "ok" if r["ok"] else f"REFUSED: {r['problem']}"
             acc = " ".join(f"{o}:{m['within_90pct_accuracy']:.1f}%" for o, m in r.get("metrics_test", {}).items()
                            if isinstance(m.get("within_90pct_accuracy"), (int, float)))
-            lines.append(f"  {r['name']:10s} {str(r['kind']):9s} {str(r['bytes']):>7s} B  {acc:24s} {status}")
+            lines.append(f"  {r['name']:{wn}s} {str(r['kind']):{wk}s} {str(r['bytes']):>7s} B  {acc:24s} {status}")
         return "\n".join(lines)
 
     emit(args, {"dir": d, "models": rows, "ok": not bad}, text)
@@ -118,6 +134,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--deadbeat", action="store_true", help="also tabulate the deadbeat law")
     p.add_argument("--deadbeat-only", action="store_true", help="only tabulate the deadbeat law")
     p.add_argument("--model", choices=("2d", "3d"), default="2d", help="deadbeat law for the 2D or 3D model")
+    p.add_argument("--deadbeat-branches", action="store_true",
+                   help="only find the 3D law's other branches at the reference (multi-start) "
+                        "and store their solutions over a box wider than the law's (for `deadbeat-branches`)")
     p.add_argument("--from-bags", nargs="+", metavar="BAG",
                    help="fit the 2D surrogates (p2, gp, nn and the -kd variants) to the (apex, applied command, next "
                         "apex) records of these bags instead of simulated data")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..artifacts.laws import DeadbeatLaw3D, load_law_3d
+from ..artifacts.laws import BranchTable3D, DeadbeatLaw3D, load_branch_table_3d, load_law_3d
 from ..numerics.differences import FD_STEP, fd_points, fd_residual_jac
 from ..numerics.newton import NEWTON_TOL, newton_continuation
 from ..physics.gaits import ReferenceGait3D, fit_sprinter_gait
@@ -132,6 +132,14 @@ class DeadbeatProblem:
             u[dep] = 2.0 * self.base[dep] - u[ind]
         return u[self.free] / self.scale[self.free]
 
+    def residual(self, x: np.ndarray, v: np.ndarray) -> np.ndarray | None:
+        """Return the residual of the N-step map from apex x at the scaled free controls v (None where it fails)."""
+        sch = self.to_schedule(v)[None]
+        if np.any(np.abs(sch[:, :, 0]) >= math.pi / 2 - self.db.angle_margin) or np.any(sch[:, :, 2:] <= 0):
+            return None
+        apex, ok = self.db.rollout(x, sch)
+        return apex[0, -1, self.rows] - self.target if ok[0] else None
+
     def residual_jac(self, x: np.ndarray, v: np.ndarray):
         """Return (residual, Jacobian) in v of the N-step map from apex x, or (None, None) where it fails."""
         sch = np.stack([self.to_schedule(row) for row in fd_points(v, FD_STEP)])
@@ -148,11 +156,14 @@ class Deadbeat3D:
 
     ``tol`` is the residual 2-norm of a converged Newton solve (state units); ``newton_iterations`` caps
     Newton at each continuation step and ``polish_iterations`` the warm-started Newton; no touchdown
-    angle comes closer than ``angle_margin`` (rad) to horizontal.
+    angle comes closer than ``angle_margin`` (rad) to horizontal. A warm-started solve holds its Jacobian
+    for as long as each residual is at most ``chord_rate`` of the one before (at most ``chord_iterations``
+    such steps, see :meth:`polish`).
     """
 
     def __init__(self, gait: ReferenceGait3D | None = None, lane_y: float = 0.0, *, tol: float = NEWTON_TOL,
-                 newton_iterations: int = 8, polish_iterations: int = 8, angle_margin: float = 1e-3) -> None:
+                 newton_iterations: int = 8, polish_iterations: int = 8, angle_margin: float = 1e-3,
+                 chord_iterations: int = 12, chord_rate: float = 0.5) -> None:
         self.gait = gait or fit_sprinter_gait()
         self.params = self.gait.params
         self.u_star = np.array(self.gait.control())
@@ -162,6 +173,7 @@ class Deadbeat3D:
         self.scale = np.array([1.0, 1.0, self.gait.stiffness, self.gait.stiffness])  # rad, rad, k*, k*
         self.tol, self.newton_iterations, self.polish_iterations = tol, newton_iterations, polish_iterations
         self.angle_margin = angle_margin
+        self.chord_iterations, self.chord_rate = chord_iterations, chord_rate
 
     def reference(self, k: int) -> np.ndarray:
         """Return the reference apex after k steps (x advances by the step length each step)."""
@@ -196,11 +208,12 @@ class Deadbeat3D:
 
     def solve(self, x0, synergy: str = "E1", criteria: str = "trajectory", step_index: int = 0,
               budget: float = math.inf, guess: np.ndarray | None = None,
-              start: tuple[np.ndarray, np.ndarray] | None = None) -> Schedule:
+              start: tuple[np.ndarray, np.ndarray] | None = None, jacobian: np.ndarray | None = None) -> Schedule:
         """Return the schedule correcting apex x0 (at reference step step_index) onto the reference.
 
         With ``guess`` (first-step controls, e.g. from the tabulated law) Newton starts there at x0
-        and runs at most ``polish_iterations`` instead of the continuation from the reference.
+        and runs at most ``polish_iterations`` instead of the continuation from the reference; ``jacobian``
+        (of the residual in the scaled free controls, at a nearby solution) saves it the first Jacobian.
         With ``start`` = (apex, its N x 4 schedule), already solved, the continuation runs from that
         apex instead of the reference (the paper's mesh exploration, one neighbour to the next).
         """
@@ -210,7 +223,7 @@ class Deadbeat3D:
         if x0.shape != (5,) or not np.all(np.isfinite(x0)):
             return Schedule.failed("apex state must be 5 finite numbers")
         if guess is not None:
-            v, it, res, why = self.polish(pb, x0, pb.free_of(guess), budget, t0)
+            v, it, res, why = self.polish(pb, x0, pb.free_of(guess), budget, t0, jacobian)
             st = 0
         else:
             ref_x, v0 = self.reference(step_index), pb.base[pb.free] / pb.scale[pb.free]
@@ -224,22 +237,53 @@ class Deadbeat3D:
         return self.verified(pb, x0, pb.to_schedule(v), step_index, iterations=it, continuation_steps=st,
                              residual=res, t0=t0)
 
-    def polish(self, pb: DeadbeatProblem, x0: np.ndarray, v: np.ndarray, budget: float,
-               t0: float) -> tuple[np.ndarray | None, int, float, str]:
-        """Return (v, iterations, residual, reason) of Newton at x0 from v (v None unless it converges in time)."""
-        it, res = 0, math.nan
-        for _ in range(self.polish_iterations):
+    def polish(self, pb: DeadbeatProblem, x0: np.ndarray, v: np.ndarray, budget: float, t0: float,
+               jacobian: np.ndarray | None = None) -> tuple[np.ndarray | None, int, float, str]:
+        """Return (v, iterations, residual, reason) of the warm-started solve at x0 from v (v None unless it converges
+        in time).
+
+        Newton with the Jacobian held while it works (Shamanskii's chord method): a step whose residual is at
+        most ``chord_rate`` of the last one keeps the Jacobian, and costs one rollout instead of 2n + 1; after a
+        slower one the Jacobian is computed afresh (where the step made the residual worse, at the point
+        before it). ``jacobian`` (at a nearby solution) replaces the first one. At most ``polish_iterations``
+        Jacobians and ``chord_iterations`` chord steps.
+        """
+        it, res, jacs, chords = 0, math.nan, 0, 0
+        jac = None if jacobian is None else np.asarray(jacobian, dtype=float)
+        fresh = False  # whether the step into v was taken with a Jacobian computed at the point before it
+        prev, last = math.inf, None
+        while True:
             if time.perf_counter() - t0 > budget:
                 return None, it, res, "budget exhausted while polishing"
-            r, jac = pb.residual_jac(x0, v)
             it += 1
-            if r is None:
-                return None, it, res, "warm-started Newton left the map's domain"
+            if jac is None:
+                if jacs >= self.polish_iterations:
+                    return None, it, res, "warm-started Newton did not converge"
+                r, jac = pb.residual_jac(x0, v)
+                jacs, computed = jacs + 1, True
+                if r is None:
+                    return None, it, res, "warm-started Newton left the map's domain"
+            else:
+                r = pb.residual(x0, v)
+                chords, computed = chords + 1, False
+                if r is None:
+                    if fresh or last is None:
+                        return None, it, res, "warm-started Newton left the map's domain"
+                    v, jac = last, None  # a held Jacobian's step left the map: afresh from the point before
+                    continue
+                n = float(np.linalg.norm(r))
+                if n > self.chord_rate * prev:
+                    if n > prev and not fresh:
+                        v = last  # a held Jacobian's step made it worse: take it back
+                    jac = None  # the held Jacobian stopped working: afresh
+                    continue
             res = float(np.linalg.norm(r))
             if res < self.tol:
                 return v, it, res, ""
+            fresh, last, prev = computed, v, res
             v = v + np.linalg.lstsq(jac, -r, rcond=None)[0]
-        return None, it, res, "warm-started Newton did not converge"
+            if chords >= self.chord_iterations:
+                jac = None  # no chord step left: Newton, with no residual spent on the held Jacobian
 
     def verified(self, pb: DeadbeatProblem, x0: np.ndarray, sch: np.ndarray, step_index: int, *, iterations: int,
                  continuation_steps: int, residual: float, t0: float) -> Schedule:
@@ -311,6 +355,12 @@ def apply_first_step_policy(db: Deadbeat3D, x0: np.ndarray, n_iter: int, synergy
     return np.array(xs)
 
 
+#: The budget split of the controller with the other branches (``deadbeat-branches``), measured over the pushes
+#: of ``slip deadbeat-pushes`` under the node's 14 ms (``slip bench --only deadbeat3d``): outside the law's box the
+#: local warm start gets 10 % (it converged for none of them in real time at 20 %), each other branch up to 70 %.
+BRANCHES_TUNING = {"outside_share": 0.1, "branch_share": 0.7}
+
+
 @dataclass(frozen=True)
 class Plan:
     """What the last exact schedule predicts: the next apex, the control there, and the apex after it."""
@@ -323,11 +373,13 @@ class Plan:
 class DeadbeatController3D(Controller):
     """3D stack controller: the fitted law polished by Newton; outside its box a bounded Newton, then NLQR.
 
-    Every branch fits the budget it is given: an apex the last exact schedule predicted takes that
+    Every path fits the budget it is given: an apex the last exact schedule predicted takes that
     schedule's next control (no solve); an apex in the law's box takes the law, polished by a bounded
     warm-started Newton; any other apex is warm-started from the law at the nearest point of its box
-    (the full continuation from the reference only when the budget allows it), and where that fails
-    too, the NLQR on the 3D surrogate gets the rest.
+    (the full continuation from the reference only when the budget allows it). With a ``branches``
+    table, where that local solve fails, each other branch of the law is tried next: Newton warm-started
+    from that branch's stored solution nearest the apex. Where all of these fail, the NLQR on the 3D
+    surrogate gets the rest.
 
     Tuning, with units: ``polish_min_budget`` (s) is the least budget for polishing the law's answer;
     ``polish_share`` and ``continuation_share`` the shares of the budget a polish or a continuation may
@@ -335,19 +387,26 @@ class DeadbeatController3D(Controller):
     ``continuation_min_budget`` (s) the budget from which an apex outside the box gets the continuation
     from the reference. An apex within ``plan_match`` (2-norm over vx, y, vy, z; m, m/s) of the plan's
     is the one it predicted, so its control is exact; one within ``plan_guess_radius`` starts Newton
-    from the plan, and a farther one forgets the plan.
+    from the plan, and a farther one forgets the plan. ``branch_share`` is the share of the budget each
+    other branch's warm-started Newton may take, and ``branch_radius`` the farthest stored solution
+    (in units of the table's box spans) worth starting from.
     """
 
     name = "deadbeat"
     bounded = False  # the Newton polish and the online solve can take tens of ms: worker and watchdog
     lane_changes = True
-    state_fields = ("_plan",)
+    state_fields = ("_plan", "answers")
 
     def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s", nlqr: Controller | None = None, *,
                  polish: bool = True, polish_min_budget: float = 0.010, polish_share: float = 0.5,
                  continuation_min_budget: float = 0.100, continuation_share: float = 0.5, outside_share: float = 0.2,
-                 plan_match: float = 1e-9, plan_guess_radius: float = 1e-3) -> None:
+                 plan_match: float = 1e-9, plan_guess_radius: float = 1e-3, branches: BranchTable3D | None = None,
+                 branch_share: float = 0.3, branch_radius: float = 0.25) -> None:
         self.law, self.db, self.synergy = law, db, synergy
+        self.branches, self.branch_share, self.branch_radius = branches, branch_share, branch_radius
+        if branches is not None:
+            self.name = "deadbeat-branches"
+        self.answers: dict[str, int] = {}  # how many apexes each path answered: plan, law, online, branch-k, nlqr
         self.nlqr = nlqr  # outside the law: NLQR on a 3D surrogate
         self.lane_y = 0.0
         self.polish = polish  # refine the law's answer by Newton (exact deadbeat) when the budget allows
@@ -358,9 +417,13 @@ class DeadbeatController3D(Controller):
         self._plan: Plan | None = None
 
     @classmethod
-    def from_dir(cls, models_dir: str, nlqr: Controller | None = None) -> DeadbeatController3D:
-        """Return the controller with its law from models_dir and the given NLQR for apexes with no law."""
-        return cls(load_law_3d(models_dir), Deadbeat3D(), nlqr=nlqr)
+    def from_dir(cls, models_dir: str, nlqr: Controller | None = None, branches: bool = False,
+                 **tuning: float) -> DeadbeatController3D:
+        """Return the controller with its law (and, with ``branches``, the other branches' table and BRANCHES_TUNING)
+        from models_dir."""
+        table = load_branch_table_3d(models_dir) if branches else None
+        return cls(load_law_3d(models_dir), Deadbeat3D(), nlqr=nlqr, branches=table,
+                   **({**BRANCHES_TUNING, **tuning} if branches else tuning))
 
     def children(self) -> tuple[Controller, ...]:
         """Return the NLQR that answers where no deadbeat law does."""
@@ -386,14 +449,21 @@ class DeadbeatController3D(Controller):
         valid = s.size == 5 and bool(np.all(np.isfinite(s)))
         plan, self._plan = self._plan, None
         u, plan = self._from_plan(s, plan) if valid and plan is not None else (None, None)
-        fallback, reason = False, ""
+        fallback, reason, path = False, "", "plan"
         if u is None:
-            u = self._from_law(s, plan, budget)
+            u, path = self._from_law(s, plan, budget), "law"
         if u is None:
-            fallback, reason = True, "state outside the law's box: online Newton solve"
+            fallback, reason, path = True, "state outside the law's box: online Newton solve", "online"
             u = self._online(s, budget) if valid else None
+        if u is None and valid and self.branches is not None:
+            u, k = self._from_branches(s, t0, budget)
+            if u is not None:
+                reason, path = f"no local two-step law for this apex: branch {k}'s stored solution, polished", \
+                    f"branch-{k}"
         if u is None:
             u, reason = self._without_law(state, budget - (time.perf_counter() - t0))
+            path = "nlqr" if self.nlqr is not None else "reference"
+        self.answers[path] = self.answers.get(path, 0) + 1
         return Command.from_control(u, controller=self.name, predicted_state=self.db.x_star.copy(), predicted_cost=0.0,
                                     solve_time=time.perf_counter() - t0, fallback=fallback, reason=reason)
 
@@ -437,6 +507,27 @@ class DeadbeatController3D(Controller):
             guess = self.law.schedule(x0, self.lane_y, clamp=True).ravel()
             sch = self.db.solve(x0, self.synergy, "path", guess=guess, budget=self.outside_share * budget)
         return self._keep(sch) if sch.ok else None
+
+    def _from_branches(self, s: np.ndarray, t0: float, budget: float) -> tuple[np.ndarray | None, int]:
+        """Return (first control, branch) of the first other branch whose nearest stored solution polishes
+        to exact deadbeat at apex s in time, else (None, -1)."""
+        x0 = s.copy()
+        x0[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
+        near = [(n[2], k, n) for k in self.branches.branches
+                if (n := self.branches.nearest(x0, k, self.lane_y, self.branch_radius)) is not None]
+        for _, k, (guess, jac, _) in sorted(near, key=lambda t: t[:2]):  # the branch stored nearest first
+            left = budget - (time.perf_counter() - t0)
+            if left <= 0:
+                break
+            sch = self.db.solve(x0, self.synergy, "path", guess=guess.ravel(), jacobian=jac,
+                                budget=min(left, self.branch_share * budget))
+            if sch.ok:
+                return self._keep(sch), k
+        return None, -1
+
+    def stats(self) -> dict[str, int]:
+        """Return how many apexes each path answered (answered_by_plan, _law, _online, _branch-k, _nlqr)."""
+        return {f"answered_by_{p}": n for p, n in sorted(self.answers.items())}
 
     def _without_law(self, state, budget: float) -> tuple[np.ndarray, str]:
         """Return (control, reason) where no deadbeat control exists: the NLQR's, else the reference gait's."""

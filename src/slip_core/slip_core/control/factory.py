@@ -9,7 +9,8 @@ and never raises for a bad state (see :class:`~slip_core.control.command.Control
   Fallback: ``dlqr``.
 - ``deadbeat``: the offline law of :mod:`slip_core.control.deadbeat2d` read by interpolation;
   outside the law's domain ``nlqr-nn-kd``, checked by one exact step, else ``nlqr-exact``.
-- 3D model: ``deadbeat`` (law, online Newton, then ``nlqr-nn-3d``), ``nlqr-p2-3d``, ``nlqr-nn-3d``
+- 3D model: ``deadbeat`` (law, online Newton, then ``nlqr-nn-3d``); ``deadbeat-branches`` (the same, and
+  before the NLQR the law's other branches from their stored solutions); ``nlqr-p2-3d``, ``nlqr-nn-3d``
   (fallback: the reference gait's control).
 
 Loading a controller imports only the run-time layers: no scikit-learn, tqdm, matplotlib or trainer.
@@ -42,7 +43,7 @@ from .regulator import paper_regulator
 
 CONTROLLER_NAMES = ("dlqr", "nlqr-p2", "nlqr-gp", "nlqr-nn", "nlqr-exact", "deadbeat",
                     "nlqr-p2-kd", "nlqr-gp-kd", "nlqr-nn-kd", "dlqr-dare", "nlqr-exact-kd")
-CONTROLLER_NAMES_3D = ("deadbeat", "nlqr-p2-3d", "nlqr-nn-3d")
+CONTROLLER_NAMES_3D = ("deadbeat", "deadbeat-branches", "nlqr-p2-3d", "nlqr-nn-3d")
 #: The fallback each 2D controller declares (``None``: it has none, it is a closed-form law).
 FALLBACKS = {"dlqr": None, "dlqr-dare": None, "deadbeat": "nlqr-nn-kd",
              **{n: "dlqr" for n in CONTROLLER_NAMES if n.startswith("nlqr-")}}
@@ -119,10 +120,11 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
 def _make_3d(name: str, models_dir: str) -> Controller:
     from ..physics.gaits import fit_sprinter_gait
 
-    if name == "deadbeat":
+    if name in ("deadbeat", "deadbeat-branches"):
         from .deadbeat3d import DeadbeatController3D
 
-        return DeadbeatController3D.from_dir(models_dir, nlqr=_make_3d("nlqr-nn-3d", models_dir))
+        return DeadbeatController3D.from_dir(models_dir, nlqr=_make_3d("nlqr-nn-3d", models_dir),
+                                             branches=name == "deadbeat-branches")
     if name in ("nlqr-p2-3d", "nlqr-nn-3d"):
         return SprinterNLQR(load_model(name[len("nlqr-"):], models_dir, SPRINTER_3D), name, fit_sprinter_gait())
     raise ValueError(f"the 3D model runs {', '.join(CONTROLLER_NAMES_3D)}, not {name!r}")

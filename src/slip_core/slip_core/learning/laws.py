@@ -1,4 +1,5 @@
-"""Offline tabulation of the deadbeat laws: the 2D table on a grid, the 3D first-step policy fitted by a cubic."""
+"""Offline tabulation of the deadbeat laws: the 2D table on a grid, the 3D first-step policy fitted by a cubic,
+and the 3D law's other branches (found by multi-start, continued over a box, stored as solutions)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,10 @@ from sklearn.preprocessing import PolynomialFeatures
 
 from ..artifacts.files import atomic_write, file_sha256
 from ..artifacts.laws import (
+    BRANCH_BOX,
+    BRANCHES_FORMAT_3D,
+    BRANCHES_KIND_3D,
+    BRANCHES_NAME_3D,
     LAW_BOX,
     LAW_DEGREE,
     LAW_FORMAT,
@@ -28,6 +33,7 @@ from ..control.deadbeat3d import Deadbeat3D
 from ..numerics.newton import NEWTON_TOL
 from ..physics.maps import CONTROL_NAMES
 from ..physics.params import PAPER_2D, SlipParams
+from ..sweeps.branches import BranchSearch, find_branches
 from ..sweeps.engine import Engine, parallel_map
 from .datasets import sobol_design
 
@@ -138,3 +144,92 @@ def train_deadbeat_law_3d(models_dir: str, synergy: str = "E1s", n_log2: int = 1
              "fit_seconds": round(time.perf_counter() - t0, 2), "bytes": os.path.getsize(path)}
     update_manifest(models_dir, {LAW_NAME_3D: entry}, {}, seed=seed)
     return {"name": LAW_NAME_3D, "n_points": int(len(u)), **entry}
+
+
+#: A stored branch solution corrects its apex to this 2-norm after two steps (path components), and two
+#: solutions whose scaled controls (rad, k/k*) differ by less than DISTINCT are one.
+BRANCH_SOLVED_TOL = 1e-8
+DISTINCT = 1e-6
+
+
+def _continue_branches(args) -> list[tuple[int, int, list[float], float, list[float]]]:
+    """Return (sample, branch, schedule (8,), 2-norm after step 1, Jacobian) per solution of another branch.
+
+    Each sample apex is solved by continuation from the reference on the local branch and from each
+    branch's seed; a solution that is the local one, or an earlier branch's, at that apex is not kept.
+    The Jacobian is the residual's in the scaled free controls at the solution (flattened), for the
+    run-time chord method. Runs in a worker.
+    """
+    synergy, start, deltas, seeds = args
+    db = Deadbeat3D()
+    pb = db.problem(synergy, "path")
+    out = []
+    for i, d in enumerate(deltas):
+        x0 = db.x_star.copy()
+        x0[[1, 2, 3, 4]] += d
+        local = db.solve(x0, synergy, "path")
+        known = [local.controls / db.scale] if local.ok else []
+        for k, seed in seeds:
+            s = db.solve(x0, synergy, "path", start=(db.x_star, np.asarray(seed)))
+            if not s.ok or s.apex_error[-1] > BRANCH_SOLVED_TOL:
+                continue
+            scaled = s.controls / db.scale
+            if any(np.max(np.abs(scaled - other)) < DISTINCT for other in known):
+                continue
+            known.append(scaled)
+            jac = pb.residual_jac(x0, pb.free_of(s.controls))[1]
+            if jac is not None:
+                out.append((start + i, k, s.controls.ravel().tolist(), float(s.apex_error[0]), jac.ravel().tolist()))
+    return out
+
+
+def train_branch_table_3d(models_dir: str, synergy: str = "E1s", n_log2: int = 10, seed: int = 0,
+                          search_log2: int = 15, starts: int = 128, progress: bool = True,
+                          engine: Engine | None = None) -> dict:
+    """Find the 3D path law's branches at the reference, store each one's solutions over BRANCH_BOX; return its entry.
+
+    The multi-start (``sweeps.branches``) finds every two-step solution at the reference apex. Each one
+    that is not the reference schedule seeds a branch, continued from the reference to 2**n_log2 Sobol
+    apexes of BRANCH_BOX. Stored: every apex where a branch reaches a solution that is neither the local
+    branch's there nor an earlier branch's, verified on the exact map (BRANCH_SOLVED_TOL).
+    """
+    t0 = time.perf_counter()
+    engine = engine or Engine()
+    found = find_branches(BranchSearch(synergy=synergy, criteria="path", samples_log2=search_log2, starts=starts,
+                                       seed=seed), engine=engine, progress=progress)
+    others = [b for b in found["branches"] if not b["local"]]
+    seeds = [(k + 1, b["schedule"]) for k, b in enumerate(others)]
+    deltas = sobol_design(BRANCH_BOX, 2**n_log2, seed)
+    cuts = np.array_split(np.arange(len(deltas)), 32)
+    rows = parallel_map(_continue_branches, [(synergy, int(c[0]), deltas[c], seeds) for c in cuts if c.size],
+                        desc=f"deadbeat 3d branches ({synergy}, path)", unit="chunk", progress=progress,
+                        engine=engine) if seeds else []
+    rows = sorted((r for chunk in rows for r in chunk), key=lambda r: (r[0], r[1]))
+    db = Deadbeat3D()
+    idx = np.array([r[0] for r in rows], dtype=np.int64)
+    branch = np.array([r[1] for r in rows], dtype=np.int64)
+    schedules = np.array([r[2] for r in rows], dtype=float).reshape(-1, 2, 4)
+    first = np.array([r[3] for r in rows], dtype=float)
+    pb = db.problem(synergy, "path")
+    jacobians = np.array([r[4] for r in rows], dtype=float).reshape(-1, len(pb.rows), len(pb.free))
+    per = [{"branch": k, "seed_schedule": sch, "seed_distance_after_first_step": b["distance_after_first_step"],
+            "starts": b["starts"], "stored": int((branch == k).sum()),
+            "largest_distance_after_first_step": float(first[branch == k].max()) if (branch == k).any() else None}
+           for (k, sch), b in zip(seeds, others)]
+    header = {"format": BRANCHES_FORMAT_3D, "kind": BRANCHES_KIND_3D, "model": "3d", "synergy": synergy,
+              "criteria": "path", "inputs": list(LAW_INPUTS), "box": BRANCH_BOX.tolist(),
+              "params": db.params.to_dict(), "x_star": db.x_star.tolist(), "u_star": db.u_star.tolist(),
+              "branches": per, "samples": int(len(deltas)), "seed": seed}
+    fname = f"{BRANCHES_NAME_3D}.npz"
+    path = os.path.join(models_dir, fname)
+    with atomic_write(path) as fh:
+        np.savez(fh, header=np.array(json.dumps(header, sort_keys=True)),
+                 deltas=deltas[idx].reshape(-1, 4), schedules=schedules, branch=branch, jacobians=jacobians)
+    entry = {"file": fname, "sha256": file_sha256(path), "kind": BRANCHES_KIND_3D, "model": "3d",
+             "params": db.params.to_dict(), "synergy": synergy, "criteria": "path", "inputs": list(LAW_INPUTS),
+             "domain": BRANCH_BOX.tolist(), "n_samples": int(len(deltas)), "n_stored": int(len(idx)),
+             "branches": [{k: v for k, v in b.items() if k != "seed_schedule"} for b in per],
+             "solutions_at_reference": found["distinct_solutions"],
+             "fit_seconds": round(time.perf_counter() - t0, 2), "bytes": os.path.getsize(path)}
+    update_manifest(models_dir, {BRANCHES_NAME_3D: entry}, {}, seed=seed)
+    return {"name": BRANCHES_NAME_3D, **entry}

@@ -1,4 +1,5 @@
-"""Section deadbeat3d: the 3D law read, the run-time controller and the full Newton continuation."""
+"""Section deadbeat3d: the 3D law read, the run-time controller, the full Newton continuation, and each path of
+the controller with the law's other branches over the seeded pushes of ``slip deadbeat-pushes``."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import numpy as np
 from ...artifacts.files import default_models_dir
 from .options import BenchOptions
 from .timing import summary, timings
+
+#: The 3D controller's real-time budget in the node: the sprinter's 20 ms apex-to-touchdown less the margin (s).
+BUDGET_3D = 0.014
 
 
 def bench_deadbeat3d(repeat: int = 300) -> dict:
@@ -44,6 +48,54 @@ def bench_deadbeat3d(repeat: int = 300) -> dict:
     if fail_t:
         out["full_newton_continuation_failed_max_ms"] = 1e3 * max(fail_t)
     out["targets_p99_ms"] = {"law_read": 0.2, "full_newton_continuation": 50.0}
+    out["law_polish_chord_ab"] = chord_ab(ctl.law, states[:120])
+    out["branch_paths"] = bench_branch_paths(models)
+    return out
+
+
+def chord_ab(law, states: list[np.ndarray]) -> dict:
+    """Return the law's Newton polish timed (ms) with the Jacobian held while it works (the default) against
+    plain Newton (a Jacobian every iteration), alternated state by state in this process, and the p50 ratio."""
+    from ...control.deadbeat3d import Deadbeat3D
+
+    solvers = {"chord": Deadbeat3D(), "newton": Deadbeat3D(chord_iterations=0)}
+    times: dict[str, list[float]] = {k: [] for k in solvers}
+    solved = dict.fromkeys(solvers, 0)
+    for x in states:
+        guess = law.schedule(x).ravel()
+        for name, db in solvers.items():
+            t0 = time.perf_counter()
+            solved[name] += db.solve(x, "E1s", "path", guess=guess).ok
+            times[name].append(time.perf_counter() - t0)
+    out = {k: {**summary(np.array(t), 1e3, "ms"), "solved": solved[k]} for k, t in times.items()}
+    out["newton_over_chord_p50"] = out["newton"]["p50"] / out["chord"]["p50"]
+    return out
+
+
+def bench_branch_paths(models: str, budget: float = BUDGET_3D) -> dict:
+    """Return solve times (ms) of each path of the controllers with and without the other branches, in real time.
+
+    Over the seeded pushes of ``slip deadbeat-pushes``, both steps of each push are solved with the node's
+    budget; a solve is filed under the path that answered it (plan, law, online, branch-k, reference), and
+    each controller's count of pushes corrected in two steps under that budget is given beside it.
+    """
+    from ...control.deadbeat3d import Deadbeat3D, DeadbeatController3D
+    from ..branch_pushes import CORRECTED_TOL, VARIANTS, draw_pushes, two_steps
+
+    db = Deadbeat3D()
+    pushes = draw_pushes(db)
+    out: dict = {"budget_ms": 1e3 * budget, "pushes": len(pushes)}
+    for name in ("local", "all branches"):
+        ctl = DeadbeatController3D.from_dir(models, **VARIANTS[name])
+        by_path: dict[str, list[float]] = {}
+        corrected = 0
+        for x0 in pushes:
+            err, paths, ts = two_steps(ctl, db, x0, budget)
+            corrected += err <= CORRECTED_TOL
+            for p, t in zip(paths, ts):
+                by_path.setdefault(p, []).append(t)
+        out[name] = {"corrected_in_real_time": corrected,
+                     **{f"solve_{p}": summary(np.array(t), 1e3, "ms") for p, t in sorted(by_path.items())}}
     return out
 
 
