@@ -204,6 +204,26 @@ def test_stack_recovers_a_lateral_push_in_two_steps_and_changes_lane(tmp_path):
     assert dist[4] > 0.01 and dist[9] > 0.01  # the push, and the lane moved under it
 
 
+def test_the_stack_on_every_branch_recovers_a_push_the_local_law_has_no_answer_for(tmp_path):
+    """vy + 0.45 m/s is outside the law's box and no local two-step solution exists (tests/test_deadbeat_branches.py);
+    deadbeat-branches answers from the high hop's branch: up, then back on the gait two steps after the push."""
+    from ros_tools import demo
+
+    from slip_core.io.bags import read_bag
+
+    s = demo(tmp_path, steps=8, controller="deadbeat-branches", model="3d", initial_vx=-1.0, initial_z=-1.0,
+             lockstep=True, record=True,
+             real_time_factor=0.1, sim_params={"perturb_schedule": "3:0:0:0:0.45:0"})
+    assert s["steps"] == 8 and s["falls"] == 0 and s["deadline_misses"] == 0
+    apex = {a.step: a for a in read_bag(s["bag"]).messages["/slip/apex_state"]}
+    ref = Deadbeat3D().x_star
+    assert abs(apex[3].vy - 0.45) < 1e-9  # the push
+    assert apex[4].z > ref[4] + 0.3  # the hop: the branch's first step goes far from the gait ...
+    for k in (5, 6, 7):  # ... and its second lands on it
+        assert abs(apex[k].y) < 1e-6 and abs(apex[k].vy) < 1e-6 and abs(apex[k].vx - ref[1]) < 1e-6
+        assert abs(apex[k].z - ref[4]) < 1e-6
+
+
 def test_3d_surrogates_are_accurate(models_dir):
     """On fresh exact steps around the sprinter gait (another Sobol seed than the training set)."""
     from slip_core.artifacts.surrogate import load_model
