@@ -463,6 +463,27 @@ def test_the_apex_is_waited_for_on_the_clock_and_other_callbacks_keep_out_of_its
     assert not c.spin_now(10.0)
 
 
+def test_a_deferring_callback_skips_the_time_before_an_expected_apex_but_not_an_apex_that_never_comes():
+    from slip_core.runtime.apex_clock import ApexClock, CallbackLog
+
+    now, ran = [0.0], []
+    c, log = ApexClock(guard=0.005), CallbackLog()
+    cb = c.deferring("diagnostics", lambda: ran.append(now[0]), log, lambda: now[0], overdue=0.05)
+    for t in (1.0, 1.5):  # slow diagnostics: its p99 in the log widens the window it keeps out of
+        log.ran("diagnostics", t, t + 0.02)
+    c.arm(10.0)
+    for t in (9.9, 9.98, 9.99, 10.0, 10.03, 10.06):
+        now[0] = t
+        cb()
+    # 9.98 and later: it would still run at the guard (20 ms + 5 ms before the apex); once the apex is 50 ms
+    # overdue (a run that ended, a pause) it runs again instead of waiting forever
+    assert ran == [9.9, 10.06]
+    c.clear()
+    now[0] = 11.0
+    cb()
+    assert ran[-1] == 11.0  # nothing expected: it runs
+
+
 def test_a_late_apex_names_the_callback_it_waited_behind():
     from slip_core.runtime.apex_clock import NO_CALLBACK, CallbackLog
     from slip_core.runtime.spin import spin_until

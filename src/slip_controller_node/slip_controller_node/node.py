@@ -37,7 +37,7 @@ from slip_core.control.exploration import Exploration
 from slip_core.control.factory import fallback_for, make_controller, warm_up
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
-from slip_core.runtime.apex_clock import CallbackLog
+from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import set_time
 from slip_core.runtime.monitoring import DeadlineMonitor, freeze_heap, ignore_further_interrupts
 from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, StartupRefused, ros_descriptor, startup_values
@@ -62,6 +62,8 @@ PARAMETERS = [(p.name, p.default, ros_descriptor(p, rcl_msg)) for p in CONTROLLE
 
 #: An apex that reaches the apex callback later than this after it was published (s) is put down to what ran.
 APEX_DELIVERY_LATE = 0.001
+#: How late an expected apex may be (s) before the diagnostics stop waiting for it (a run that ended, a pause).
+DIAGNOSTICS_OVERDUE = 0.05
 
 
 class SlipController(LifecycleNode):
@@ -102,6 +104,7 @@ class SlipController(LifecycleNode):
         self._summary_written = False
         # every callback timed; an apex that reaches on_apex late names what ran since it was published
         self.cb_log = CallbackLog(late_threshold=APEX_DELIVERY_LATE)
+        self.next_apex = ApexClock()  # when the next apex is expected: diagnostics keep out of the time before it
         self.add_on_set_parameters_callback(self.cb_log.timed("parameters", self._on_set_parameters, time.time))
 
     # ------------------------------------------------------------------ lifecycle
@@ -142,8 +145,9 @@ class SlipController(LifecycleNode):
                                      QOS),
             self.create_subscription(Float64, topics.LANE_CHANGE,
                                      self.cb_log.timed("lane_change", self.on_lane_change, time.time), QOS),
-            self.create_timer(s.diagnostics_period, self.cb_log.timed("diagnostics", self.publish_diagnostics,
-                                                                      time.time))]
+            self.create_timer(s.diagnostics_period, self.cb_log.timed("diagnostics", self.next_apex.deferring(
+                "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE),
+                time.time))]
         mode = "inline" if self.runner.inline else "worker + watchdog"
         self.get_logger().info(f"slip_controller configured: {self.name} ({self.model}, {mode}, spin "
                                f"{self.spin_mode}), models {s.models_dir}")
@@ -252,6 +256,7 @@ class SlipController(LifecycleNode):
         self.runner.on_apex(step_k, state, stamp, deadline, received)
         if math.isfinite(period):  # the next apex is due about one period after this one
             self.poll.expect(stamp + period, stamp + 1.5 * period)
+            self.next_apex.arm(stamp + period)
 
     def keep_solver_warm(self, timeout: float) -> None:
         """Before an executor wait of ``timeout`` s: solve the last apex again when warming is due (no trace left)."""

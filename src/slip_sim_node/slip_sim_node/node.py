@@ -129,10 +129,7 @@ class SlipSim(Node):
 
     def _deferrable(self, name: str, fn):
         """Return fn skipped when it would still run at an apex's guard (it runs at its next period instead)."""
-        def run():
-            if not self.apex_clock.quiet(time.time(), self.cb_log.expected(name)):
-                fn()
-        return run
+        return self.apex_clock.deferring(name, fn, self.cb_log, time.time)
 
     def fire_apex(self) -> None:
         """Publish the due apex now (the main loop has waited for it on the clock) and name what made it late."""

@@ -45,9 +45,18 @@ class ApexClock:
         """Return the executor's wait timeout (s), cut so that the wait ends when the clock wait starts."""
         return max(0.0, min(timeout, self.due - self.spin - now))
 
-    def quiet(self, now: float, expected: float = 0.0) -> bool:
-        """Return True when a deferrable callback that takes ``expected`` s would still run at the apex's guard."""
-        return self.due - now <= self.guard + expected
+    def quiet(self, now: float, expected: float = 0.0, overdue: float = math.inf) -> bool:
+        """Return True when a deferrable callback that takes ``expected`` s would still run at the apex's guard
+        (or the apex is due and at most ``overdue`` s late: a node that only expects apexes stops waiting)."""
+        return -overdue <= self.due - now <= self.guard + expected
+
+    def deferring(self, name: str, fn: Callable[[], object], log: CallbackLog, clock: Callable[[], float],
+                  overdue: float = math.inf) -> Callable[[], None]:
+        """Return fn skipped while it would still run at an apex's guard (its own p99 in ``log`` counts)."""
+        def run() -> None:
+            if not self.quiet(clock(), log.expected(name), overdue):
+                fn()
+        return run
 
 
 @dataclass
