@@ -125,9 +125,10 @@ def test_the_trainer_keeps_only_verified_solutions_of_other_branches(db, table, 
         assert first > 0.0 and len(jac) == 16 and np.all(np.isfinite(jac))  # 4 targets x 4 free controls
 
 
-def test_slip_deadbeat_pushes_counts_local_against_all_branches(models_dir):
+def test_slip_deadbeat_pushes_counts_local_against_all_branches(models_dir, tmp_path):
     r = subprocess.run([sys.executable, "-m", "slip_core", "deadbeat-pushes", "--pushes", "12", "--seed", "3",
-                        "--models-dir", models_dir, "--json"], capture_output=True, text=True, timeout=300)
+                        "--models-dir", models_dir, "--plot", str(tmp_path), "--json"],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
     c = d["controllers"]
@@ -136,6 +137,9 @@ def test_slip_deadbeat_pushes_counts_local_against_all_branches(models_dir):
         - d["lost_with_all_branches"]
     assert d["lost_with_all_branches"] == 0  # the other branches are tried only after the local one fails
     assert sum(c["local"]["first_step_answered_by"].values()) == 12
+    assert sum(c["all branches"]["corrected_mask"]) == c["all branches"]["corrected"]
+    with open(d["png"], "rb") as fh:
+        assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
     bad = subprocess.run([sys.executable, "-m", "slip_core", "deadbeat-pushes", "--pushes", "0"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "--pushes 0" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

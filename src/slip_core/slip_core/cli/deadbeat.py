@@ -156,6 +156,11 @@ def cmd_branch_pushes(args: argparse.Namespace) -> None:
         doc = branch_pushes(args.models_dir or default_models_dir(), args.pushes, args.seed)
     except ModelFileError as e:
         raise CliError(str(e)) from None
+    if args.plot:
+        from ..reports.plots import plot_branch_pushes
+
+        os.makedirs(args.plot, exist_ok=True)
+        doc["png"] = plot_branch_pushes(doc, os.path.join(args.plot, "deadbeat-pushes.png"))
 
     def text(d):
         lines = [f"{d['pushes']} pushes (seed {d['seed']}), uniform over vx, y, vy, z in {d['box']} around the "
@@ -167,6 +172,8 @@ def cmd_branch_pushes(args: argparse.Namespace) -> None:
         if "only_with_all_branches" in d:
             lines.append(f"  corrected only with all branches: {d['only_with_all_branches']}; "
                          f"corrected locally but not with all branches: {d['lost_with_all_branches']}")
+        if d.get("png"):
+            lines.append(f"  wrote {d['png']}")
         return "\n".join(lines)
 
     emit(args, doc, text)
@@ -202,6 +209,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pushes", type=int, default=200, help="how many pushes (default 200)")
     p.add_argument("--seed", type=int, default=1, help="seed of the pushes (default 1; the branch table used 0)")
     p.add_argument("--models-dir", help="models directory (default: $SLIP_MODELS or ./models)")
+    p.add_argument("--plot", metavar="DIR", help="write deadbeat-pushes.png into DIR: who corrects each push")
     add_json_option(p)
     p.set_defaults(fn=cmd_branch_pushes)
 

@@ -406,6 +406,10 @@ class DeadbeatController3D(Controller):
         self.branches, self.branch_share, self.branch_radius = branches, branch_share, branch_radius
         if branches is not None:
             self.name = "deadbeat-branches"
+            pb = db.problem(synergy, "path")
+            if branches.jacobians.shape[1:] != (len(pb.rows), len(pb.free)):
+                raise ValueError(f"branch table: Jacobians of shape {branches.jacobians.shape[1:]}, not the "
+                                 f"{synergy} path law's {(len(pb.rows), len(pb.free))}")
         self.answers: dict[str, int] = {}  # how many apexes each path answered: plan, law, online, branch-k, nlqr
         self.nlqr = nlqr  # outside the law: NLQR on a 3D surrogate
         self.lane_y = 0.0
@@ -443,7 +447,8 @@ class DeadbeatController3D(Controller):
             self.nlqr.set_lane(self.lane_y)
 
     def solve(self, state, budget: float = math.inf) -> Command:
-        """Return the Command for the apex (x, vx, y, vy, z): the plan's, the law's, an online solve's or the NLQR's."""
+        """Return the Command for the apex (x, vx, y, vy, z): the plan's, the law's, an online solve's, another
+        branch's (with a branch table) or the NLQR's."""
         t0 = time.perf_counter()
         s = np.asarray(state, dtype=float).ravel().copy()
         valid = s.size == 5 and bool(np.all(np.isfinite(s)))
@@ -527,7 +532,8 @@ class DeadbeatController3D(Controller):
 
     def stats(self) -> dict[str, int]:
         """Return how many apexes each path answered (answered_by_plan, _law, _online, _branch-k, _nlqr)."""
-        return {f"answered_by_{p}": n for p, n in sorted(self.answers.items())}
+        counts = self.answers.copy()  # one C call under the GIL: the worker thread may be adding a path
+        return {f"answered_by_{p}": n for p, n in sorted(counts.items())}
 
     def _without_law(self, state, budget: float) -> tuple[np.ndarray, str]:
         """Return (control, reason) where no deadbeat control exists: the NLQR's, else the reference gait's."""

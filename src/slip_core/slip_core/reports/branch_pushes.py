@@ -75,7 +75,8 @@ def branch_pushes(models_dir: str, n: int = PUSHES, seed: int = PUSH_SEED, budge
     db = Deadbeat3D()
     pushes = draw_pushes(db, n, seed)
     out: dict = {"pushes": n, "seed": seed, "box": BRANCH_BOX.tolist(), "box_inputs": ["vx", "y", "vy", "z"],
-                 "corrected_tol": CORRECTED_TOL, "budget_s": budget, "controllers": {}}
+                 "corrected_tol": CORRECTED_TOL, "budget_s": budget, "controllers": {},
+                 "deltas": (pushes[:, 1:] - db.x_star[1:]).tolist()}
     corrected_by: dict[str, np.ndarray] = {}
     for name, kw in (variants or VARIANTS).items():
         ctl = DeadbeatController3D.from_dir(models_dir, **kw)
@@ -92,6 +93,7 @@ def branch_pushes(models_dir: str, n: int = PUSHES, seed: int = PUSH_SEED, budge
             "corrected": int(ok.sum()), "share": float(ok.mean()),
             "first_step_answered_by": dict(sorted(first.items())),
             "first_solve_ms_p50_by_path": {p: 1e3 * float(np.median(t)) for p, t in sorted(times.items())},
+            "corrected_mask": ok.astype(int).tolist(),
         }
     if "local" in corrected_by and "all branches" in corrected_by:
         gained = corrected_by["all branches"] & ~corrected_by["local"]

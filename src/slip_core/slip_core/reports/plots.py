@@ -253,6 +253,33 @@ def plot_two_maneuvers(res: dict, path: str) -> str:
     return path
 
 
+def plot_branch_pushes(doc: dict, path: str) -> str:
+    """Write the seeded pushes of ``slip deadbeat-pushes`` in two projections, marked by who corrects each in two
+    steps (the local branch, only all branches, neither); return path."""
+    d = np.asarray(doc["deltas"], dtype=float)  # vx, y, vy, z deviations
+    local = np.asarray(doc["controllers"]["local"]["corrected_mask"], dtype=bool)
+    every = np.asarray(doc["controllers"]["all branches"]["corrected_mask"], dtype=bool)
+    groups = [(local, "o", "tab:blue", f"the local branch ({int(local.sum())})"),
+              (every & ~local, "^", "tab:orange", f"only the other branches ({int((every & ~local).sum())})"),
+              (~every, "x", "0.4", f"neither ({int((~every).sum())})")]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    for ax, (i, j), (xl, yl) in zip(axes, ((1, 2), (0, 3)),
+                                    (("lateral offset y (m)", "lateral speed vy (m/s)"),
+                                     ("forward speed change vx (m/s)", "apex height change z (m)"))):
+        for mask, marker, colour, label in groups:
+            ax.scatter(d[mask, i], d[mask, j], marker=marker, c=colour, s=22, label=label)
+        ax.plot(0, 0, "k*", ms=12)
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+    axes[0].legend(fontsize=8, title="corrected in two steps by", title_fontsize=8)
+    fig.suptitle(f"{doc['pushes']} seeded pushes of the 3D sprinter (seed {doc['seed']}), E1s path law: "
+                 "the local branch against all branches", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_engine_map(doc: dict, path: str) -> str:
     """Write the apex error against the foot mass share, one line per contact setting (PNG); return the path."""
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
