@@ -545,3 +545,21 @@ def test_histogram_percentiles_are_hdrhistograms_own_from_one_pass():
         for q in (0, 1, 50, 90, 99, 99.9, 100):
             assert h.percentile(q) == h.h.get_value_at_percentile(q) * 1e-6, (n, q)
     assert math.isnan(LatencyHistogram().percentile(50))
+
+
+def test_the_recorders_graph_polling_backs_off_while_nothing_new_appears():
+    from slip_core.runtime.spin import PollBackoff
+
+    b = PollBackoff(base=0.0625, longest=1.0)  # binary fractions: the timer grid is exact
+    assert b.due(0.0)
+    t, looks = 0.0, []
+    while t < 4.0:  # a settled graph: each look finds nothing
+        if b.due(t):
+            looks.append(t)
+            b.looked(t, found=False)
+        t += 0.0625
+    assert looks == [0.0, 0.125, 0.375, 0.875, 1.875, 2.875, 3.875]  # doubling, capped at 1 s
+    b.looked(4.0, found=True)  # a new topic: back to the fast rate
+    assert not b.due(4.0) and b.due(4.0625)
+    with pytest.raises(ValueError):
+        PollBackoff(base=0.5, longest=0.1)

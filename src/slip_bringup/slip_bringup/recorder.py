@@ -17,6 +17,7 @@ import json
 import os
 import re
 import sys
+import time
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -29,6 +30,7 @@ from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import BagWriter
 from slip_core.runtime import topics
 from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts
+from slip_core.runtime.spin import PollBackoff
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
 PARAMETERS = [
@@ -47,8 +49,12 @@ PARAMETERS = [
         description="write this file once /slip/touchdown_command is subscribed with a matched publisher "
                     "(launch ordering)")),
     ("discovery_period", 0.05, ParameterDescriptor(
-        description="look for new topics on the graph this often, s",
+        description="look for new topics on the graph this often while topics appear, s",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=10.0, step=0.0)])),
+    ("discovery_max_period", 1.0, ParameterDescriptor(
+        description="after looks that found nothing new, back off (doubling) to one look per this many s; "
+                    "a new topic is recorded at most this late",
+        floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
     ("nice", 10, ParameterDescriptor(
         description="lower this process's CPU priority by this much (os.nice): the control loop "
                     "comes first when the cores are busy",
@@ -111,8 +117,9 @@ class Recorder(Node):
         self.bag = BagWriter(bag_dir, meta)
         self.subs = {}
         self.skipped: dict[str, str] = {}
-        self._discover()
-        self.create_timer(g("discovery_period"), self._discover)
+        self.discovery = PollBackoff(g("discovery_period"), max(g("discovery_period"), g("discovery_max_period")))
+        self._look()
+        self.create_timer(g("discovery_period"), self._look)
         self.create_timer(g("flush_period"), self.bag.flush)
         self.ready_path = g("ready_path")
         if self.ready_path:
@@ -128,7 +135,19 @@ class Recorder(Node):
             return topic in self.only
         return self.include is None or bool(self.include.search(topic))
 
-    def _discover(self) -> None:
+    def _look(self) -> None:
+        """Look for new topics when the backoff says so (the graph queries are what a settled recorder spends)."""
+        now = time.monotonic()
+        if self.discovery.due(now):
+            self.discovery.looked(now, self._discover())
+
+    def _discover(self) -> bool:
+        """Subscribe to every new wanted topic that has a publisher; return True if there was one.
+
+        A topic with subscribers only (nobody publishes ``lane_change`` in most runs) does not count: it
+        would hold the backoff at its fastest for the whole run.
+        """
+        found = False
         for topic, types in self.get_topic_names_and_types():
             if topic in self.subs or topic in self.skipped or not self.wanted(topic):
                 continue
@@ -146,6 +165,8 @@ class Recorder(Node):
                 continue
             qos = matching_qos([p.qos_profile for p in pubs])
             self.subs[topic] = self.create_subscription(cls, topic, self._cb(topic), qos, raw=True)
+            found = True
+        return found
 
     def _check_ready(self) -> None:
         # the controller's commands are what a too-early start would lose: wait for its publisher

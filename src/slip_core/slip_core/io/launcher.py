@@ -150,7 +150,7 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
             launch.start("recorder", "slip_bringup", "slip_recorder",
                          {"bag_dir": bag, "run_id": run_id, "run_parameters": json.dumps(opts, sort_keys=True),
                           "models_dir": opts["models_dir"], "ready_path": os.path.join(run_dir, "recorder_ready"),
-                          "topic_regex": recording_regex(ns)})
+                          "topic_regex": recording_regex(ns), **opts.get("recorder_params", {})})
         launch.start("controller", "slip_controller_node", "slip_controller",
                      {"controller": opts["controller"], "model": opts["model"], "models_dir": opts["models_dir"],
                       "summary_path": ctl_summary, "autostart": False,

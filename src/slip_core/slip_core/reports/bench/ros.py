@@ -34,6 +34,7 @@ class RosRun(NamedTuple):
     controller_params: dict
     record: bool = True
     sim_params: dict = {}  # the simulator's, where a run A/Bs a simulator setting against its default
+    recorder_params: dict = {}  # the recorder's, where a run A/Bs a recorder setting against its default
 
 
 #: SCHED_FIFO priority of both nodes in the fifo run (ros2_control's controller manager uses 50; the recorder
@@ -55,6 +56,8 @@ ROS_RUNS = (
     RosRun("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True}),
     RosRun("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}),
     RosRun("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, record=False),
+    RosRun("nlqr-p2/recorder-polls-50ms/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           recorder_params={"discovery_max_period": 0.05}),
     RosRun("nlqr-p2/fifo/record", "nlqr-p2", "2d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
            sim_params={"sched_priority": RT_PRIORITY}),
     RosRun("nlqr-p2/mlock/record", "nlqr-p2", "2d", {"spin": "busy_poll", "lock_memory": True},
@@ -117,21 +120,24 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
             pong.wait()
     out["machine"] = _floor_verdict(out)
     runs = ROS_RUNS if not wanted else tuple(r for r in ROS_RUNS if r.key in wanted or r.controller in wanted)
-    for key, ctl, model, ctl_params, rec, sim_params in runs:
+    for key, ctl, model, ctl_params, rec, sim_params, rec_params in runs:
         opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": ctl, "model": model, "steps": steps,
                 "initial_vx": 2.5 if model == "2d" else 8.2215, "initial_z": 1.075 if model == "2d" else 0.886,
                 "models_dir": models, "record": rec, "bags_dir": os.path.join(tmp, "bags"),
                 "run_dir": os.path.join(tmp, key.replace("/", "_")), "real_time_factor": rtf, "timeout": 7200.0,
-                "controller_params": dict(ctl_params),
+                "controller_params": dict(ctl_params), "recorder_params": dict(rec_params),
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
                                "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **sim_params}}
         freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
         usage: list[tuple[int, float]] = []  # (steps done, the simulator's CPU seconds)
+        rec_usage: list[tuple[float, float]] = []  # (wall s, the recorder's CPU seconds)
 
-        def monitor(n: int, launch, usage=usage) -> None:
-            sim = [p for p in launch.procs if p.name == "sim" and p.popen.poll() is None]
-            if n > 0 and sim:
-                usage.append((n, process_usage(sim[0].popen.pid)[1]))
+        def monitor(n: int, launch, usage=usage, rec_usage=rec_usage) -> None:
+            live = {p.name: p for p in launch.procs if p.popen.poll() is None}
+            if n > 0 and "sim" in live:
+                usage.append((n, process_usage(live["sim"].popen.pid)[1]))
+            if n > 0 and "recorder" in live:
+                rec_usage.append((time.monotonic(), process_usage(live["recorder"].popen.pid)[1]))
 
         with FreezeProbe(freezes_file):
             s = run_demo(opts, progress=True, monitor=monitor)
@@ -145,19 +151,22 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
         row["controller_late_apex_causes"] = s.get("controller_late_apex_causes", {})
         if len(usage) >= 2 and usage[-1][0] > usage[0][0]:  # the simulator's CPU per step (busy-poll included)
             row["sim_cpu_ms_per_step"] = round(1e3 * (usage[-1][1] - usage[0][1]) / (usage[-1][0] - usage[0][0]), 3)
+        if len(rec_usage) >= 2 and rec_usage[-1][0] > rec_usage[0][0]:  # the recorder's share of a core
+            row["recorder_cpu_share"] = round((rec_usage[-1][1] - rec_usage[0][1])
+                                              / (rec_usage[-1][0] - rec_usage[0][0]), 3)
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
         row["during_the_run"] = misses_against_freezes(s.get("bag"), freezes_file)
         out[key] = row
     # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
     # and against the same solve after the gait's idle gap (what the machine alone does to it)
     try:  # every controller of the models dir; a dir of a few models (e.g. fitted to bags) has not all of them
-        bench_solve = bench_controller(repeat=300)
+        bench_solve = out["bench_solve"] = bench_controller(repeat=300)  # kept: the ratios' baseline
     except ValueError as e:
         bench_solve, out["bench_solve"] = {}, f"not measured: {e}"
     idle = {name: _solve_after_idle(name, models) for name in sorted({r.controller for r in runs if r.model == "2d"})}
     out["solve_after_idle_0.3s"] = idle
     rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
-    for key, ctl, model, ctl_params, _, _ in runs:
+    for key, ctl, model, ctl_params, *_ in runs:
         row = out[key]
         threads = int(ctl_params.get("solver_threads", 2))
         bench_key = "nlqr-exact/2-threads" if ctl == "nlqr-exact" and threads == 2 else ctl
