@@ -51,9 +51,10 @@ PARAMETERS = [
     ("discovery_period", 0.05, ParameterDescriptor(
         description="look for new topics on the graph this often while topics appear, s",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=10.0, step=0.0)])),
-    ("discovery_max_period", 1.0, ParameterDescriptor(
+    ("discovery_max_period", 0.05, ParameterDescriptor(
         description="after looks that found nothing new, back off (doubling) to one look per this many s; "
-                    "a new topic is recorded at most this late",
+                    "a new topic is recorded at most this late (default: no backoff; it saved no measurable "
+                    "CPU in `slip bench --only ros`)",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
     ("nice", 10, ParameterDescriptor(
         description="lower this process's CPU priority by this much (os.nice): the control loop "

@@ -27,6 +27,15 @@ import yaml
 from ..artifacts.schemas import MAX_METADATA_YAML_BYTES, METADATA_YAML_SCHEMA, DocumentError, load_yaml_file
 from ..runtime.topics import STACK_ROOT_NAMES, normalize_namespace, split_namespace
 
+#: libyaml's emitter where PyYAML was built with it: the pure-Python one took ~0.17 s per metadata.yaml
+#: (the models manifest is in it), and the recorder rewrites that file at every flush.
+YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
+def dump_yaml(doc: object, stream=None) -> str | None:
+    """Return doc as block-style YAML text (or write it to stream and return None), by the fastest safe dumper."""
+    return yaml.dump(doc, stream, Dumper=YAML_DUMPER, default_flow_style=False)
+
 PRIMITIVES = {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32", "uint32",
               "int64", "uint64", "string", "wstring"}
 SEPARATOR = "=" * 80
@@ -133,6 +142,7 @@ class BagWriter:
         self.custom = {k: v for k, v in (metadata or {}).items()}
         for name, data in self.custom.items():
             self._w.add_metadata(name, data)
+        self._custom_yaml = {k: dump_yaml(v) for k, v in self.custom.items()} or None  # fixed: dumped once
         self.closed = False
 
     def add_topic(self, topic: str, type_name: str, qos: list[dict] | None = None,
@@ -140,7 +150,7 @@ class BagWriter:
         """Register a topic with its type, the QoS its publishers offer and its type hash (RIHS01_...)."""
         qos = qos or qos_profiles()
         schema = self._w.register_schema(type_name, "ros2msg", (definition or full_definition(type_name)).encode())
-        meta = {"offered_qos_profiles": yaml.safe_dump(qos)}
+        meta = {"offered_qos_profiles": dump_yaml(qos)}
         if type_hash:
             meta["topic_type_hash"] = type_hash  # as rosbag2's MCAP storage writes it
         ch = self._w.register_channel(topic, "cdr", schema, meta)
@@ -170,14 +180,14 @@ class BagWriter:
             "compression_format": "", "compression_mode": "",
             "files": [{"path": self.file, "starting_time": {"nanoseconds_since_epoch": start},
                        "duration": {"nanoseconds": dur}, "message_count": count}],
-            "custom_data": {k: yaml.safe_dump(v) for k, v in self.custom.items()} or None,
+            "custom_data": self._custom_yaml,
             "ros_distro": "kilted",
         }
 
     def _write_metadata_yaml(self) -> None:
         tmp = os.path.join(self.dir, "metadata.yaml.tmp")
         with open(tmp, "w", encoding="utf-8") as fh:
-            yaml.safe_dump({"rosbag2_bagfile_information": self.info()}, fh, default_flow_style=False)
+            dump_yaml({"rosbag2_bagfile_information": self.info()}, fh)
         os.replace(tmp, os.path.join(self.dir, "metadata.yaml"))
 
     def flush(self) -> None:
@@ -192,7 +202,7 @@ class BagWriter:
         """Write the rosbag2 metadata record, the summary, and the final metadata.yaml."""
         if self.closed:
             return
-        self._w.add_metadata("rosbag2", {"serialized_metadata": yaml.safe_dump(self.info())})
+        self._w.add_metadata("rosbag2", {"serialized_metadata": dump_yaml(self.info())})
         self._w.finish()
         self._fh.close()
         self._write_metadata_yaml()

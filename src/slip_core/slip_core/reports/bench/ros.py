@@ -43,9 +43,9 @@ RT_PRIORITY = 50
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
-#: The first nine are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
-#: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, and recording; the
-#: real-time scheduling of both nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the
+#: The first ten are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
+#: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording, and the
+#: recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the
 #: simulator's command window (at the earliest recent answer, the default, vs at the apex) and the exact search
 #: on two threads (the default) vs one, with nlqr-exact. The last two step the MuJoCo plant in the simulator
 #: (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
@@ -56,8 +56,8 @@ ROS_RUNS = (
     RosRun("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True}),
     RosRun("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}),
     RosRun("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, record=False),
-    RosRun("nlqr-p2/recorder-polls-50ms/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
-           recorder_params={"discovery_max_period": 0.05}),
+    RosRun("nlqr-p2/recorder-backoff/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           recorder_params={"discovery_max_period": 1.0}),
     RosRun("nlqr-p2/fifo/record", "nlqr-p2", "2d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
            sim_params={"sched_priority": RT_PRIORITY}),
     RosRun("nlqr-p2/mlock/record", "nlqr-p2", "2d", {"spin": "busy_poll", "lock_memory": True},
