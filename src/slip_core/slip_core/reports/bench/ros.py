@@ -45,10 +45,11 @@ ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
 #: The first ten are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
 #: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording, and the
-#: recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the
-#: simulator's command window (at the earliest recent answer, the default, vs at the apex) and the exact search
-#: on two threads (the default) vs one, with nlqr-exact. The last two step the MuJoCo plant in the simulator
-#: (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
+#: recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both nodes,
+#: each setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's command window (at the
+#: earliest recent answer, the default, vs at the apex) and the exact search on two threads (the default) vs
+#: one, with nlqr-exact. The last two step the MuJoCo plant in the simulator (its cost per hop; with
+#: $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
