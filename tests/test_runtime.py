@@ -563,3 +563,15 @@ def test_the_recorders_graph_polling_backs_off_while_nothing_new_appears():
     assert not b.due(4.0) and b.due(4.0625)
     with pytest.raises(ValueError):
         PollBackoff(base=0.5, longest=0.1)
+
+
+def test_a_stop_by_signal_is_clean_in_any_form_and_any_other_error_is_not():
+    from slip_core.runtime.monitoring import stopped_by_shutdown
+
+    class ContextInvalid(RuntimeError):  # what rclpy raises from a wait set or a graph query after shutdown
+        pass
+
+    assert stopped_by_shutdown(KeyboardInterrupt(), lambda: True)
+    assert stopped_by_shutdown(ContextInvalid("context is not valid"), lambda: False)  # shut down: clean
+    assert not stopped_by_shutdown(ContextInvalid("a real error"), lambda: True)  # still running: a bug
+    assert not stopped_by_shutdown(SystemExit(3), lambda: False)

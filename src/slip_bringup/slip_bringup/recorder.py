@@ -21,7 +21,7 @@ import time
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -29,7 +29,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import BagWriter
 from slip_core.runtime import topics
-from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts
+from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, stopped_by_shutdown
 from slip_core.runtime.spin import PollBackoff
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
@@ -198,8 +198,9 @@ def main(args: list[str] | None = None) -> int:
     freeze_heap()
     try:
         ex.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    except BaseException as e:  # noqa: BLE001 - a stop by signal in any of its forms is clean; anything else is not
+        if not stopped_by_shutdown(e, rclpy.ok):
+            raise
     finally:
         ignore_further_interrupts()
         node.bag.close()

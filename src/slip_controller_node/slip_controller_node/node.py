@@ -39,7 +39,7 @@ from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import set_time
-from slip_core.runtime.monitoring import DeadlineMonitor, freeze_heap, ignore_further_interrupts
+from slip_core.runtime.monitoring import DeadlineMonitor, freeze_heap, ignore_further_interrupts, stopped_by_shutdown
 from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, StartupRefused, ros_descriptor, startup_values
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.schedules import parse_lane_schedule
@@ -396,8 +396,9 @@ def main(args: list[str] | None = None) -> int:
                     os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for
         else:
             ex.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+    except BaseException as e:  # noqa: BLE001 - a stop by signal in any of its forms is clean; anything else is not
+        if not stopped_by_shutdown(e, rclpy.ok):
+            raise
     finally:
         ignore_further_interrupts()
         node.write_summary()

@@ -32,7 +32,7 @@ from slip_core.physics.maps import step
 from slip_core.runtime import topics
 from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
-from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts
+from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, stopped_by_shutdown
 from slip_core.runtime.parameters import SIM_PARAMETERS, ros_descriptor, startup_values
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.settings import LiveSettings, SimSettings
@@ -417,7 +417,9 @@ def main(args: list[str] | None = None) -> int:
             end = time.monotonic() + 0.3
             while time.monotonic() < end:
                 ex.spin_once(timeout_sec=0.05)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except BaseException as e:  # noqa: BLE001 - a stop by signal in any of its forms is clean; anything else is not
+        if not stopped_by_shutdown(e, rclpy.ok):
+            raise
         ignore_further_interrupts()
         node.write_summary()
     finally:

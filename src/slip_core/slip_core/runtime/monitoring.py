@@ -10,6 +10,7 @@ import gc
 import math
 import signal
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,13 @@ def ignore_further_interrupts() -> None:
     each node once more; the second SIGINT must not cut a bag's last flush or a summary in half.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def stopped_by_shutdown(exc: BaseException, ok: Callable[[], bool]) -> bool:
+    """Return True when ``exc`` ends a node's spin cleanly: a Ctrl-C, or any error raised once the middleware's
+    context is shut down (``ok()`` False: a signal shut it down between the executor's check and its wait, or
+    under a callback's graph query), as rclpy then raises RCLError or ExternalShutdownException."""
+    return isinstance(exc, KeyboardInterrupt) or (isinstance(exc, Exception) and not ok())
 
 
 class Rolling:
