@@ -179,7 +179,10 @@ def _set(node, **values):
 
 @pytest.mark.ros
 def test_switching_the_controller_three_times_in_a_real_time_run_misses_no_step(tmp_path):
-    launch, p = start_stack(tmp_path, steps=42)
+    # Half speed (every deadline doubled), as the namespaced-launches test: on a loaded 2-core VM nlqr-exact's
+    # solves reached 35-57 ms in a CI run (2026-12-18), one answer overran its budget, and two param-set clients'
+    # graph joins each delayed an apex (3 misses). This test is about the swaps, not about nlqr-exact's speed.
+    launch, p = start_stack(tmp_path, steps=42, sim_params={"real_time_factor": 0.5})
     try:
         wait_progress(p["progress"], 8)
         # refusals come with the reason and change nothing
