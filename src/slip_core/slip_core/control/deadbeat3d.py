@@ -249,41 +249,41 @@ class Deadbeat3D:
         Jacobians and ``chord_iterations`` chord steps.
         """
         it, res, jacs, chords = 0, math.nan, 0, 0
-        jac = None if jacobian is None else np.asarray(jacobian, dtype=float)
-        fresh = False  # whether the step into v was taken with a Jacobian computed at the point before it
-        prev, last = math.inf, None
-        while True:
+        given = None if jacobian is None else np.asarray(jacobian, dtype=float)
+        while True:  # a Jacobian at v (the given one first), then steps with it held while they contract
             if time.perf_counter() - t0 > budget:
                 return None, it, res, "budget exhausted while polishing"
             it += 1
-            if jac is None:
+            if given is None:
                 if jacs >= self.polish_iterations:
                     return None, it, res, "warm-started Newton did not converge"
                 r, jac = pb.residual_jac(x0, v)
-                jacs, computed = jacs + 1, True
-                if r is None:
-                    return None, it, res, "warm-started Newton left the map's domain"
+                jacs, fresh = jacs + 1, True  # the next step is Newton's: its Jacobian is at the point it leaves
             else:
-                r = pb.residual(x0, v)
-                chords, computed = chords + 1, False
-                if r is None:
-                    if fresh or last is None:
-                        return None, it, res, "warm-started Newton left the map's domain"
-                    v, jac = last, None  # a held Jacobian's step left the map: afresh from the point before
-                    continue
-                n = float(np.linalg.norm(r))
-                if n > self.chord_rate * prev:
-                    if n > prev and not fresh:
-                        v = last  # a held Jacobian's step made it worse: take it back
-                    jac = None  # the held Jacobian stopped working: afresh
-                    continue
+                r, jac, given = pb.residual(x0, v), given, None
+                chords, fresh = chords + 1, False
+            if r is None:
+                return None, it, res, "warm-started Newton left the map's domain"
             res = float(np.linalg.norm(r))
-            if res < self.tol:
-                return v, it, res, ""
-            fresh, last, prev = computed, v, res
-            v = v + np.linalg.lstsq(jac, -r, rcond=None)[0]
-            if chords >= self.chord_iterations:
-                jac = None  # no chord step left: Newton, with no residual spent on the held Jacobian
+            while True:
+                if res < self.tol:
+                    return v, it, res, ""
+                before, v = v, v + np.linalg.lstsq(jac, -r, rcond=None)[0]
+                if chords >= self.chord_iterations:
+                    break  # no chord step left: a Jacobian at v
+                if time.perf_counter() - t0 > budget:
+                    return None, it, res, "budget exhausted while polishing"
+                it += 1
+                r = pb.residual(x0, v)
+                chords += 1
+                if r is None and fresh:
+                    return None, it, res, "warm-started Newton left the map's domain"
+                n = math.inf if r is None else float(np.linalg.norm(r))
+                if n > self.chord_rate * res:  # the held Jacobian stopped working: one at v, or at the point
+                    if n > res and not fresh:  # before v where the held Jacobian's step left the map or made it worse
+                        v = before
+                    break
+                res, fresh = n, False
 
     def verified(self, pb: DeadbeatProblem, x0: np.ndarray, sch: np.ndarray, step_index: int, *, iterations: int,
                  continuation_steps: int, residual: float, t0: float) -> Schedule:
@@ -395,7 +395,7 @@ class DeadbeatController3D(Controller):
     name = "deadbeat"
     bounded = False  # the Newton polish and the online solve can take tens of ms: worker and watchdog
     lane_changes = True
-    state_fields = ("_plan", "answers")
+    state_fields = ("_plan", "answers", "last_path")
 
     def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s", nlqr: Controller | None = None, *,
                  polish: bool = True, polish_min_budget: float = 0.010, polish_share: float = 0.5,
@@ -411,6 +411,7 @@ class DeadbeatController3D(Controller):
                 raise ValueError(f"branch table: Jacobians of shape {branches.jacobians.shape[1:]}, not the "
                                  f"{synergy} path law's {(len(pb.rows), len(pb.free))}")
         self.answers: dict[str, int] = {}  # how many apexes each path answered: plan, law, online, branch-k, nlqr
+        self.last_path = ""  # the path that answered the last solve
         self.nlqr = nlqr  # outside the law: NLQR on a 3D surrogate
         self.lane_y = 0.0
         self.polish = polish  # refine the law's answer by Newton (exact deadbeat) when the budget allows
@@ -469,6 +470,7 @@ class DeadbeatController3D(Controller):
             u, reason = self._without_law(state, budget - (time.perf_counter() - t0))
             path = "nlqr" if self.nlqr is not None else "reference"
         self.answers[path] = self.answers.get(path, 0) + 1
+        self.last_path = path
         return Command.from_control(u, controller=self.name, predicted_state=self.db.x_star.copy(), predicted_cost=0.0,
                                     solve_time=time.perf_counter() - t0, fallback=fallback, reason=reason)
 

@@ -56,11 +56,10 @@ def two_steps(ctl: DeadbeatController3D, db: Deadbeat3D, x0: np.ndarray,
     ctl.reset()
     x, paths, times = np.asarray(x0, dtype=float), [], []
     for _ in range(2):
-        before = dict(ctl.answers)
         t = time.perf_counter()
         c = ctl.solve(x, budget)
         times.append(time.perf_counter() - t)
-        paths.append(next(p for p, n in ctl.answers.items() if n != before.get(p, 0)))
+        paths.append(ctl.last_path)
         apex, ok = db.rollout(x, np.asarray(c.control(), dtype=float).reshape(1, 1, 4))
         if not ok[0]:
             return math.inf, paths, times
