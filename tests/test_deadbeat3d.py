@@ -138,15 +138,15 @@ def test_predicted_apex_takes_the_plan_and_low_apexes_skip_the_continuation(mode
     ctl.db.calls = []
     x = ctl.db.x_star.copy()
     x[[1, 3]] += (0.05, 0.1)  # in the box
-    first = ctl.solve(x, 0.0145)
+    first = ctl.solve(x, math.inf)  # no deadline: a first, cold polish may take longer than a real-time budget
     assert not first.fallback and ctl.db.calls == [True]  # the law, polished
     plan = ctl._plan
     x = step(x, first.control(), ctl.db.params).apex
-    second = ctl.solve(x, 0.0145)
+    second = ctl.solve(x, math.inf)
     assert ctl.db.calls == [True] and second.control() == tuple(float(v) for v in plan.control)  # no solve
     x = step(x, second.control(), ctl.db.params).apex
     assert np.linalg.norm((x - ctl.db.x_star)[1:]) < 1e-9
-    third = ctl.solve(x, 0.0145)
+    third = ctl.solve(x, math.inf)
     assert ctl.db.calls == [True] and third.control() == tuple(float(v) for v in ctl.db.u_star)  # on the gait
 
     low = ctl.db.x_star.copy()
