@@ -478,6 +478,8 @@ def test_a_deferring_callback_skips_the_time_before_an_expected_apex_but_not_an_
     # 9.98 and later: it would still run at the guard (20 ms + 5 ms before the apex); once the apex is 50 ms
     # overdue (a run that ended, a pause) it runs again instead of waiting forever
     assert ran == [9.9, 10.06]
+    assert log.deferred == {"diagnostics": 4} and log.summary()["deferred_ticks"] == {"diagnostics": 4}
+    assert log.busy["diagnostics"].count == 2 + 2  # its runs are timed; a skipped tick is not a 0 ms run
     c.clear()
     now[0] = 11.0
     cb()

@@ -145,9 +145,8 @@ class SlipController(LifecycleNode):
                                      QOS),
             self.create_subscription(Float64, topics.LANE_CHANGE,
                                      self.cb_log.timed("lane_change", self.on_lane_change, time.time), QOS),
-            self.create_timer(s.diagnostics_period, self.cb_log.timed("diagnostics", self.next_apex.deferring(
-                "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE),
-                time.time))]
+            self.create_timer(s.diagnostics_period, self.next_apex.deferring(
+                "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE))]
         mode = "inline" if self.runner.inline else "worker + watchdog"
         self.get_logger().info(f"slip_controller configured: {self.name} ({self.model}, {mode}, spin "
                                f"{self.spin_mode}), models {s.models_dir}")
@@ -326,7 +325,7 @@ class SlipController(LifecycleNode):
         d["spin"] = self.spin_mode
         d["inactive_apexes"] = str(self.inactive_apexes)
         d.update((k, str(v)) for k, v in self.ctl.stats().items())
-        d.update(self.cb_log.summary())  # late_apex_causes and callbacks_ms: {name: {p50, p99, ..., max, n}}
+        d.update(self.cb_log.summary())  # late_apex_causes, callbacks_ms, deferred_ticks
         return d
 
     def publish_diagnostics(self) -> None:
@@ -335,12 +334,13 @@ class SlipController(LifecycleNode):
         st = DiagnosticStatus(name=f"slip_controller: {self.name}", hardware_id=self.name, level=bytes([level]),
                               message=message)
         d = self.summary()
-        nested = {k: d.pop(k, {}) for k in ("late_apex_causes", "callbacks_ms")}
+        nested = {k: d.pop(k, {}) for k in ("late_apex_causes", "callbacks_ms", "deferred_ticks")}
         st.values = [KeyValue(key=k, value=str(v)) for k, v in d.items()]
         st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
                       for k, v in nested["late_apex_causes"].items()]
         st.values += [KeyValue(key=f"callback_{k}_p99_ms", value=str(v["p99"]))
                       for k, v in nested["callbacks_ms"].items()]
+        st.values += [KeyValue(key=f"deferred_ticks_{k}", value=str(v)) for k, v in nested["deferred_ticks"].items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]

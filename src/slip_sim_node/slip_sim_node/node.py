@@ -88,11 +88,11 @@ class SlipSim(Node):
         if self.markers:
             self.pub_markers = self.create_publisher(MarkerArray, topics.MARKERS, QOS)
             self.create_timer(1.0 / (self.marker_rate * self.loop.cfg.real_time_factor),
-                              self._timed("markers", self._deferrable("markers", self.publish_markers)))
+                              self._deferrable("markers", self.publish_markers))
         self.create_service(Trigger, "~/reset", self._timed("reset", self.on_reset))
         self.create_service(Perturb, "~/perturb", self._timed("perturb", self.on_perturb_service))
         self.create_timer(s.diagnostics_period,
-                          self._timed("diagnostics", self._deferrable("diagnostics", self.publish_diagnostics)))
+                          self._deferrable("diagnostics", self.publish_diagnostics))
         self.done = False
         self._event_due = 0.0
         self._event_cb = None
@@ -128,7 +128,8 @@ class SlipSim(Node):
         return self.cb_log.timed(name, fn, time.time)
 
     def _deferrable(self, name: str, fn):
-        """Return fn skipped when it would still run at an apex's guard (it runs at its next period instead)."""
+        """Return fn timed (CallbackLog), and skipped when it would still run at an apex's guard (it runs at its
+        next period instead; the skipped ticks are counted)."""
         return self.apex_clock.deferring(name, fn, self.cb_log, time.time)
 
     def fire_apex(self) -> None:
@@ -350,11 +351,13 @@ class SlipSim(Node):
         level, message = self.loop.level()
         st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id, level=bytes([level]), message=message)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items()
-                     if k not in ("final_state", "latency_ms_last", "stages", "late_apex_causes", "callbacks_ms")]
+                     if k not in ("final_state", "latency_ms_last", "stages", "late_apex_causes", "callbacks_ms",
+                                  "deferred_ticks")]
         st.values += [KeyValue(key=f"{stage}_{q}_ms", value=str(v[q]))
                       for stage, v in s["stages"].items() for q in ("p50", "p99", "p99.9", "max")]
         st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
                       for k, v in s["late_apex_causes"].items()]
+        st.values += [KeyValue(key=f"deferred_ticks_{k}", value=str(v)) for k, v in s["deferred_ticks"].items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]

@@ -216,6 +216,7 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
         "late_apex_causes": s.get("late_apex_causes", {}), "sim_callbacks_ms": s.get("callbacks_ms", {}),
         "controller_late_apex_causes": c.get("late_apex_causes", {}),
         "controller_callbacks_ms": c.get("callbacks_ms", {}),
+        "sim_deferred_ticks": s.get("deferred_ticks", {}), "controller_deferred_ticks": c.get("deferred_ticks", {}),
         "overruns": {k[len("overruns_"):]: int(v) for k, v in c.items() if k.startswith("overruns_")},
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }

@@ -52,10 +52,15 @@ class ApexClock:
 
     def deferring(self, name: str, fn: Callable[[], object], log: CallbackLog, clock: Callable[[], float],
                   overdue: float = math.inf) -> Callable[[], None]:
-        """Return fn skipped while it would still run at an apex's guard (its own p99 in ``log`` counts)."""
+        """Return fn timed into ``log`` under ``name``, and skipped (counted as deferred there) while it would
+        still run at an apex's guard (its own p99 in ``log`` counts)."""
+        timed = log.timed(name, fn, clock)
+
         def run() -> None:
-            if not self.quiet(clock(), log.expected(name), overdue):
-                fn()
+            if self.quiet(clock(), log.expected(name), overdue):
+                log.deferred[name] = log.deferred.get(name, 0) + 1
+            else:
+                timed()
         return run
 
 
@@ -68,6 +73,7 @@ class CallbackLog:
     _recent: deque = field(default_factory=deque, init=False)
     causes: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # cause -> lateness (s)
     busy: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # callback -> its durations (s)
+    deferred: dict[str, int] = field(default_factory=dict, init=False)  # callback -> ticks skipped near an apex
 
     def ran(self, name: str, start: float, end: float) -> None:
         """Record one callback's run (s on the node clock)."""
@@ -105,6 +111,8 @@ class CallbackLog:
         return h.percentile(99) if h is not None and h.count else 0.0
 
     def summary(self) -> dict:
-        """Return {'late_apex_causes': {cause: {n, p99, max ms}}, 'callbacks_ms': {name: {p50, p99, p99.9, max, n}}}."""
+        """Return {'late_apex_causes': {cause: {n, p99, max ms}}, 'callbacks_ms': {name: {p50, p99, p99.9, max, n}},
+        'deferred_ticks': {name: count}}."""
         return {"late_apex_causes": {k: v.summary_ms() for k, v in sorted(self.causes.items())},
-                "callbacks_ms": {k: v.summary_ms() for k, v in sorted(self.busy.items())}}
+                "callbacks_ms": {k: v.summary_ms() for k, v in sorted(self.busy.items())},
+                "deferred_ticks": dict(sorted(self.deferred.items()))}

@@ -150,6 +150,8 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
         row["late_apex_causes"] = s.get("late_apex_causes", {})
         row["controller_callbacks_ms"] = s.get("controller_callbacks_ms", {})
         row["controller_late_apex_causes"] = s.get("controller_late_apex_causes", {})
+        row["deferred_ticks"] = {"sim": s.get("sim_deferred_ticks", {}),
+                                 "controller": s.get("controller_deferred_ticks", {})}
         if len(usage) >= 2 and usage[-1][0] > usage[0][0]:  # the simulator's CPU per step (busy-poll included)
             row["sim_cpu_ms_per_step"] = round(1e3 * (usage[-1][1] - usage[0][1]) / (usage[-1][0] - usage[0][0]), 3)
         if len(rec_usage) >= 2 and rec_usage[-1][0] > rec_usage[0][0]:  # the recorder's share of a core
