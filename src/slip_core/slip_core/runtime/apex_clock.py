@@ -80,7 +80,7 @@ class CallbackLog:
         self._recent.append((name, start, end))
         if len(self._recent) > self.window:
             self._recent.popleft()
-        self.busy.setdefault(name, LatencyHistogram()).add(end - start)
+        _histogram(self.busy, name).add(end - start)
 
     def timed(self, name: str, fn: Callable, clock: Callable[[], float]) -> Callable:
         """Return fn wrapped so that each run is recorded under ``name``, timed by ``clock`` (s)."""
@@ -102,7 +102,7 @@ class CallbackLog:
             o = min(end, happened) - max(start, due)
             if o > overlap:
                 best, overlap = name, o
-        self.causes.setdefault(best, LatencyHistogram()).add(late)
+        _histogram(self.causes, best).add(late)
         return best
 
     def expected(self, name: str) -> float:
@@ -116,3 +116,11 @@ class CallbackLog:
         return {"late_apex_causes": {k: v.summary_ms() for k, v in sorted(self.causes.items())},
                 "callbacks_ms": {k: v.summary_ms() for k, v in sorted(self.busy.items())},
                 "deferred_ticks": dict(sorted(self.deferred.items()))}
+
+
+def _histogram(hists: dict[str, LatencyHistogram], name: str) -> LatencyHistogram:
+    """Return hists[name], made on first use (not ``setdefault``: a new HdrHistogram costs ~0.3 ms)."""
+    h = hists.get(name)
+    if h is None:
+        h = hists[name] = LatencyHistogram()
+    return h
