@@ -37,3 +37,20 @@ def test_the_surrogate_section_gives_ordered_percentiles_per_model():
         for kind in ("per_point_batch64", "single_call"):
             t = res[f"{name}_{kind}"]
             assert 0 < t["p50"] <= t["p90"] <= t["p99"] <= t["max"] and t["unit"] == "us"
+
+
+def test_the_floor_is_noisy_when_the_hypervisor_steals_or_the_busy_loop_freezes():
+    from collections import namedtuple
+
+    from slip_core.reports.bench.machine import STEAL_NOISY, steal_share
+    from slip_core.reports.bench.ros import _floor_verdict
+
+    cpu = namedtuple("scputimes", "user system idle steal")  # psutil.cpu_times()'s fields, a few of them
+    assert steal_share(cpu(10, 2, 80, 8), cpu(16, 3, 86, 13)) == 5 / 18  # stolen s over all CPU s between them
+    assert steal_share(cpu(1, 1, 1, 1), cpu(1, 1, 1, 1)) == 0.0  # no time passed
+    quiet = _floor_verdict({"machine_floor": {"freeze_max_ms": 4.1, "steal_share": STEAL_NOISY / 2}})
+    assert quiet["quiet"] and quiet["verdict"].startswith("quiet")
+    stolen = _floor_verdict({"machine_floor": {"freeze_max_ms": 4.1, "steal_share": 0.07}})
+    assert not stolen["quiet"] and "stole 7.0 % of CPU time" in stolen["verdict"] and "freeze" not in stolen["verdict"]
+    both = _floor_verdict({"machine_floor": {"freeze_max_ms": 12.0, "steal_share": 0.07}})
+    assert "12 ms freeze" in both["verdict"] and "stole" in both["verdict"]

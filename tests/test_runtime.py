@@ -418,9 +418,11 @@ def test_simulator_fallback_after_the_controller_is_gone(fallback):
 
 
 def test_freeze_probe_sees_a_stopped_machine_and_misses_are_attributed_by_it(tmp_path):
-    """The probe is SIGSTOPped for 80 ms (as a frozen machine stops every process): it records a freeze
-    covering that window; a miss whose step window overlaps it is the machine's, any other the stack's."""
+    """The probe, at SCHED_FIFO 99 as the bench runs it, is SIGSTOPped for 80 ms (as a frozen machine stops
+    every process): it records a freeze covering that window; a miss whose step window overlaps it is the
+    machine's, any other the stack's. Where the OS refuses the priority it probes anyway and says why."""
     import json
+    import os
     import signal
     import subprocess
     import sys
@@ -429,8 +431,9 @@ def test_freeze_probe_sees_a_stopped_machine_and_misses_are_attributed_by_it(tmp
     from slip_core.reports.freeze_probe import Freeze, attribute_misses, read_freezes
 
     out = tmp_path / "freezes.json"
-    p = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", str(out)])
+    p = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", str(out), "--priority", "99"])
     time.sleep(1.0)  # imported and probing
+    fifo = os.sched_getscheduler(p.pid) == os.SCHED_FIFO
     t_stop = time.time()
     p.send_signal(signal.SIGSTOP)
     time.sleep(0.08)
@@ -441,7 +444,12 @@ def test_freeze_probe_sees_a_stopped_machine_and_misses_are_attributed_by_it(tmp
     assert p.wait(timeout=10) == 0
     freezes = read_freezes(str(out))
     assert any(f.start <= t_stop + 0.002 and f.end >= t_cont - 0.002 and f.end - f.start >= 0.07 for f in freezes)
-    assert json.loads(out.read_text())["wakeups"] > 100
+    written = json.loads(out.read_text())
+    assert written["wakeups"] > 100
+    # root (as the nodes run here and in CI) takes SCHED_FIFO; anyone else is refused in one line and probes anyway
+    assert fifo == (os.geteuid() == 0)
+    assert written["scheduler"] == "SCHED_FIFO 99" if fifo else written["scheduler"].startswith(
+        "normal (refused: sched_priority=99")
     fz = [Freeze(10.0, 10.03)]
     att = attribute_misses([(9.99, 10.2), (10.5, 10.7), (9.8, 10.0)], fz)
     assert att == {"misses": 3, "machine": 1, "stack": 2}  # touching the window's edge is not overlapping

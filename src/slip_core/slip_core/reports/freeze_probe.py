@@ -20,6 +20,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+from ..runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
+
 #: A wake-up this late (s) is a freeze: the floor's threshold (a 5 ms freeze makes a machine not quiet).
 FREEZE_THRESHOLD = 0.005
 #: The probe's sleep (s).
@@ -34,10 +36,21 @@ class Freeze:
     end: float
 
 
-def probe(out_path: str, threshold: float = FREEZE_THRESHOLD, period: float = PERIOD) -> None:
-    """Sleep ``period`` s at a time until SIGTERM; then write the freezes (wake-ups over threshold late) to out_path."""
+def probe(out_path: str, threshold: float = FREEZE_THRESHOLD, period: float = PERIOD, priority: int = 0) -> None:
+    """Sleep ``period`` s at a time until SIGTERM; then write the freezes (wake-ups over threshold late) to out_path.
+
+    With ``priority`` the probe runs under SCHED_FIFO at that priority, above every node: a freeze it still
+    sees is the kernel's or the hypervisor's, not another process's. Where the OS refuses, it probes on the
+    normal scheduler and writes why.
+    """
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    scheduler = "normal"
+    if priority:
+        try:
+            scheduler = ", ".join(apply_realtime(RealtimeSettings(priority=priority)))
+        except RealtimeRefused as e:
+            scheduler = f"normal (refused: {e.strerror})"
     freezes: list[list[float]] = []
     wakeups = 0
     t_start = time.time()
@@ -50,7 +63,7 @@ def probe(out_path: str, threshold: float = FREEZE_THRESHOLD, period: float = PE
             freezes.append([due, woke])
     with open(out_path, "w", encoding="utf-8") as fh:
         json.dump({"threshold_s": threshold, "period_s": period, "start": t_start, "end": time.time(),
-                   "wakeups": wakeups, "freezes": freezes}, fh)
+                   "wakeups": wakeups, "scheduler": scheduler, "freezes": freezes}, fh)
 
 
 def read_freezes(path: str) -> list[Freeze]:
@@ -74,12 +87,14 @@ def attribute_misses(windows: list[tuple[float, float]], freezes: list[Freeze]) 
 class FreezeProbe:
     """The probe in a process of its own for the length of a ``with`` block; its freezes go to ``path``."""
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, priority: int = 0) -> None:
         self.path = os.fspath(path)
+        self.priority = priority  # SCHED_FIFO priority of the probe; 0 = the normal scheduler
         self._proc: subprocess.Popen | None = None
 
     def __enter__(self) -> FreezeProbe:
-        self._proc = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", self.path])
+        self._proc = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", self.path,
+                                       "--priority", str(self.priority)])
         return self
 
     def __exit__(self, *exc) -> None:
@@ -96,10 +111,12 @@ def misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
 
     try:
         freezes = read_freezes(freezes_file)
+        with open(freezes_file, encoding="utf-8") as fh:
+            scheduler = json.load(fh).get("scheduler", "normal")
     except (OSError, ValueError, KeyError) as e:  # the probe died: say so, keep the run's figures
         return {"probe": f"no probe output ({type(e).__name__}: {e})"}
-    out = {"probe_freezes": len(freezes), "probe_freeze_max_ms": max(((f.end - f.start) * 1e3 for f in freezes),
-                                                                     default=0.0),
+    worst = max(((f.end - f.start) * 1e3 for f in freezes), default=0.0)
+    out = {"probe_scheduler": scheduler, "probe_freezes": len(freezes), "probe_freeze_max_ms": worst,
            "freeze_threshold_ms": FREEZE_THRESHOLD * 1e3}
     if bag:
         msgs = read_bag(bag).messages
@@ -114,4 +131,12 @@ def misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
 
 
 if __name__ == "__main__":
-    probe(sys.argv[1], *(float(v) for v in sys.argv[2:4]))
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m slip_core.reports.freeze_probe", description=__doc__.split("\n")[0])
+    ap.add_argument("out", help="where to write the freezes (JSON) on SIGTERM")
+    ap.add_argument("--threshold", type=float, default=FREEZE_THRESHOLD, help="a wake-up this late is a freeze, s")
+    ap.add_argument("--period", type=float, default=PERIOD, help="the probe's sleep, s")
+    ap.add_argument("--priority", type=int, default=0, help="SCHED_FIFO priority (0: the normal scheduler)")
+    a = ap.parse_args()
+    probe(a.out, a.threshold, a.period, a.priority)

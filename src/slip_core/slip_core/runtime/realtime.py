@@ -64,7 +64,7 @@ def _each_thread(call, tid: int, value) -> None:
 class RealtimeSettings:
     """What a node asks of the scheduler: all off by default."""
 
-    priority: int = 0  # SCHED_FIFO priority 1..98 for every thread; 0 = the normal scheduler
+    priority: int = 0  # SCHED_FIFO priority 1..99 for every thread (nodes: 1..98; 99 is the freeze probe's); 0 = normal
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE)
     cpus: str = ""  # CPU affinity, '0' or '0,1' or '0-1'; '' = any CPU
     calls: OsCalls = field(default_factory=OsCalls, compare=False, repr=False)

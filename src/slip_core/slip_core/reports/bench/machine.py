@@ -26,15 +26,30 @@ def _udp_echo(sock) -> None:
             return
 
 
+#: A steal share above this (of all CPU time, machine-wide) makes a floor noisy: on a virtual machine the
+#: hypervisor ran someone else on our cores for that share of the time.
+STEAL_NOISY = 0.02
+
+
+def steal_share(before, after) -> float:
+    """Return the share (0..1) of all CPU time the hypervisor stole between two ``psutil.cpu_times()`` samples."""
+    total = sum(after) - sum(before)
+    return float((after.steal - before.steal) / total) if total > 0 else 0.0
+
+
 def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> dict:
     """Return this machine's real-time floor without ROS: scheduler freezes seen by a busy loop
     (count per minute above 5/20/50/100 ms), a fixed piece of work back to back and after a gait-like
-    idle gap (and the slowdown), and a raw UDP loopback round trip after the same gap (all ms)."""
+    idle gap (and the slowdown), a raw UDP loopback round trip after the same gap (all ms), and the
+    hypervisor's steal share of CPU time over all of it."""
     import multiprocessing
     import socket
 
+    import psutil
+
     from ...sweeps.progress import progress as tqdm
 
+    cpu0 = psutil.cpu_times()
     gaps = []
     t0 = last = time.perf_counter()
     while last - t0 < seconds:
@@ -76,6 +91,7 @@ def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> 
         srv.close()
         cli.close()
     out[f"udp_round_trip_after_idle_{gap}s"] = summary(rtt, 1e3, "ms")
+    out["steal_share"] = round(steal_share(cpu0, psutil.cpu_times()), 4)
     return out
 
 

@@ -10,8 +10,9 @@ import numpy as np
 
 from ...artifacts.files import default_models_dir
 from ...physics.params import PAPER_2D
+from ..freeze_probe import FREEZE_THRESHOLD
 from .controller import bench_controller
-from .machine import bench_machine
+from .machine import STEAL_NOISY, bench_machine, steal_share
 from .options import BenchOptions
 from .timing import after_idle, summary
 
@@ -40,6 +41,9 @@ class RosRun(NamedTuple):
 #: SCHED_FIFO priority of both nodes in the fifo run (ros2_control's controller manager uses 50; the recorder
 #: stays on the normal scheduler, niced: it comes last).
 RT_PRIORITY = 50
+#: SCHED_FIFO priority of the freeze probe beside each run: above both nodes (and the recorder), so a freeze
+#: it sees is the kernel's or the hypervisor's, not a node's.
+PROBE_PRIORITY = 99
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
@@ -84,6 +88,8 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
     import os
     import subprocess
     import tempfile
+
+    import psutil
 
     from ...io.launcher import find_executable, process_usage, ros_args, run_demo
     from ..freeze_probe import FreezeProbe, misses_against_freezes
@@ -140,8 +146,10 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
             if n > 0 and "recorder" in live:
                 rec_usage.append((time.monotonic(), process_usage(live["recorder"].popen.pid)[1]))
 
-        with FreezeProbe(freezes_file):
+        cpu0 = psutil.cpu_times()
+        with FreezeProbe(freezes_file, priority=PROBE_PRIORITY):
             s = run_demo(opts, progress=True, monitor=monitor)
+        steal = steal_share(cpu0, psutil.cpu_times())
         row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
                                  "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "timer_lateness_p99_ms",
                                  "timer_lateness_max_ms", "transport_margin_ms")}
@@ -157,6 +165,7 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
         if len(rec_usage) >= 2 and rec_usage[-1][0] > rec_usage[0][0]:  # the recorder's share of a core
             row["recorder_cpu_share"] = round((rec_usage[-1][1] - rec_usage[0][1])
                                               / (rec_usage[-1][0] - rec_usage[0][0]), 3)
+        row["steal_share"] = round(steal, 4)  # the hypervisor's share of all CPU time during the run
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
         row["during_the_run"] = misses_against_freezes(s.get("bag"), freezes_file)
         out[key] = row
@@ -247,11 +256,14 @@ def _solve_after_idle(name: str, models: str, n: int = 40, gap: float = 0.3) -> 
 def _floor_verdict(out: dict) -> dict:
     """Return whether the machine was quiet in this invocation, from the floor it measured."""
     m = out.get("machine_floor", {})
-    freeze = m.get("freeze_max_ms", 0.0)
-    quiet = freeze < 5.0
-    return {"quiet": quiet, "freeze_max_ms": freeze,
+    freeze, steal = m.get("freeze_max_ms", 0.0), m.get("steal_share", 0.0)
+    frozen = freeze >= FREEZE_THRESHOLD * 1e3
+    quiet = not frozen and steal <= STEAL_NOISY
+    noise = ([f"busy loop saw a {freeze:.0f} ms freeze"] if frozen else []) + (
+        [f"the hypervisor stole {100 * steal:.1f} % of CPU time"] if steal > STEAL_NOISY else [])
+    return {"quiet": quiet, "freeze_max_ms": freeze, "steal_share": steal,
             "verdict": "quiet: the targets apply as stated" if quiet else
-            f"freezing (busy loop saw a {freeze:.0f} ms freeze): judge the latencies as ratios to the floor"}
+            f"noisy ({'; '.join(noise)}): judge the latencies as ratios to the floor"}
 
 
 def run(*, options: BenchOptions) -> dict:
