@@ -273,6 +273,26 @@ def test_local_first_search_answers_a_single_basin_locally_as_the_global_search_
     assert abs(local.cost - glob.cost) <= 2 * bound + 1e-15
 
 
+def test_a_scan_point_inside_the_local_box_is_one_more_local_candidate_not_a_rival_basin():
+    """The minimiser sits on a scan point, half a cell from the local grid's points on either side: the scan
+    beats the local grid there, yet says nothing of another basin, so the answer is certified locally, and
+    Brent refines it to the zoom stages' resolution in few map rows."""
+    from slip_core.control.nlqr import BRENT_MAX_EVALUATIONS, EXACT_SEARCH
+
+    reg, _, _ = _search_problem(lambda th: 0.0 * th)
+    box = reg.bounds
+    scan = np.linspace(box[0, 0], box[0, 1], EXACT_SEARCH.scan)
+    h = EXACT_SEARCH.global_search.first_spacing(box)[0]
+    s = scan[np.argmin(np.abs(scan - math.radians(25.0)))]
+    slope, q, r, u0 = 3.0, reg._q[0], reg._r[0], reg.u0[0]
+    th_m = ((q * slope**2 + r) * s - r * u0) / (q * slope**2)  # J = q (slope (th - th_m))^2 + r (th - u0)^2: min at s
+    reg, evaluate, rows = _search_problem(lambda th: slope * (th - th_m))
+    out = EXACT_SEARCH.run(evaluate, reg, 0.0, math.inf, np.array([s + 0.5 * h]))
+    assert out.local
+    assert abs(out.u[0] - s) <= EXACT_SEARCH.resolution(np.array([h]))[0]
+    assert sum(rows) <= 2 * EXACT_SEARCH.cells + 1 + EXACT_SEARCH.scan + BRENT_MAX_EVALUATIONS
+
+
 @pytest.mark.parametrize("warm_deg,why", [(45.0, "a better basin elsewhere"), (12.0, "the best is past the local box")])
 def test_local_first_search_goes_global_when_the_local_answer_is_not_certified(warm_deg, why):
     """Two basins (theta 25 and 45 deg, the first cheaper): from 45 deg the scan sees the better one; from 12 deg

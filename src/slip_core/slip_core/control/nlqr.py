@@ -62,16 +62,10 @@ class ZoomSearch:
         done = 0
         for stage, pts in enumerate(self.points):
             n = np.broadcast_to(np.asarray(pts, dtype=int), (nu,))
-            if nu == 1:
-                grid = np.linspace(lo[0], hi[0], n[0])[:, None]
-            else:
-                axes = [np.linspace(lo[i], hi[i], n[i]) for i in range(nu)]
-                grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, nu)
+            grid = _grid(lo, hi, n)
             if stage == 0 and warm is not None:
                 grid = np.vstack([grid, warm[None, :]])
-            x_next, feasible = evaluate(grid)
-            j = reg.cost(x_next, grid)
-            j[~feasible] = math.inf
+            x_next, j = _costs(evaluate, reg, grid)
             k = int(np.argmin(j))
             if j[k] < best_j:
                 best_u, best_x, best_j = grid[k].copy(), x_next[k].copy(), float(j[k])
@@ -92,6 +86,54 @@ class ZoomSearch:
         return (box[:, 1] - box[:, 0]) / np.maximum(n - 1, 1)
 
 
+def _grid(lo: np.ndarray, hi: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Return the candidates (rows) of a grid with n[i] points over [lo[i], hi[i]] per control (its units)."""
+    if lo.size == 1:
+        return np.linspace(lo[0], hi[0], n[0])[:, None]
+    axes = [np.linspace(lo[i], hi[i], n[i]) for i in range(lo.size)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, lo.size)
+
+
+def _costs(evaluate, reg: Regulator, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (predicted next states, NLQR cost; inf where the model says the step fails) of the candidates."""
+    x_next, feasible = evaluate(grid)
+    j = reg.cost(x_next, grid)
+    j[~feasible] = math.inf
+    return x_next, j
+
+
+def _brent(evaluate, reg: Regulator, bracket: np.ndarray, xatol: float, start: SearchResult) -> SearchResult:
+    """Return the best of ``start`` and bounded Brent's minimum of the cost of one control over ``bracket``
+    (to ``xatol``, the control's units); ``stages`` counts the evaluations.
+
+    Brent takes one candidate at a time where a zoom stage takes a grid: ~15 evaluations to the zoom's
+    resolution instead of its 3 x 16 (docs/bench: ``nlqr-exact_search_ab``).
+    """
+    from scipy.optimize import minimize_scalar
+
+    best = [start]
+    evaluations = [0]
+
+    def cost(u: float) -> float:
+        grid = np.array([[u]])
+        x_next, j = _costs(evaluate, reg, grid)
+        evaluations[0] += 1
+        if j[0] < best[0].cost:
+            best[0] = SearchResult(grid[0], x_next[0].copy(), float(j[0]), 0, 0)
+        return float(min(j[0], BRENT_FAILED_COST))
+
+    minimize_scalar(cost, bounds=(float(bracket[0]), float(bracket[1])), method="bounded",
+                    options={"xatol": float(xatol), "maxiter": BRENT_MAX_EVALUATIONS})
+    b = best[0]
+    return SearchResult(b.u, b.x, b.cost, evaluations[0], evaluations[0])
+
+
+#: Bounded Brent's stand-in for a failed step's cost (it needs a number; the answer keeps inf out).
+BRENT_FAILED_COST = 1e6
+#: At most this many evaluations in a Brent refinement (~30 at 0.25 ms: 8 ms at worst).
+BRENT_MAX_EVALUATIONS = 30
+
+
 @dataclass(frozen=True)
 class LocalFirstSearch:
     """A warm-started local stage first; the global zoom search only where the local answer is not certified.
@@ -100,7 +142,8 @@ class LocalFirstSearch:
     that spacing (so it is as fine as the global grid there), then zooms with the global's later stages.
     Its answer is *certified* when (1) it lies inside the local box, not on an edge the admissible box
     continues beyond, and (2) no point of a coarse scan of the whole box (``scan`` points per control)
-    costs less.  Otherwise the global search runs, warm-started from the better of the two.  The
+    outside the local box costs less (a scan point inside it is one more local candidate: it says
+    nothing of another minimum).  Otherwise the global search runs, warm-started from the better.  The
     certificate is a test, not a proof: a better minimum narrower than the scan's spacing and outside the
     local box is missed (docs/reproduction.md measures how often the answer differs from the global one).
     """
@@ -108,6 +151,14 @@ class LocalFirstSearch:
     global_search: ZoomSearch
     cells: int = 8
     scan: int | tuple[int, ...] = 16
+    brent: bool = True  # one control: refine the certified answer by bounded Brent instead of the zoom stages
+
+    def resolution(self, cell: np.ndarray) -> np.ndarray:
+        """Return the spacing the global search's later stages reach from a first-stage cell (controls' units)."""
+        out = np.asarray(cell, dtype=float).copy()
+        for pts in self.global_search.points[1:]:
+            out = out * 2.0 / (np.broadcast_to(np.asarray(pts, dtype=int), out.shape) - 1)
+        return out
 
     @property
     def points(self) -> tuple[int | tuple[int, ...], ...]:
@@ -124,17 +175,26 @@ class LocalFirstSearch:
         lo = np.maximum(box[:, 0], warm - self.cells * h)
         hi = np.minimum(box[:, 1], warm + self.cells * h)
         local_box = np.column_stack([lo, hi])
-        n_local = tuple(int(n) for n in np.maximum(2, np.round((hi - lo) / np.where(h > 0, h, 1.0)).astype(int) + 1))
-        first = ZoomSearch(points=(n_local,)).run(evaluate, reg, t0, budget, None, local_box)
-        if first.u is None or not math.isfinite(first.cost):
+        n_local = np.maximum(2, np.round((hi - lo) / np.where(h > 0, h, 1.0)).astype(int) + 1)
+        local = _grid(lo, hi, n_local)
+        scan = _grid(box[:, 0], box[:, 1], np.broadcast_to(np.asarray(self.scan, dtype=int), (lo.size,)))
+        grid = np.vstack([local, scan])
+        x_next, j = _costs(evaluate, reg, grid)  # one batch: fewer calls, rows over threads
+        # the scan's points inside the local box are local candidates; only those outside it compete
+        near = np.concatenate([np.ones(len(local), bool), np.all((scan >= lo) & (scan <= hi), axis=1)])
+        k, c = int(np.argmin(np.where(near, j, math.inf))), int(np.argmin(np.where(near, math.inf, j)))
+        if not math.isfinite(j[k]):
             return self.global_search.run(evaluate, reg, t0, budget, warm, box)
-        coarse = ZoomSearch(points=(self.scan,)).run(evaluate, reg, t0, math.inf, None, box)
-        if coarse.cost < first.cost or not self._inside(first.u, local_box, box, h):
-            better = coarse.u if coarse.cost < first.cost else first.u
+        first = SearchResult(grid[k].copy(), x_next[k].copy(), float(j[k]), 1, 1)
+        if j[c] < first.cost or not self._inside(first.u, local_box, box, h):
+            better = grid[c].copy() if j[c] < first.cost else first.u
             return self.global_search.run(evaluate, reg, t0, budget, better, box)
-        # certified: zoom around it as the global search's later stages would (one cell either side)
+        # certified: refine within one cell either side, as finely as the global search's later stages would
         cell = (hi - lo) / (np.asarray(n_local) - 1)
         zoom_box = np.column_stack([np.maximum(box[:, 0], first.u - cell), np.minimum(box[:, 1], first.u + cell)])
+        if self.brent and lo.size == 1:
+            fine = _brent(evaluate, reg, zoom_box[0], self.resolution(cell)[0], first)
+            return SearchResult(fine.u, fine.x, fine.cost, 1 + fine.stages, len(self.points), True)
         rest = ZoomSearch(points=self.global_search.points[1:])
         fine = rest.run(evaluate, reg, t0, budget, first.u, zoom_box) if rest.points else first
         best = fine if fine.cost <= first.cost else first

@@ -69,6 +69,7 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
     out["ratio_exact_baseline_over_ours_p50"] = (out["baseline_exact_solve_ivp_brent"]["p50"]
                                                 / out["nlqr-exact"]["p50"])
     out["nlqr-exact_search_ab"] = exact_search_ab(models)
+    out["nlqr-exact_rows_ab"] = exact_rows_ab(models)
     out["targets_p99_ms"] = {"nlqr-p2": 0.3, "nlqr-gp": 3.0, "nlqr-nn": 3.0, "nlqr-exact": 20.0,
                              "deadbeat_law_read": 0.1}
     return out
@@ -113,6 +114,49 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
     gap = np.array(cost_gap)
     out["cost_local_minus_global"] = {"max": float(gap.max()), "min": float(gap.min()),
                                       "worse_by_over_1e-9": int(np.sum(gap > 1e-9))}
+    return out
+
+
+#: The exact search's row splits compared by exact_rows_ab: (threads, smallest batch split over them).
+ROW_SPLITS = {"1 thread": (1, 0), "2 threads, batches of 32+ split": (2, 32),
+              "2 threads, batches of 16+ split": (2, 16)}
+
+
+def exact_rows_ab(models: str, steps: int = 300) -> dict:
+    """Return nlqr-exact's solve times (ms) along the ros bench's trajectory (the gait from (2.5, 1.075),
+    pushed every 5th apex), per row split of its candidates (ROW_SPLITS), alternated apex by apex."""
+    import math
+
+    from ...control.factory import make_controller
+    from ...control.nlqr import exact_predictor
+    from ...physics.maps import RowThreads, step_batch
+
+    ctls = {}
+    for label, (threads, min_rows) in ROW_SPLITS.items():
+        ctl = ctls[label] = make_controller("nlqr-exact", models, PAPER_2D)
+        if threads > 1:
+            ctl._predict = exact_predictor(ctl.reg, RowThreads(threads, min_rows=min_rows))
+        ctl.solve(np.array([2.5, 1.075]))
+        ctl.reset()
+    rng = np.random.default_rng(0)
+    times: dict[str, list[float]] = {k: [] for k in ctls}
+    x = np.array([2.5, 1.075])
+    for i in range(steps):
+        if i % 5 == 4:  # the ros bench's pushes: perturb_every 5, std 0.05 m/s and 5 mm
+            x = x + rng.normal(0.0, (0.05, 0.005))
+        order = list(ctls)[i % len(ctls):] + list(ctls)[:i % len(ctls)]  # each goes first as often
+        answers = {k: ctls[k].solve(x, math.inf) for k in order}
+        for k, a in answers.items():
+            times[k].append(a.solve_time)
+        a = answers["1 thread"]
+        res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
+        x = res.apex_2d[0] if res.codes[0] == 0 else np.array([2.5, 1.075])
+    out = {k: summary(np.array(v), 1e3, "ms") for k, v in times.items()}
+    base = out["2 threads, batches of 32+ split"]
+    for k in ctls:
+        out[k]["p50_over_32_split"] = out[k]["p50"] / base["p50"]
+        out[k]["p99_over_32_split"] = out[k]["p99"] / base["p99"]
+    out["searches"] = ctls["1 thread"].stats()
     return out
 
 
