@@ -77,30 +77,36 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
 
 def exact_search_ab(models: str, steps: int = 5) -> dict:
     """Return nlqr-exact's solve times (ms) along its own rollouts from the paper's conditions, as the node sees
-    apexes: the local-first search (the default) against the global grid alone, alternated state by state."""
+    apexes: the local-first search (the default) against the global grid alone and against the local-first
+    search refined by zoom stages instead of Brent, alternated state by state."""
+    import dataclasses
     import math
 
     from ...control.factory import make_controller
-    from ...control.nlqr import EXACT_GLOBAL_SEARCH
+    from ...control.nlqr import EXACT_GLOBAL_SEARCH, EXACT_SEARCH
     from ...physics.maps import step_batch
     from ..evaluation import initial_conditions
 
     local = make_controller("nlqr-exact", models, PAPER_2D)
     glob = make_controller("nlqr-exact", models, PAPER_2D)
     glob.search = EXACT_GLOBAL_SEARCH
-    times: dict[str, list[float]] = {"local_first": [], "global": []}
-    cost_gap = []
-    local.solve(np.array([2.5, 1.075]))
-    glob.solve(np.array([2.5, 1.075]))
+    zoom = make_controller("nlqr-exact", models, PAPER_2D)
+    zoom.search = dataclasses.replace(EXACT_SEARCH, brent=False)
+    times: dict[str, list[float]] = {"local_first": [], "global": [], "local_first_zoom": []}
+    cost_gap, zoom_gap = [], []
+    for c in (local, glob, zoom):
+        c.solve(np.array([2.5, 1.075]))
     for ic in initial_conditions():
-        local.reset()
-        glob.reset()
+        for c in (local, glob, zoom):
+            c.reset()
         x = np.array(ic, dtype=float)
         for _ in range(steps):
-            a, b = local.solve(x, math.inf), glob.solve(x, math.inf)
+            a, b, z = local.solve(x, math.inf), glob.solve(x, math.inf), zoom.solve(x, math.inf)
             times["local_first"].append(a.solve_time)
             times["global"].append(b.solve_time)
+            times["local_first_zoom"].append(z.solve_time)
             cost_gap.append(a.predicted_cost - b.predicted_cost)
+            zoom_gap.append(a.predicted_cost - z.predicted_cost)
             if a.fallback:
                 break
             res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
@@ -110,10 +116,11 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
     out = {k: summary(np.array(v), 1e3, "ms") for k, v in times.items()}
     out["ratio_p50"] = out["global"]["p50"] / out["local_first"]["p50"]
     out["ratio_p99"] = out["global"]["p99"] / out["local_first"]["p99"]
+    out["ratio_zoom_over_brent_p50"] = out["local_first_zoom"]["p50"] / out["local_first"]["p50"]
     out["searches"] = local.stats()
-    gap = np.array(cost_gap)
-    out["cost_local_minus_global"] = {"max": float(gap.max()), "min": float(gap.min()),
-                                      "worse_by_over_1e-9": int(np.sum(gap > 1e-9))}
+    for key, g in (("cost_local_minus_global", cost_gap), ("cost_brent_minus_zoom", zoom_gap)):
+        gap = np.array(g)
+        out[key] = {"max": float(gap.max()), "min": float(gap.min()), "worse_by_over_1e-9": int(np.sum(gap > 1e-9))}
     return out
 
 
