@@ -151,6 +151,15 @@ class DeadbeatProblem:
         return fd_residual_jac(apex[:, -1, self.rows], self.target, FD_STEP)
 
 
+#: A held Jacobian's step must cut the residual to this share of the last one, else a fresh Jacobian is
+#: computed. A Jacobian costs ~3.4 schedule rollouts (9 rows in one batch against 1), and Newton then
+#: converges quadratically; a chord step that only halves the residual is slower than that. Rollouts
+#: counted over the same 300 law polishes (at 0.53 / 1.80 ms each), 1/4 against 1/2: uniform over 0.6 of
+#: the law's box, p99 7.1 against 8.2 ms and max 8.2 against 11.8; pushes of the ros bench's size (std
+#: 0.05 m/s, 10 mm, 3 mm), p90 7.8 against 11.8 ms; the same p50 and the same solves (docs/reproduction.md).
+CHORD_RATE = 0.25
+
+
 class Deadbeat3D:
     """N-step deadbeat solver around the neutral reference gait.
 
@@ -163,7 +172,7 @@ class Deadbeat3D:
 
     def __init__(self, gait: ReferenceGait3D | None = None, lane_y: float = 0.0, *, tol: float = NEWTON_TOL,
                  newton_iterations: int = 8, polish_iterations: int = 8, angle_margin: float = 1e-3,
-                 chord_iterations: int = 12, chord_rate: float = 0.5) -> None:
+                 chord_iterations: int = 12, chord_rate: float = CHORD_RATE) -> None:
         self.gait = gait or fit_sprinter_gait()
         self.params = self.gait.params
         self.u_star = np.array(self.gait.control())
