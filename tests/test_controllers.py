@@ -293,6 +293,22 @@ def test_a_scan_point_inside_the_local_box_is_one_more_local_candidate_not_a_riv
     assert sum(rows) <= 2 * EXACT_SEARCH.cells + 1 + EXACT_SEARCH.scan + BRENT_MAX_EVALUATIONS
 
 
+def test_a_spent_budget_stops_the_refinement_and_keeps_the_local_grids_best():
+    """With no time left after the local grid, Brent takes no step: the answer is the grid's best, and the
+    search says it ran 1 of its 2 stages (the NLQR's reason then names the cut)."""
+    import time
+
+    from slip_core.control.nlqr import EXACT_SEARCH
+
+    reg, evaluate, rows = _search_problem(lambda th: 3.0 * (th - math.radians(25.0)))
+    warm = np.array([math.radians(24.0)])
+    out = EXACT_SEARCH.run(evaluate, reg, time.perf_counter(), 1e-9, warm)
+    assert out.local and (out.stages, out.planned) == (1, 2)
+    assert rows == [2 * EXACT_SEARCH.cells + 1 + EXACT_SEARCH.scan]  # one batch: the local grid and the scan
+    full = EXACT_SEARCH.run(evaluate, reg, 0.0, math.inf, warm)
+    assert (full.stages, full.planned) == (2, 2) and full.cost <= out.cost
+
+
 @pytest.mark.parametrize("warm_deg,why", [(45.0, "a better basin elsewhere"), (12.0, "the best is past the local box")])
 def test_local_first_search_goes_global_when_the_local_answer_is_not_certified(warm_deg, why):
     """Two basins (theta 25 and 45 deg, the first cheaper): from 45 deg the scan sees the better one; from 12 deg

@@ -102,35 +102,45 @@ def _costs(evaluate, reg: Regulator, grid: np.ndarray) -> tuple[np.ndarray, np.n
     return x_next, j
 
 
-def _brent(evaluate, reg: Regulator, bracket: np.ndarray, xatol: float, start: SearchResult) -> SearchResult:
-    """Return the best of ``start`` and bounded Brent's minimum of the cost of one control over ``bracket``
-    (to ``xatol``, the control's units); ``stages`` counts the evaluations.
+class _BudgetSpent(Exception):
+    """Another evaluation would overrun the solve's budget."""
 
-    Brent takes one candidate at a time where a zoom stage takes a grid: ~15 evaluations to the zoom's
-    resolution instead of its 3 x 16 (docs/bench: ``nlqr-exact_search_ab``).
+
+def _brent(evaluate, reg: Regulator, bracket: np.ndarray, xatol: float, start: SearchResult, t0: float,
+           budget: float) -> tuple[SearchResult, bool]:
+    """Return (the best of ``start`` and bounded Brent's minimum of the cost of one control over ``bracket``,
+    to ``xatol`` in the control's units; False if the budget (s from t0) cut it short).
+
+    Brent takes one candidate at a time where a zoom stage takes a grid: 6-8 evaluations to the zoom's
+    resolution instead of its 3 x 16 (docs/bench: ``nlqr-exact_search_ab``). It stops before an evaluation
+    that would likely overrun the budget (as long as the last one took), keeping the best so far.
     """
     from scipy.optimize import minimize_scalar
 
-    best = [start]
-    evaluations = [0]
+    best, last = [start], [0.0]
 
     def cost(u: float) -> float:
+        now = time.perf_counter()
+        if now - t0 + last[0] > budget:
+            raise _BudgetSpent
         grid = np.array([[u]])
         x_next, j = _costs(evaluate, reg, grid)
-        evaluations[0] += 1
+        last[0] = time.perf_counter() - now
         if j[0] < best[0].cost:
             best[0] = SearchResult(grid[0], x_next[0].copy(), float(j[0]), 0, 0)
         return float(min(j[0], BRENT_FAILED_COST))
 
-    minimize_scalar(cost, bounds=(float(bracket[0]), float(bracket[1])), method="bounded",
-                    options={"xatol": float(xatol), "maxiter": BRENT_MAX_EVALUATIONS})
-    b = best[0]
-    return SearchResult(b.u, b.x, b.cost, evaluations[0], evaluations[0])
+    try:
+        minimize_scalar(cost, bounds=(float(bracket[0]), float(bracket[1])), method="bounded",
+                        options={"xatol": float(xatol), "maxiter": BRENT_MAX_EVALUATIONS})
+    except _BudgetSpent:
+        return best[0], False
+    return best[0], True
 
 
 #: Bounded Brent's stand-in for a failed step's cost (it needs a number; the answer keeps inf out).
 BRENT_FAILED_COST = 1e6
-#: At most this many evaluations in a Brent refinement (~30 at 0.25 ms: 8 ms at worst).
+#: At most this many evaluations in a Brent refinement (it takes 6-8; 30 at ~0.27 ms is 8 ms at worst).
 BRENT_MAX_EVALUATIONS = 30
 
 
@@ -192,9 +202,9 @@ class LocalFirstSearch:
         # certified: refine within one cell either side, as finely as the global search's later stages would
         cell = (hi - lo) / (np.asarray(n_local) - 1)
         zoom_box = np.column_stack([np.maximum(box[:, 0], first.u - cell), np.minimum(box[:, 1], first.u + cell)])
-        if self.brent and lo.size == 1:
-            fine = _brent(evaluate, reg, zoom_box[0], self.resolution(cell)[0], first)
-            return SearchResult(fine.u, fine.x, fine.cost, 1 + fine.stages, len(self.points), True)
+        if self.brent and lo.size == 1:  # two stages: the local grid, then Brent
+            fine, done = _brent(evaluate, reg, zoom_box[0], self.resolution(cell)[0], first, t0, budget)
+            return SearchResult(fine.u, fine.x, fine.cost, 2 if done else 1, 2, True)
         rest = ZoomSearch(points=self.global_search.points[1:])
         fine = rest.run(evaluate, reg, t0, budget, first.u, zoom_box) if rest.points else first
         best = fine if fine.cost <= first.cost else first
