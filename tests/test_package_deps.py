@@ -15,7 +15,7 @@ from conftest import ROOT, WS
 KEYS = {
     "numpy": "python3-numpy", "scipy": "python3-scipy", "sklearn": "python3-sklearn", "numba": "python3-numba",
     "yaml": "python3-yaml", "tqdm": "python3-tqdm", "matplotlib": "python3-matplotlib",
-    "jsonschema": "python3-jsonschema", "threadpoolctl": "python3-threadpoolctl",
+    "jsonschema": "python3-jsonschema", "threadpoolctl": "python3-threadpoolctl", "psutil": "python3-psutil",
     "mcap": "python3-mcap-pip", "mcap_ros2": "python3-mcap-ros2-support-pip", "hdrh": "python3-hdrhistogram-pip",
     "imageio_ffmpeg": "python3-imageio-ffmpeg-pip", "dask": "python3-dask-distributed-pip", "zarr": "python3-zarr-pip",
     "mujoco": "python3-mujoco-core-pip",
