@@ -98,8 +98,9 @@ def test_every_topic_echoes_and_the_apex_comes_at_the_gaits_rate(live):
     echo = subprocess.Popen(["nice", "-n", "19", "ros2", "topic", "echo", "--once", "/rosout"], text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
-        for _ in range(10):  # the echo's subscription may match after the first log line: say it again
-            ros2("param", "set", "/slip_sim", "perturb_std_vx", "0.1")
+        for i in range(20):  # the echo's subscription may match after a log line: say it again, with a new
+            # value each time (setting the value a parameter already has changes nothing, and logs nothing)
+            ros2("param", "set", "/slip_sim", "perturb_std_vx", f"{0.1 + 0.001 * (i + 1):.3f}")
             try:
                 out = echo.communicate(timeout=5)[0]
                 break
