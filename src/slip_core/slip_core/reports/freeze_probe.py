@@ -66,10 +66,16 @@ def probe(out_path: str, threshold: float = FREEZE_THRESHOLD, period: float = PE
                    "wakeups": wakeups, "scheduler": scheduler, "freezes": freezes}, fh)
 
 
+def read_probe(path: str) -> tuple[list[Freeze], str]:
+    """Return (the freezes, the scheduler it ran under) that a probe wrote to path."""
+    with open(path, encoding="utf-8") as fh:
+        doc = json.load(fh)
+    return [Freeze(float(a), float(b)) for a, b in doc["freezes"]], doc.get("scheduler", "normal")
+
+
 def read_freezes(path: str) -> list[Freeze]:
     """Return the freezes a probe wrote to path."""
-    with open(path, encoding="utf-8") as fh:
-        return [Freeze(float(a), float(b)) for a, b in json.load(fh)["freezes"]]
+    return read_probe(path)[0]
 
 
 def machine_caused(window: tuple[float, float], freezes: list[Freeze]) -> bool:
@@ -110,9 +116,7 @@ def misses_against_freezes(bag: str | None, freezes_file: str) -> dict:
     from ..runtime.topics import APEX_STATE, STEP_OUTCOME, absolute
 
     try:
-        freezes = read_freezes(freezes_file)
-        with open(freezes_file, encoding="utf-8") as fh:
-            scheduler = json.load(fh).get("scheduler", "normal")
+        freezes, scheduler = read_probe(freezes_file)
     except (OSError, ValueError, KeyError) as e:  # the probe died: say so, keep the run's figures
         return {"probe": f"no probe output ({type(e).__name__}: {e})"}
     worst = max(((f.end - f.start) * 1e3 for f in freezes), default=0.0)
