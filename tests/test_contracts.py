@@ -9,7 +9,7 @@ import pytest
 from slip_core.control.command import Command, Controller, controller_tree, probe
 from slip_core.control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D, make_controller
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
-from slip_core.runtime.spin import WarmKeeping
+from slip_core.runtime.spin import WarmKeeping, announced_apex
 
 APEXES = {"2d": [(2.5, 1.075), (2.3, 1.06), (1.0, 0.95), (math.nan, 1.0)],
           "3d": [(0.0, 8.2215, 0.0, 0.0, 0.886), (0.0, 8.30, 0.02, 0.1, 0.89), (0.0, 8.2215, 0.0, 0.0, 0.876)]}
@@ -117,3 +117,21 @@ def test_keep_warm_solves_at_every_hot_poll_and_warm_up_once_per_window():
     assert [keep.due(t, ready=True) for t in waits] == [False, True, True, True, False, True, True]
     assert [once.due(t, ready=True) for t in waits] == [False, True, False, False, False, True, False]
     assert not WarmKeeping(every_poll=True).due(0.0, ready=False)  # inactive, or no apex seen yet: never
+
+
+def test_no_warming_solve_starts_unless_it_is_expected_to_end_before_the_apex():
+    keep = WarmKeeping(every_poll=True)
+    keep.arm(10.0, 0.002)  # the apex is published at t = 10 s; a warming solve's p99 is 2 ms
+    assert [keep.due(0.0, True, now) for now in (9.990, 9.997, 9.998, 9.9981, 10.0)] == [True, True, True, False, False]
+    once = WarmKeeping(every_poll=False)
+    once.arm(10.0, 0.002)
+    assert not once.due(0.0, True, 9.999)  # the window opened too late for its one solve: none in this window
+    assert not once.due(0.0, True, 9.990)  # and not later in the same window either
+    assert once.due(0.1, True, 9.0) is False and once.due(0.0, True, 9.5)  # a new window: its solve
+
+
+def test_an_announced_apex_time_is_believed_only_when_it_is_plausible():
+    assert announced_apex(10.2, 10.0) == 10.2  # the next apex 0.2 s on
+    assert announced_apex(9.99, 10.0) == 9.99  # just past: delivery took longer than the time left (lockstep)
+    for at in (math.nan, math.inf, 9.0, 16.0):  # absent (NaN), stale (a replayed bag), or implausibly far
+        assert math.isnan(announced_apex(at, 10.0))

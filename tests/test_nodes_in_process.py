@@ -9,7 +9,7 @@ import rclpy
 from rclpy.parameter import Parameter
 
 from conftest import MODELS
-from slip_msgs.msg import ApexState, TouchdownCommand
+from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 pytestmark = pytest.mark.ros  # it needs the workspace's rclpy and messages, not other processes
 
@@ -97,6 +97,39 @@ def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_
         node.destroy_node()
 
 
+def test_the_controller_node_expects_the_apex_the_simulator_announces_and_warms_only_before_it(ros):
+    from slip_controller_node.node import SlipController
+
+    _start({"controller": "nlqr-p2", "models_dir": MODELS, "autostart": "false"})
+    node = SlipController()
+    try:
+        node.trigger_configure()
+        node.trigger_activate()
+        _caught(node.pub_cmd)
+        node.on_apex(_apex(0, 2.3, 1.06))
+
+        def outcome(at: float) -> StepOutcome:
+            m = StepOutcome(step=0)
+            _stamp(m.next_apex_time, at)
+            return m
+
+        soon = time.time() + 0.0005  # published in 0.5 ms: no warming solve (p99 2 ms so far) ends before it
+        node.on_outcome(outcome(soon))
+        assert node.next_apex.due == pytest.approx(soon, abs=1e-6) and node.warming.until == node.next_apex.due
+        assert node.poll.hot_from == pytest.approx(soon - node.poll.lead) and node.poll.lead > node.poll_lead
+        node.keep_solver_warm(0.0)
+        assert "keep_warm" not in node.summary()["callbacks_ms"]
+        later = time.time() + 4.0
+        node.on_outcome(outcome(later))
+        node.keep_solver_warm(0.0)  # the hot window, with time for a solve before the apex
+        assert node.summary()["callbacks_ms"]["keep_warm"]["n"] == 1
+        node.on_outcome(outcome(time.time() - 30.0))  # stale (a replayed bag's): the expectation stays
+        node.on_outcome(StepOutcome(step=1))  # no next apex (the run's last step): likewise
+        assert node.next_apex.due == pytest.approx(later, abs=1e-6) and node.summary()["announced_apexes"] == "2"
+    finally:
+        node.destroy_node()
+
+
 def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_a_miss(ros, tmp_path):
     from slip_sim_node.node import SlipSim
 
@@ -116,6 +149,8 @@ def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_
         assert out.step == 0 and out.controller == "test" and not out.deadline_missed and out.failure == 0
         assert out.touchdown_angle == theta and (tmp_path / "progress").read_text() == "1"
         assert math.isfinite(node.apex_clock.due)  # lockstep: the next apex is due at once, on the apex clock
+        # the outcome announces it, for the controller to be ready then
+        assert out.next_apex_time.sec + out.next_apex_time.nanosec * 1e-9 == pytest.approx(node.apex_clock.due, abs=1e-6)
         node.fire_apex()
         assert apexes[-1].step == 1
         node.on_command(TouchdownCommand(step=1, touchdown_angle=math.nan))  # refused: the fallback answers

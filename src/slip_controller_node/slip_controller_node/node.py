@@ -38,16 +38,16 @@ from slip_core.control.factory import fallback_for, make_controller, warm_up
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.apex_clock import ApexClock, CallbackLog
-from slip_core.runtime.latency import set_time
+from slip_core.runtime.latency import set_time, time_to_seconds
 from slip_core.runtime.monitoring import DeadlineMonitor, freeze_heap, ignore_further_interrupts, stopped_by_shutdown
 from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, StartupRefused, ros_descriptor, startup_values
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.settings import ControllerSettings, LiveSettings
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin, Tuning
-from slip_core.runtime.spin import BusyPoll, PeriodEstimate, WarmKeeping
+from slip_core.runtime.spin import BusyPoll, PeriodEstimate, WarmKeeping, announced_apex
 from slip_core.runtime.switching import ControllerSwitch
-from slip_msgs.msg import ApexState, TouchdownCommand
+from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 #: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
 #: the worker) could delay the executor's watchdog or a message by that long.
@@ -90,8 +90,10 @@ class SlipController(LifecycleNode):
         self.answer_mode = s.answer
         keep_warm = s.keep_warm and self.model == "2d"
         self.warming = WarmKeeping(every_poll=keep_warm)
-        self.poll = BusyPoll(lead=0.004 if (s.warm_up or keep_warm) else 0.002)
-        self.period = PeriodEstimate()
+        self.poll_lead = 0.004 if (s.warm_up or keep_warm) else 0.002  # s of polling before an expected apex
+        self.poll = BusyPoll(lead=self.poll_lead)
+        self.period = PeriodEstimate()  # the next apex until the simulator announces it (its StepOutcome)
+        self.announced_apexes = 0  # apexes expected at the time the simulator announced
         self.last_state: list[float] | None = None  # the last apex answered: what a warming solve solves again
         self.fallback_label = "reference control" if self.model == "3d" else "one-step LQR"
         self.active = False
@@ -145,6 +147,8 @@ class SlipController(LifecycleNode):
                                      QOS),
             self.create_subscription(Float64, topics.LANE_CHANGE,
                                      self.cb_log.timed("lane_change", self.on_lane_change, time.time), QOS),
+            self.create_subscription(StepOutcome, topics.STEP_OUTCOME,
+                                     self.cb_log.timed("outcome", self.on_outcome, time.time), QOS),
             self.create_timer(s.diagnostics_period, self.next_apex.deferring(
                 "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE))]
         mode = "inline" if self.runner.inline else "worker + watchdog"
@@ -253,15 +257,34 @@ class SlipController(LifecycleNode):
         period = self.period.add(stamp)
         self.last_state = state
         self.runner.on_apex(step_k, state, stamp, deadline, received)
-        if math.isfinite(period):  # the next apex is due about one period after this one
-            self.poll.expect(stamp + period, stamp + 1.5 * period)
-            self.next_apex.arm(stamp + period)
+        if math.isfinite(period):  # the next apex is due about one period after this one (its outcome says when)
+            self._expect_apex(stamp + period, stamp + 1.5 * period)
+
+    def on_outcome(self, msg: StepOutcome) -> None:
+        """Expect the next apex when the simulator announces it (its StepOutcome's next_apex_time), not a period on."""
+        try:
+            at = announced_apex(time_to_seconds(msg.next_apex_time), self._now())
+        except (TypeError, ValueError, AttributeError):  # a malformed outcome: the period estimate stays
+            return
+        if self.active and math.isfinite(at):
+            self.announced_apexes += 1
+            self._expect_apex(at, at + DIAGNOSTICS_OVERDUE)
+
+    def _expect_apex(self, at: float, until: float) -> None:
+        """Get ready for an apex published at ``at`` (node clock, s): poll from before it (until ``until`` at the
+        latest), warming solves only while one ends before it, diagnostics out of its way."""
+        expected = self.cb_log.expected("keep_warm") or self.warming.budget  # a warming solve's p99 so far
+        self.warming.arm(at, expected)
+        self.poll.lead = self.poll_lead + (expected if self.warm_up else 0.0)
+        self.poll.expect(at, until)
+        self.next_apex.arm(at)
 
     def keep_solver_warm(self, timeout: float) -> None:
         """Before an executor wait of ``timeout`` s: solve the last apex again when warming is due (no trace left)."""
         ready = self.warm_up and self.active and self.last_state is not None
-        if self.warming.due(timeout, ready):
-            t0 = time.time()
+        now = time.time()
+        if self.warming.due(timeout, ready, now):
+            t0 = now
             probe(self.ctl, self.last_state, self.warming.budget)  # warm the caches, change no state
             self.cb_log.ran("keep_warm", t0, time.time())
 
@@ -324,6 +347,7 @@ class SlipController(LifecycleNode):
         d["answer"] = "inline" if self.runner.inline else "worker"
         d["spin"] = self.spin_mode
         d["inactive_apexes"] = str(self.inactive_apexes)
+        d["announced_apexes"] = str(self.announced_apexes)
         d.update((k, str(v)) for k, v in self.ctl.stats().items())
         d.update(self.cb_log.summary())  # late_apex_causes, callbacks_ms, deferred_ticks
         return d

@@ -36,6 +36,9 @@ float64 next_y
 float64 next_z
 float64 next_vx
 float64 next_vy
+# when the simulator publishes that apex (node clock; zero when none follows): it knows it exactly, so a
+# controller can be idle and warm when it comes instead of guessing from the last apex period
+builtin_interfaces/Time next_apex_time
 
 # latency breakdown of this step's command, on the node clock (zero time when no valid command arrived):
 # apex_time -> apex_published (simulator timer) -> apex_received (DDS in) -> solve_started (queue)

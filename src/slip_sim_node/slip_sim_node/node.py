@@ -235,7 +235,7 @@ class SlipSim(Node):
             stall = (f" (machine stall: this deadline timer itself fired {r.timer_late * 1e3:.0f} ms late)"
                      if r.machine_stall else "")
             self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}{stall}")
-        self.publish_outcome(out, r.stamps)
+        self.publish_outcome(out, r.stamps, r.next_due)
         if self.markers and self._viz_apex is not None:  # after the outcome: off the step's critical path
             state, apex_time = self._viz_apex
             frames = step_frames(state, out.control, self.cfg.params, self.marker_rate, self.cfg.plant)
@@ -294,8 +294,9 @@ class SlipSim(Node):
         text.text = f"step {k}" + (f"  theta {math.degrees(control[0]):.1f} deg" if control is not None else "")
         return MarkerArray(markers=[body, leg, foot, track, arrow, text])
 
-    def publish_outcome(self, out, stamps=None) -> None:
-        """Publish a StepOutcome for one step, with its latency stamps when a command was applied."""
+    def publish_outcome(self, out, stamps=None, next_apex: float | None = None) -> None:
+        """Publish a StepOutcome for one step, with its latency stamps when a command was applied and the next
+        apex's time (node clock, s) when one follows."""
         m = StepOutcome()
         m.header.stamp = self.get_clock().now().to_msg()
         m.header.frame_id = "world"
@@ -315,6 +316,8 @@ class SlipSim(Node):
         if stamps is not None:
             for name in STAMPS:
                 set_time(getattr(m, name), getattr(stamps, name))
+        if next_apex is not None:
+            set_time(m.next_apex_time, next_apex)
         self.pub_outcome.publish(m)
 
     def on_perturb(self, msg: Float64MultiArray) -> None:

@@ -75,23 +75,41 @@ class WarmKeeping:
     """When a controller solves the last apex again while it waits for the next (the answer is discarded).
 
     Keeps the solver's code and data in cache for the real apex. ``every_poll`` (keep_warm): at every
-    poll of the hot window; else (warm_up): once, as the window opens. Each solve gets ``budget`` s, which
-    bounds how long a real apex can wait behind one.
+    poll of the hot window; else (warm_up): once, as the window opens. Each solve gets ``budget`` s, and
+    none starts unless it is expected to end (``expected`` s, its p99 so far) before the apex is published
+    (``until``, node clock): a real apex never waits behind a warming solve it could have been spared.
     """
 
     every_poll: bool = False
     budget: float = 0.002
+    until: float = math.inf  # node clock (s): when the next apex is published; no warming solve runs then
+    expected: float = 0.002  # s: how long a warming solve tends to take (its p99 so far; the budget before any)
     _hot: bool = field(default=False, init=False)
 
-    def due(self, timeout: float, ready: bool) -> bool:
-        """Return True when a warming solve should run before an executor wait of ``timeout`` s (0: hot window).
+    def arm(self, apex_at: float, expected: float) -> None:
+        """Expect the next apex at ``apex_at`` (node clock, s), and warming solves of about ``expected`` s."""
+        self.until, self.expected = apex_at, expected
+
+    def due(self, timeout: float, ready: bool, now: float = -math.inf) -> bool:
+        """Return True when a warming solve should run at ``now`` (s), before an executor wait of ``timeout`` s
+        (0: hot window).
 
         ``ready``: the controller can solve (configured for warming, active, an apex seen).
         """
         hot = timeout == 0.0
-        go = ready and hot and (self.every_poll or not self._hot)
+        go = ready and hot and (self.every_poll or not self._hot) and now + self.expected <= self.until
         self._hot = hot
         return go
+
+
+#: An announced apex time (a StepOutcome's next_apex_time) is believed from this far in the past (s: delivery
+#: delay, lockstep's "now") to this far ahead (s: a gait's step is well under it); a replayed or stale one is not.
+ANNOUNCED_WINDOW = (-0.05, 5.0)
+
+
+def announced_apex(at: float, now: float, window: tuple[float, float] = ANNOUNCED_WINDOW) -> float:
+    """Return the announced next-apex time ``at`` (node clock, s) if it is plausible at ``now``, else NaN."""
+    return at if math.isfinite(at) and window[0] <= at - now <= window[1] else math.nan
 
 
 @dataclass
