@@ -494,6 +494,31 @@ def test_a_deferring_callback_skips_the_time_before_an_expected_apex_but_not_an_
     assert ran[-1] == 11.0  # nothing expected: it runs
 
 
+def test_a_deferring_callback_also_keeps_out_of_a_held_window():
+    from slip_core.runtime.apex_clock import ApexClock, CallbackLog
+
+    held, ran = [True], []
+    c, log = ApexClock(), CallbackLog()
+    cb = c.deferring("markers", lambda: ran.append(1), log, lambda: 0.0, hold=lambda: held[0])
+    cb()  # the simulator awaits a command: skipped
+    held[0] = False
+    cb()
+    assert ran == [1] and log.deferred == {"markers": 1}
+
+
+def test_the_simulator_loop_awaits_a_command_from_the_apex_until_one_is_taken_or_the_deadline_passes():
+    from slip_core.runtime.sim_loop import SimLoop
+    from slip_core.runtime.simulation import SimConfig, Simulator
+
+    loop = SimLoop(Simulator(SimConfig()))
+    assert not loop.awaiting_command(0.0)  # no apex published yet
+    p = loop.publish_apex(100.0)
+    assert loop.awaiting_command(100.0) and not loop.awaiting_command(p.deadline + 1e-6)
+    theta, _, kc, kd = loop.sim.fallback_control()
+    assert loop.on_command(100.002, p.apex.step, (theta, 0.0, kc, kd)).accepted
+    assert not loop.awaiting_command(100.003)  # taken: the window closes
+
+
 def test_a_late_apex_names_the_callback_it_waited_behind():
     from slip_core.runtime.apex_clock import NO_CALLBACK, CallbackLog
     from slip_core.runtime.spin import spin_until

@@ -128,9 +128,10 @@ class SlipSim(Node):
         return self.cb_log.timed(name, fn, time.time)
 
     def _deferrable(self, name: str, fn):
-        """Return fn timed (CallbackLog), and skipped when it would still run at an apex's guard (it runs at its
-        next period instead; the skipped ticks are counted)."""
-        return self.apex_clock.deferring(name, fn, self.cb_log, time.time)
+        """Return fn timed (CallbackLog), and skipped when it would still run at an apex's guard or while a command
+        is awaited (it runs at its next period instead; the skipped ticks are counted)."""
+        return self.apex_clock.deferring(name, fn, self.cb_log, time.time,
+                                         hold=lambda: self.loop.awaiting_command(self._wall()))
 
     def fire_apex(self) -> None:
         """Publish the due apex now (the main loop has waited for it on the clock) and name what made it late."""

@@ -158,6 +158,11 @@ class SimLoop:
         due = now + (self.answer_delay.earliest() if self.cfg.command_window == "earliest" else 0.0)
         return PublishedApex(a, apex_time, now, deadline, max(0.0, deadline - now), due)
 
+    def awaiting_command(self, now: float) -> bool:
+        """Return True while the current apex's command is awaited at ``now`` (s): published, none taken, before
+        its deadline (the node's other callbacks keep out of that window)."""
+        return self._awaiting is not None and self._received is None and now <= self._awaiting[1]
+
     # ------------------------------------------------------------------ commands
     def on_command(self, now: float, step: int, control: tuple[float, float, float, float],
                    controller: str = "", stamps: dict[str, float] | None = None) -> CommandVerdict:
