@@ -99,7 +99,8 @@ class LatencyHistogram:
         n = self.count
         if not n:
             return [math.nan] * len(qs)
-        cum = np.cumsum(np.frombuffer(self.h.counts, dtype=np.uint64)[: self.h.counts_len])
+        top = self.h.get_counts_array_index(self.h.max_value) + 1  # no count above the largest value's bucket
+        cum = np.cumsum(np.frombuffer(self.h.counts, dtype=np.uint64)[:top])
         out = []
         for q in qs:
             target = max(int(min(q, 100.0) * n / 100 + 0.5), 1)
