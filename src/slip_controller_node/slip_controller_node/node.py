@@ -147,10 +147,11 @@ class SlipController(LifecycleNode):
                                      QOS),
             self.create_subscription(Float64, topics.LANE_CHANGE,
                                      self.cb_log.timed("lane_change", self.on_lane_change, time.time), QOS),
-            self.create_subscription(StepOutcome, topics.STEP_OUTCOME,
-                                     self.cb_log.timed("outcome", self.on_outcome, time.time), QOS),
             self.create_timer(s.diagnostics_period, self.next_apex.deferring(
                 "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE))]
+        if s.announced_apex:  # the simulator's outcomes say when the next apex comes
+            self._endpoints.append(self.create_subscription(
+                StepOutcome, topics.STEP_OUTCOME, self.cb_log.timed("outcome", self.on_outcome, time.time), QOS))
         mode = "inline" if self.runner.inline else "worker + watchdog"
         self.get_logger().info(f"slip_controller configured: {self.name} ({self.model}, {mode}, spin "
                                f"{self.spin_mode}), models {s.models_dir}")

@@ -148,6 +148,9 @@ SIM_PARAMETERS = (
     P("summary_path", "", "write a JSON summary here at exit"),
     P("progress_path", "", "keep the number of completed steps in this file"),
     P("diagnostics_period", 1.0, "period of /diagnostics, s", 0.05, 60.0),
+    P("announced_apex", True, "expect the next apex when the simulator's StepOutcome says it comes "
+                              "(next_apex_time), not one estimated apex period after the last: the poll window, "
+                              "the warming solves and the diagnostics are placed around it"),
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before an apex is due until its command arrives)",
       choices=SPIN_MODES),
