@@ -148,9 +148,6 @@ SIM_PARAMETERS = (
     P("summary_path", "", "write a JSON summary here at exit"),
     P("progress_path", "", "keep the number of completed steps in this file"),
     P("diagnostics_period", 1.0, "period of /diagnostics, s", 0.05, 60.0),
-    P("announced_apex", True, "expect the next apex when the simulator's StepOutcome says it comes "
-                              "(next_apex_time), not one estimated apex period after the last: the poll window, "
-                              "the warming solves and the diagnostics are placed around it"),
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before an apex is due until its command arrives)",
       choices=SPIN_MODES),
@@ -226,6 +223,9 @@ CONTROLLER_PARAMETERS = (
     P("keep_warm", True, "2D, busy_poll, inline answers: keep solving the last apex (2 ms budget, answers "
                          "discarded) while the poll window is open, so the solver is hot when the real apex "
                          "arrives (docs/bench has the in-node solve times with and without)"),
+    P("announced_apex", True, "expect the next apex when the simulator's StepOutcome says it comes "
+                              "(next_apex_time), not one estimated apex period after the last: the poll window, "
+                              "the warming solves and the diagnostics are placed around it"),
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
                                "the core awake from just before the next apex is due until it arrives)",
       choices=SPIN_MODES),
