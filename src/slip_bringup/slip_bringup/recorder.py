@@ -162,7 +162,7 @@ class Recorder(Node):
                                    type_hash=str(pubs[0].topic_type_hash))
             except Exception as e:  # noqa: BLE001 - an unknown type is skipped, named once, never fatal
                 self.skipped[topic] = str(e)
-                self.get_logger().warn(f"not recording {topic} ({type_name}): {e}")
+                self.get_logger().warning(f"not recording {topic} ({type_name}): {e}")
                 continue
             qos = matching_qos([p.qos_profile for p in pubs])
             self.subs[topic] = self.create_subscription(cls, topic, self._cb(topic), qos, raw=True)

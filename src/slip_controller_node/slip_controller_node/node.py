@@ -301,7 +301,7 @@ class SlipController(LifecycleNode):
     def on_lane_change(self, msg: Float64) -> None:
         """Move the reference lane to y* = msg.data (m); 3D deadbeat only."""
         if not self.ctl.lane_changes or not math.isfinite(msg.data):
-            self.get_logger().warn(f"lane change to {msg.data} ignored (needs a 3D controller with a lane)")
+            self.get_logger().warning(f"lane change to {msg.data} ignored (needs a 3D controller with a lane)")
             return
         self.ctl.set_lane(msg.data)
         self.get_logger().info(f"reference lane is now y* = {msg.data:.3f} m")
@@ -327,12 +327,12 @@ class SlipController(LifecycleNode):
         self.pub_cmd.publish(m)
         log = self.get_logger()
         if a.fallback and a.missed and a.reason != "answered after its budget":
-            log.warn(f"step {job.step}: {a.reason}; published the {self.fallback_label} fallback")
+            log.warning(f"step {job.step}: {a.reason}; published the {self.fallback_label} fallback")
         elif a.missed:
-            log.warn(f"step {job.step}: answered {1e3 * (a.elapsed - job.budget):.2f} ms after its budget")
+            log.warning(f"step {job.step}: answered {1e3 * (a.elapsed - job.budget):.2f} ms after its budget")
         if a.elapsed > self.tuning.slow_answer:
             queued = (job.t_started or job.t0) - job.t0
-            log.warn(f"step {job.step}: slow answer {a.elapsed * 1e3:.2f} ms (queued {queued * 1e3:.2f} ms, "
+            log.warning(f"step {job.step}: slow answer {a.elapsed * 1e3:.2f} ms (queued {queued * 1e3:.2f} ms, "
                      f"solve {cmd.solve_time * 1e3:.2f} ms)")
 
     # ------------------------------------------------------------------ health / exit

@@ -165,7 +165,7 @@ class SlipSim(Node):
         settled = self._matched_at is not None and now - self._matched_at >= self.settle
         if settled or now - self._t_start > self.wait_for_controller:
             if not ready:
-                self.get_logger().warn("no controller found; starting anyway (every step will use the fallback)")
+                self.get_logger().warning("no controller found; starting anyway (every step will use the fallback)")
             self._start_timer.cancel()
             self.publish_apex()
 
@@ -218,9 +218,9 @@ class SlipSim(Node):
         if v.accepted:
             self.poll.clear()
         if v.reason and v.late:
-            self.get_logger().warn(f"{v.reason}: ignored")
+            self.get_logger().warning(f"{v.reason}: ignored")
         elif v.reason:
-            self.get_logger().warn(f"step {self.sim.step_index}: command rejected: {v.reason}")
+            self.get_logger().warning(f"step {self.sim.step_index}: command rejected: {v.reason}")
         if v.step_now:
             self._one_shot(0.0, self.on_deadline)
 
@@ -235,7 +235,7 @@ class SlipSim(Node):
         if out.deadline_missed:
             stall = (f" (machine stall: this deadline timer itself fired {r.timer_late * 1e3:.0f} ms late)"
                      if r.machine_stall else "")
-            self.get_logger().warn(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}{stall}")
+            self.get_logger().warning(f"step {out.step}: deadline missed, applied fallback {self.cfg.fallback}{stall}")
         self.publish_outcome(out, r.stamps, r.next_due)
         if self.markers and self._viz_apex is not None:  # after the outcome: off the step's critical path
             state, apex_time = self._viz_apex
@@ -246,7 +246,7 @@ class SlipSim(Node):
             with open(self.progress_path, "w", encoding="ascii") as fh:
                 fh.write(str(self.sim.step_index))
         if out.failure:
-            self.get_logger().warn(f"step {out.step}: fell ({out.failure.name})"
+            self.get_logger().warning(f"step {out.step}: fell ({out.failure.name})"
                                    + ("; reset to the initial state" if out.reset else ""))
         if r.next_due is None:
             self.finish()
@@ -326,7 +326,7 @@ class SlipSim(Node):
         try:
             self.sim.inject(np.asarray(msg.data, dtype=float))
         except ValueError as e:
-            self.get_logger().warn(f"perturbation ignored: {e}")
+            self.get_logger().warning(f"perturbation ignored: {e}")
 
     def on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """~/reset: the apex after the step under way is the initial state (counted as a reset)."""
