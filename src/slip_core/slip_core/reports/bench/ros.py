@@ -50,7 +50,8 @@ ENGINE = {"plant.engine": "mujoco"}
 #: The first ten are the A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline
 #: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording, and the
 #: recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both nodes,
-#: each setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's command window (at the
+#: each setting alone (SCHED_FIFO, mlockall, one CPU per node). Then nlqr-nn expecting the apex one period
+#: after the last instead of when the simulator announces it; the simulator's command window (at the
 #: earliest recent answer, the default, vs at the apex) and the exact search on two threads (the default) vs
 #: one, with nlqr-exact. The last two step the MuJoCo plant in the simulator (its cost per hop; with
 #: $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
@@ -70,6 +71,7 @@ ROS_RUNS = (
     RosRun("nlqr-p2/affinity/record", "nlqr-p2", "2d", {"spin": "busy_poll", "cpu_affinity": "1"},
            sim_params={"cpu_affinity": "0"}),
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
+    RosRun("nlqr-nn/period-estimate/record", "nlqr-nn", "2d", {"spin": "busy_poll", "announced_apex": False}),
     RosRun("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-exact/window-at-apex/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
