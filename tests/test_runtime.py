@@ -353,8 +353,14 @@ def test_busy_poll_window_and_period_estimate():
     bp.expect(at=5.3, until=5.5)
     assert bp.timeout(5.0) == pytest.approx(0.1) and bp.timeout(5.25) == pytest.approx(0.048)
     assert bp.timeout(5.299) == 0.0 and bp.timeout(5.4) == 0.0
-    bp.clear()
+    bp.clear(5.4)  # it came inside the window, after 0.102 s of polling
     assert bp.timeout(5.4) == 0.1
+    bp.expect(at=6.3, until=6.5)
+    bp.clear(6.25)  # it came before its window opened: the node was blocking
+    bp.expect(at=7.3, until=7.5)
+    bp.clear(7.6)  # it came after the window had closed
+    bp.clear(8.0)  # it came with no window at all (no period yet)
+    assert bp.summary() == {"events_in_poll_window": "1/4", "poll_ms_per_event": pytest.approx((102 + 202) / 4)}
     pe = PeriodEstimate()
     assert math.isnan(pe.add(1.0))
     assert pe.add(1.3) == pytest.approx(0.3)

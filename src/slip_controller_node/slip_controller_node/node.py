@@ -232,7 +232,7 @@ class SlipController(LifecycleNode):
     def on_apex(self, msg: ApexState) -> None:
         """Hand the apex to the solve runner (a malformed message is counted and dropped)."""
         received = self._now()
-        self.poll.clear()
+        self.poll.clear(received)  # counted: inside the poll window, or not
         if not self.active:
             self.inactive_apexes += 1
             return
@@ -349,6 +349,8 @@ class SlipController(LifecycleNode):
         d["spin"] = self.spin_mode
         d["inactive_apexes"] = str(self.inactive_apexes)
         d["announced_apexes"] = str(self.announced_apexes)
+        w = self.poll.summary()  # how well the next apex was expected: caught in the window, and its cost
+        d["apexes_in_poll_window"], d["poll_ms_per_apex"] = w["events_in_poll_window"], str(w["poll_ms_per_event"])
         d.update((k, str(v)) for k, v in self.ctl.stats().items())
         d.update(self.cb_log.summary())  # late_apex_causes, callbacks_ms, deferred_ticks
         return d

@@ -218,6 +218,9 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
         "controller_callbacks_ms": c.get("callbacks_ms", {}),
         "sim_deferred_ticks": s.get("deferred_ticks", {}), "controller_deferred_ticks": c.get("deferred_ticks", {}),
         "overruns": {k[len("overruns_"):]: int(v) for k, v in c.items() if k.startswith("overruns_")},
+        "controller_apexes_in_poll_window": c.get("apexes_in_poll_window"),
+        "controller_poll_ms_per_apex": fl(c.get("poll_ms_per_apex")),
+        "announced_apexes": int(c.get("announced_apexes", 0) or 0),
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }
 

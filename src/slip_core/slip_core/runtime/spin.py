@@ -24,14 +24,29 @@ class BusyPoll:
     idle: float = 0.1  # s: the longest blocking wait (so shutdown and new windows are seen)
     hot_from: float = field(default=math.inf, init=False)
     hot_until: float = field(default=-math.inf, init=False)
+    caught: int = field(default=0, init=False)  # events that came inside their window
+    missed: int = field(default=0, init=False)  # events that came with no window open (before it, after it, none)
+    polled: float = field(default=0.0, init=False)  # s spent inside windows, up to each event: a core kept awake
 
     def expect(self, at: float, until: float) -> None:
         """Poll from ``lead`` s before ``at`` until the event is cleared, or ``until`` at the latest."""
         self.hot_from, self.hot_until = at - self.lead, until
 
-    def clear(self) -> None:
-        """The expected event has come: block until the next window."""
+    def clear(self, now: float | None = None) -> None:
+        """The expected event has come (at ``now``, s: counted as caught or missed by the window): block until the
+        next window."""
+        if now is not None:
+            hot = self.hot_from <= now <= self.hot_until
+            self.caught, self.missed = self.caught + hot, self.missed + (not hot)
+            if now >= self.hot_from:
+                self.polled += min(now, self.hot_until) - self.hot_from
         self.hot_from, self.hot_until = math.inf, -math.inf
+
+    def summary(self) -> dict:
+        """Return {events_in_poll_window: "caught/all", poll_ms_per_event: ms polled per event (None before any)}."""
+        n = self.caught + self.missed
+        return {"events_in_poll_window": f"{self.caught}/{n}",
+                "poll_ms_per_event": round(1e3 * self.polled / n, 3) if n else None}
 
     def timeout(self, now: float) -> float:
         """Return the executor's wait timeout (s) for now: 0 inside the window, else up to its start."""

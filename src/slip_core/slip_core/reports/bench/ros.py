@@ -160,6 +160,10 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
         row["late_apex_causes"] = s.get("late_apex_causes", {})
         row["controller_callbacks_ms"] = s.get("controller_callbacks_ms", {})
         row["controller_late_apex_causes"] = s.get("controller_late_apex_causes", {})
+        # how well the controller expected each apex: caught inside its poll window, and the polling it cost
+        row["controller_poll_window"] = {"apexes_caught": s.get("controller_apexes_in_poll_window"),
+                                         "poll_ms_per_apex": s.get("controller_poll_ms_per_apex"),
+                                         "announced_apexes": s.get("announced_apexes")}
         row["deferred_ticks"] = {"sim": s.get("sim_deferred_ticks", {}),
                                  "controller": s.get("controller_deferred_ticks", {})}
         if len(usage) >= 2 and usage[-1][0] > usage[0][0]:  # the simulator's CPU per step (busy-poll included)
