@@ -54,3 +54,20 @@ def test_the_floor_is_noisy_when_the_hypervisor_steals_or_the_busy_loop_freezes(
     assert not stolen["quiet"] and "stole 7.0 % of CPU time" in stolen["verdict"] and "freeze" not in stolen["verdict"]
     both = _floor_verdict({"machine_floor": {"freeze_max_ms": 12.0, "steal_share": 0.07}})
     assert "12 ms freeze" in both["verdict"] and "stole" in both["verdict"]
+
+
+def test_each_run_is_judged_against_its_own_steal_share_as_well_as_the_floor():
+    from slip_core.reports.bench.machine import STEAL_NOISY
+    from slip_core.reports.bench.ros import judge_targets
+
+    out = {"machine": {"verdict": "quiet: the targets apply as stated"},
+           "transport_round_trip_after_idle_0.3s": {"p99": 3.5},
+           "nlqr-nn/busy_poll/record": {"latency_p99_ms": 6.0, "latency_max_ms": 12.0, "steal_share": STEAL_NOISY / 4,
+                                        "stages_ms": {"sim_timer": {"p99": 0.8}}},
+           "deadbeat/busy_poll/record": {"latency_p99_ms": 9.0, "latency_max_ms": 12.0, "steal_share": 0.076,
+                                         "stages_ms": {"sim_timer": {"p99": 3.0}}}}
+    v = judge_targets(out)
+    nn, db = v["nlqr-nn/busy_poll/record"], v["deadbeat/busy_poll/record"]
+    assert nn["floor_during_run"] == "quiet" and nn["latency_p99_over_idle_round_trip_p99"]["met"]
+    assert nn["sim_timer_p99_ms"]["met"] and not db["sim_timer_p99_ms"]["met"]
+    assert db["floor_during_run"].startswith("noisy (the hypervisor stole 7.6 % of CPU time)")

@@ -236,8 +236,19 @@ def judge_targets(out: dict) -> dict:
             check("latency_p99_ms", row.get("latency_p99_ms"), TARGETS["nlqr_exact_latency_p99_ms"])
         stack = row.get("during_the_run", {}).get("misses", {}).get("stack")
         check("stack_misses", stack, TARGETS["stack_misses"])
+        checks["floor_during_run"] = _run_floor(row)
         verdicts[r.key] = checks
     return verdicts
+
+
+def _run_floor(row: dict) -> str:
+    """Return whether the machine stayed quiet during one run, from the steal share the run itself recorded (the
+    floor before the runs can be quiet while the runs are not)."""
+    steal = row.get("steal_share")
+    if steal is None:
+        return "not measured"
+    return "quiet" if steal <= STEAL_NOISY else (f"noisy (the hypervisor stole {100 * steal:.1f} % of CPU time): "
+                                                 "judge this run's latencies as ratios to the floor")
 
 
 def _check(checks: dict, name: str, value, limit: float) -> None:
