@@ -99,7 +99,6 @@ def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_
 
 def test_the_controller_node_expects_the_apex_the_simulator_announces_and_warms_only_before_it(ros):
     from slip_controller_node.node import SlipController
-    from slip_core.runtime.spin import ANNOUNCED_LEAD
 
     _start({"controller": "nlqr-p2", "models_dir": MODELS, "autostart": "false"})
     node = SlipController()
@@ -117,9 +116,7 @@ def test_the_controller_node_expects_the_apex_the_simulator_announces_and_warms_
         soon = time.time() + 0.0005  # published in 0.5 ms: no warming solve (p99 2 ms so far) ends before it
         node.on_outcome(outcome(soon))
         assert node.next_apex.due == pytest.approx(soon, abs=1e-6) and node.warming.until == node.next_apex.due
-        # the window opens a warming solve's p99 (the budget before any) and the announced lead before it
-        assert node.poll.lead == pytest.approx(ANNOUNCED_LEAD + node.warming.budget)
-        assert node.poll.hot_from == pytest.approx(soon - node.poll.lead)
+        assert node.poll.hot_from == pytest.approx(soon - node.poll.lead) and node.poll.lead > node.poll_lead
         node.keep_solver_warm(0.0)
         assert "keep_warm" not in node.summary()["callbacks_ms"]
         later = time.time() + 4.0

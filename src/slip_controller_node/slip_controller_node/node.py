@@ -45,7 +45,7 @@ from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.settings import ControllerSettings, LiveSettings
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin, Tuning
-from slip_core.runtime.spin import ANNOUNCED_LEAD, BusyPoll, PeriodEstimate, WarmKeeping, announced_apex
+from slip_core.runtime.spin import BusyPoll, PeriodEstimate, WarmKeeping, announced_apex
 from slip_core.runtime.switching import ControllerSwitch
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
@@ -269,14 +269,14 @@ class SlipController(LifecycleNode):
             return
         if self.active and math.isfinite(at):
             self.announced_apexes += 1
-            self._expect_apex(at, at + DIAGNOSTICS_OVERDUE, lead=ANNOUNCED_LEAD)
+            self._expect_apex(at, at + DIAGNOSTICS_OVERDUE)
 
-    def _expect_apex(self, at: float, until: float, lead: float | None = None) -> None:
-        """Get ready for an apex published at ``at`` (node clock, s): poll from ``lead`` s before it (until
-        ``until`` at the latest), warming solves only while one ends before it, diagnostics out of its way."""
+    def _expect_apex(self, at: float, until: float) -> None:
+        """Get ready for an apex published at ``at`` (node clock, s): poll from before it (until ``until`` at the
+        latest), warming solves only while one ends before it, diagnostics out of its way."""
         expected = self.cb_log.expected("keep_warm") or self.warming.budget  # a warming solve's p99 so far
         self.warming.arm(at, expected)
-        self.poll.lead = (self.poll_lead if lead is None else lead) + (expected if self.warm_up else 0.0)
+        self.poll.lead = self.poll_lead + (expected if self.warm_up else 0.0)
         self.poll.expect(at, until)
         self.next_apex.arm(at)
 

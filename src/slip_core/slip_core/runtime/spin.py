@@ -117,9 +117,6 @@ class WarmKeeping:
         return go
 
 
-#: s of polling before an announced apex (a StepOutcome's next_apex_time): the time is exact, so the window only
-#: has to be open when the message lands (a warming solve's p99 is added in front where the node warms).
-ANNOUNCED_LEAD = 0.001
 #: An announced apex time (a StepOutcome's next_apex_time) is believed from this far in the past (s: delivery
 #: delay, lockstep's "now") to this far ahead (s: a gait's step is well under it); a replayed or stale one is not.
 ANNOUNCED_WINDOW = (-0.05, 5.0)
