@@ -47,14 +47,20 @@ def _apex(step: int, vx: float, z: float, budget: float = 0.1) -> ApexState:
     return m
 
 
-def test_the_controller_node_answers_each_apex_and_applies_a_change_at_the_next(ros):
+def _active_controller():
+    """Return an nlqr-p2 controller node, configured and active, in this process."""
     from slip_controller_node.node import SlipController
 
     _start({"controller": "nlqr-p2", "models_dir": MODELS, "autostart": "false"})
     node = SlipController()
+    node.trigger_configure()
+    node.trigger_activate()
+    return node
+
+
+def test_the_controller_node_answers_each_apex_and_applies_a_change_at_the_next(ros):
+    node = _active_controller()
     try:
-        node.trigger_configure()
-        node.trigger_activate()
         sent = _caught(node.pub_cmd)
         node.on_apex(_apex(0, 2.3, 1.06))  # nlqr-p2 is bounded: answered inline, in the callback
         assert [m.step for m in sent] == [0] and not sent[0].fallback and sent[0].controller == "nlqr-p2"
@@ -74,13 +80,8 @@ def test_the_controller_node_answers_each_apex_and_applies_a_change_at_the_next(
 
 
 def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_warming_solves(ros):
-    from slip_controller_node.node import SlipController
-
-    _start({"controller": "nlqr-p2", "models_dir": MODELS, "autostart": "false"})
-    node = SlipController()
+    node = _active_controller()
     try:
-        node.trigger_configure()
-        node.trigger_activate()
         _caught(node.pub_cmd)
         node.on_apex(_apex(0, 2.3, 1.06))
         node.keep_solver_warm(0.0)  # the hot window (timeout 0): a warming solve of the last apex
@@ -98,13 +99,8 @@ def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_
 
 
 def test_the_controller_node_expects_the_apex_the_simulator_announces_and_warms_only_before_it(ros):
-    from slip_controller_node.node import SlipController
-
-    _start({"controller": "nlqr-p2", "models_dir": MODELS, "autostart": "false"})
-    node = SlipController()
+    node = _active_controller()
     try:
-        node.trigger_configure()
-        node.trigger_activate()
         _caught(node.pub_cmd)
         node.on_apex(_apex(0, 2.3, 1.06))
 
