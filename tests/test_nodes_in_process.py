@@ -9,6 +9,7 @@ import rclpy
 from rclpy.parameter import Parameter
 
 from conftest import MODELS
+from slip_core.runtime.latency import time_to_seconds
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 pytestmark = pytest.mark.ros  # it needs the workspace's rclpy and messages, not other processes
@@ -146,8 +147,7 @@ def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_
         assert out.touchdown_angle == theta and (tmp_path / "progress").read_text() == "1"
         assert math.isfinite(node.apex_clock.due)  # lockstep: the next apex is due at once, on the apex clock
         # the outcome announces it, for the controller to be ready then
-        announced = out.next_apex_time.sec + out.next_apex_time.nanosec * 1e-9
-        assert announced == pytest.approx(node.apex_clock.due, abs=1e-6)
+        assert time_to_seconds(out.next_apex_time) == pytest.approx(node.apex_clock.due, abs=1e-6)
         node.fire_apex()
         assert apexes[-1].step == 1
         node.on_command(TouchdownCommand(step=1, touchdown_angle=math.nan))  # refused: the fallback answers
