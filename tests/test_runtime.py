@@ -503,13 +503,20 @@ def test_a_deferring_callback_skips_the_time_before_an_expected_apex_but_not_an_
 def test_a_deferring_callback_also_keeps_out_of_a_held_window():
     from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 
-    held, ran = [True], []
+    asked, ran = [], []
     c, log = ApexClock(), CallbackLog()
-    cb = c.deferring("markers", lambda: ran.append(1), log, lambda: 0.0, hold=lambda: held[0])
-    cb()  # the simulator awaits a command: skipped
-    held[0] = False
+    t = [5.0]
+
+    def held(now: float) -> bool:
+        asked.append(now)
+        return now < 6.0
+
+    cb = c.deferring("markers", lambda: ran.append(1), log, lambda: t[0], hold=held)
+    cb()  # the simulator awaits a command at 5.0: skipped
+    t[0] = 6.0
     cb()
     assert ran == [1] and log.deferred == {"markers": 1}
+    assert asked == [5.0, 6.0]  # asked at the clock reading that decides the tick
 
 
 def test_the_simulator_loop_awaits_a_command_from_the_apex_until_one_is_taken_or_the_deadline_passes():

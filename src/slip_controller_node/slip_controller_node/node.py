@@ -333,7 +333,7 @@ class SlipController(LifecycleNode):
         if a.elapsed > self.tuning.slow_answer:
             queued = (job.t_started or job.t0) - job.t0
             log.warning(f"step {job.step}: slow answer {a.elapsed * 1e3:.2f} ms (queued {queued * 1e3:.2f} ms, "
-                     f"solve {cmd.solve_time * 1e3:.2f} ms)")
+                        f"solve {cmd.solve_time * 1e3:.2f} ms)")
 
     # ------------------------------------------------------------------ health / exit
     def summary(self) -> dict:

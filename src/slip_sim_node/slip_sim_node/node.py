@@ -129,9 +129,9 @@ class SlipSim(Node):
 
     def _deferrable(self, name: str, fn):
         """Return fn timed (CallbackLog), and skipped when it would still run at an apex's guard or while a command
-        is awaited (it runs at its next period instead; the skipped ticks are counted)."""
-        return self.apex_clock.deferring(name, fn, self.cb_log, time.time,
-                                         hold=lambda: self.loop.awaiting_command(self._wall()))
+        is awaited (it runs at its next period instead; the skipped ticks are counted). The node clock is the
+        system clock (the simulator is the time source), so the loop's deadlines compare with time.time()."""
+        return self.apex_clock.deferring(name, fn, self.cb_log, time.time, hold=self.loop.awaiting_command)
 
     def fire_apex(self) -> None:
         """Publish the due apex now (the main loop has waited for it on the clock) and name what made it late."""

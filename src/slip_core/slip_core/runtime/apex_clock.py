@@ -51,14 +51,15 @@ class ApexClock:
         return -overdue <= self.due - now <= self.guard + expected
 
     def deferring(self, name: str, fn: Callable[[], object], log: CallbackLog, clock: Callable[[], float],
-                  overdue: float = math.inf, hold: Callable[[], bool] | None = None) -> Callable[[], None]:
+                  overdue: float = math.inf, hold: Callable[[float], bool] | None = None) -> Callable[[], None]:
         """Return fn timed into ``log`` under ``name``, and skipped (counted as deferred there) while it would
-        still run at an apex's guard (its own p99 in ``log`` counts), or while ``hold()`` is True (the
-        simulator: a command is awaited)."""
+        still run at an apex's guard (its own p99 in ``log`` counts), or while ``hold(now)`` is True at the
+        ``clock()`` reading it is given (the simulator: a command is awaited)."""
         timed = log.timed(name, fn, clock)
 
         def run() -> None:
-            if (hold is not None and hold()) or self.quiet(clock(), log.expected(name), overdue):
+            now = clock()
+            if (hold is not None and hold(now)) or self.quiet(now, log.expected(name), overdue):
                 log.deferred[name] = log.deferred.get(name, 0) + 1
             else:
                 timed()
