@@ -119,6 +119,57 @@ def test_runtime_law_is_exact_after_polish(models_dir):
     assert law_only is not None and abs(law_only[0] - ctl.db.u_star[0]) < 1e-2  # the cubic alone: ~5 mrad
 
 
+def test_broydens_update_of_the_held_jacobian_reaches_the_same_schedule_in_fewer_rollouts(models_dir, monkeypatch):
+    """The secant update costs no rollout and makes each chord step contract faster: the same roots (exact
+    two-step deadbeat, the same controls), with fewer residual and Jacobian evaluations in all."""
+    from slip_core.artifacts.laws import LAW_BOX
+    from slip_core.control.deadbeat3d import DeadbeatController3D, DeadbeatProblem
+
+    rollouts = []
+    residual, residual_jac = DeadbeatProblem.residual, DeadbeatProblem.residual_jac
+    monkeypatch.setattr(DeadbeatProblem, "residual", lambda pb, x, v: rollouts.append(1) or residual(pb, x, v))
+    monkeypatch.setattr(DeadbeatProblem, "residual_jac",
+                        lambda pb, x, v: rollouts.append(9) or residual_jac(pb, x, v))  # 2n + 1 schedules
+    ctl = DeadbeatController3D.from_dir(models_dir)
+    rng = np.random.default_rng(5)
+    used = {True: 0, False: 0}
+    for _ in range(12):
+        x = ctl.db.x_star.copy()
+        x[[1, 2, 3, 4]] += rng.uniform(LAW_BOX[:, 0] * 0.3, LAW_BOX[:, 1] * 0.3)
+        answers = {}
+        for secant in (True, False):
+            ctl.db = Deadbeat3D(secant_updates=secant)
+            ctl.reset()
+            rollouts.clear()
+            answers[secant] = np.array(ctl.solve(x, math.inf).control())
+            used[secant] += sum(rollouts)
+            assert ctl.last_path == "law" and ctl._plan is not None, secant  # polished to an exact schedule
+        # both are the root of the same square system to Newton's 1e-10: equal far inside 1e-6 (rad, k/k*)
+        assert np.max(np.abs((answers[True] - answers[False]) / ctl.db.scale)) < 1e-6
+    assert used[True] < used[False]
+
+
+def test_the_polish_starts_no_jacobian_that_would_end_past_its_budget():
+    """On a fake clock: a 3 s Jacobian, a 1 s residual, a 4.5 s budget. The polish takes one Jacobian and one
+    chord step (at 4 s), and stops before a second Jacobian would end at 7 s."""
+    t = [0.0]
+
+    class SlowProblem:  # r(v) = v - 1 seen through a Jacobian 4x too large: each chord step only shrinks it to 3/4
+        def residual(self, x, v):
+            t[0] += 1.0
+            return v - 1.0
+
+        def residual_jac(self, x, v):
+            t[0] += 3.0
+            return v - 1.0, 4.0 * np.eye(1)
+
+    db = Deadbeat3D()
+    db.jacobian_cost.clock = db.residual_cost.clock = lambda: t[0]
+    v, it, res, why = db.polish(SlowProblem(), np.zeros(5), np.zeros(1), 4.5, 0.0)
+    assert v is None and why == "budget exhausted while polishing"
+    assert t[0] == 4.0 and it == 2  # nothing started that would end past 4.5 s
+
+
 def test_predicted_apex_takes_the_plan_and_low_apexes_skip_the_continuation(models_dir):
     """An apex the last exact schedule predicted is answered by its next control, with no Newton; under a
     real-time budget an apex below the law's box (no two-step law there) never gets the 40-60 ms continuation."""

@@ -147,3 +147,30 @@ def test_zero_damping_is_bit_identical_and_files_unchanged(paper):
     d = step_batch(s, c, paper.with_(damping=1.0))
     ok = (a.codes == 0) & (d.codes == 0)
     assert ok.sum() > 100 and not np.array_equal(a.apex[ok], d.apex[ok])
+
+
+def test_a_compiled_rollout_is_step_batch_step_after_step_to_the_bit():
+    """maps.rollout runs the same kernel with the same admission as step_batch, one step after another: every
+    schedule that succeeds has the same apexes to the bit, and the same schedules fail (out-of-bounds states,
+    inadmissible controls, falls)."""
+    from slip_core.control.deadbeat3d import Deadbeat3D
+    from slip_core.physics.maps import rollout, step_batch
+
+    db = Deadbeat3D()
+    rng = np.random.default_rng(11)
+    sch = np.tile(db.u_star, (400, 3, 1)) * (1.0 + rng.normal(0.0, 0.04, (400, 3, 4)))
+    sch[::37, 1, 0] = 1.6  # |theta| >= pi/2 on the second step
+    sch[::41, 0, 2] = -1.0  # a negative stiffness on the first
+    x0 = db.x_star.copy()
+    apexes, ok = rollout(x0, sch, db.params)
+    states, alive = np.tile(x0, (400, 1)), np.ones(400, dtype=bool)
+    for k in range(3):
+        r = step_batch(states, sch[:, k], db.params, parallel=False)
+        alive &= r.codes == 0
+        assert np.array_equal(apexes[alive, k], r.apex[alive])
+        assert np.all(np.isnan(apexes[~alive, k]))
+        states = np.where(alive[:, None], r.apex, states)
+    assert np.array_equal(ok, alive) and 0 < ok.sum() < 400
+    assert not ok[::37].any() and not ok[::41].any()
+    with pytest.raises(ValueError, match="schedules"):
+        rollout(x0, sch[0], db.params)

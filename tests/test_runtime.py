@@ -623,3 +623,44 @@ def test_a_stop_by_signal_is_clean_in_any_form_and_any_other_error_is_not():
     assert stopped_by_shutdown(ContextInvalid("context is not valid"), lambda: False)  # shut down: clean
     assert not stopped_by_shutdown(ContextInvalid("a real error"), lambda: True)  # still running: a bug
     assert not stopped_by_shutdown(SystemExit(3), lambda: False)
+
+
+def test_a_solver_step_starts_only_where_the_longest_recent_one_would_still_end_inside_the_budget():
+    from slip_core.numerics.budget import StepCost
+
+    t = [10.0]
+    cost = StepCost(window=2, clock=lambda: t[0])
+    assert cost.seconds == 0.0 and cost.fits(10.0, 0.0)  # nothing timed yet: only the time spent counts
+
+    def work(d: float) -> None:
+        t[0] += d
+
+    for d in (3.0, 1.0):
+        cost.run(work, d)
+    assert cost.seconds == 3.0  # the longest recent step
+    assert cost.fits(10.0, 7.0)  # at 14: 14 + 3 - 10 against the budget
+    cost.run(work, 1.0)
+    assert cost.seconds == 1.0  # the 3 s step has left the window of two
+    cost.run(work, 5.0)  # an outlier (a first call that compiled)
+    assert not cost.fits(20.0, 4.9) and cost.seconds == 5.0  # refused: the oldest (1 s) is forgotten
+    assert not cost.fits(20.0, 4.9) and cost.seconds == 0.0  # refused again: the outlier too
+    assert cost.fits(20.0, 4.9)  # so the next step runs and is timed again
+
+
+def test_newton_continuation_stops_before_a_jacobian_that_would_end_past_its_budget():
+    import numpy as np
+
+    from slip_core.numerics.budget import StepCost
+    from slip_core.numerics.newton import newton_continuation
+
+    t, calls = [0.0], []
+
+    def residual_jac(x, u):  # a 1 s Jacobian of a map with no root: Newton never converges
+        t[0] += 1.0
+        calls.append(t[0])
+        return np.array([1.0]), np.array([[0.0]])
+
+    u, *_, why = newton_continuation(residual_jac, np.zeros(1), np.zeros(1), np.ones(1), budget=2.5,
+                                     cost=StepCost(clock=lambda: t[0]))
+    assert u is None and why == "budget exhausted"
+    assert calls == [1.0, 2.0]  # a third would have ended at 3 s, past the 2.5 s budget

@@ -26,10 +26,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..artifacts.laws import BranchTable3D, DeadbeatLaw3D, load_branch_table_3d, load_law_3d
+from ..numerics.budget import StepCost
 from ..numerics.differences import FD_STEP, fd_points, fd_residual_jac
 from ..numerics.newton import NEWTON_TOL, newton_continuation
 from ..physics.gaits import ReferenceGait3D, fit_sprinter_gait
-from ..physics.maps import step_batch
+from ..physics.maps import rollout
 from .command import Command, Controller
 
 CRITERIA = {"trajectory": (0, 1, 2, 3, 4), "path": (1, 2, 3, 4), "compass": (1, 3, 4)}
@@ -167,12 +168,14 @@ class Deadbeat3D:
     Newton at each continuation step and ``polish_iterations`` the warm-started Newton; no touchdown
     angle comes closer than ``angle_margin`` (rad) to horizontal. A warm-started solve holds its Jacobian
     for as long as each residual is at most ``chord_rate`` of the one before (at most ``chord_iterations``
-    such steps, see :meth:`polish`).
+    such steps, see :meth:`polish`), updated by Broyden's secant after each one with ``secant_updates``.
+    Under a budget, no Jacobian or residual is started that would likely end past it: ``jacobian_cost`` and
+    ``residual_cost`` remember how long the last ones took.
     """
 
     def __init__(self, gait: ReferenceGait3D | None = None, lane_y: float = 0.0, *, tol: float = NEWTON_TOL,
                  newton_iterations: int = 8, polish_iterations: int = 8, angle_margin: float = 1e-3,
-                 chord_iterations: int = 12, chord_rate: float = CHORD_RATE) -> None:
+                 chord_iterations: int = 12, chord_rate: float = CHORD_RATE, secant_updates: bool = True) -> None:
         self.gait = gait or fit_sprinter_gait()
         self.params = self.gait.params
         self.u_star = np.array(self.gait.control())
@@ -182,7 +185,8 @@ class Deadbeat3D:
         self.scale = np.array([1.0, 1.0, self.gait.stiffness, self.gait.stiffness])  # rad, rad, k*, k*
         self.tol, self.newton_iterations, self.polish_iterations = tol, newton_iterations, polish_iterations
         self.angle_margin = angle_margin
-        self.chord_iterations, self.chord_rate = chord_iterations, chord_rate
+        self.chord_iterations, self.chord_rate, self.secant_updates = chord_iterations, chord_rate, secant_updates
+        self.jacobian_cost, self.residual_cost = StepCost(), StepCost()  # kept across solves (s)
 
     def reference(self, k: int) -> np.ndarray:
         """Return the reference apex after k steps (x advances by the step length each step)."""
@@ -191,17 +195,8 @@ class Deadbeat3D:
         return x
 
     def rollout(self, x0: np.ndarray, schedules: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Return (apexes (M, N, 5), ok (M,)) of M control schedules (M, N, 4) from apex x0."""
-        m, n, _ = schedules.shape
-        states = np.tile(np.asarray(x0, dtype=float), (m, 1))
-        out = np.full((m, n, 5), np.nan)
-        ok = np.ones(m, dtype=bool)
-        for k in range(n):
-            res = step_batch(states, schedules[:, k, :], self.params, parallel=False)
-            ok &= res.codes == 0
-            states = np.where(ok[:, None], res.apex, states)
-            out[:, k, :] = res.apex
-        return out, ok
+        """Return (apexes (M, N, 5), ok (M,)) of M control schedules (M, N, 4) from apex x0 (NaN after a failure)."""
+        return rollout(x0, schedules, self.params)
 
     def problem(self, synergy: str, criteria: str, step_index: int = 0) -> DeadbeatProblem:
         """Return the deadbeat problem of the synergy and criteria from reference step step_index."""
@@ -239,7 +234,8 @@ class Deadbeat3D:
             if start is not None:  # from a solved neighbour instead of the reference
                 ref_x, v0 = np.asarray(start[0], dtype=float), pb.free_of(start[1])
             v, it, st, res, why = newton_continuation(pb.residual_jac, ref_x, v0, x0, tol=self.tol,
-                                                      max_iter=self.newton_iterations, budget=budget)
+                                                      max_iter=self.newton_iterations, budget=budget,
+                                                      cost=self.jacobian_cost)
         if v is None:
             return Schedule.failed(why or "no correcting control", iterations=it, continuation_steps=st, residual=res,
                                    solve_time=time.perf_counter() - t0)
@@ -252,24 +248,25 @@ class Deadbeat3D:
         in time).
 
         Newton with the Jacobian held while it works (Shamanskii's chord method): a step whose residual is at
-        most ``chord_rate`` of the last one keeps the Jacobian, and costs one rollout instead of 2n + 1; after a
+        most ``chord_rate`` of the last one keeps the Jacobian, and costs one rollout instead of 2n + 1 (with
+        ``secant_updates``, the held Jacobian then takes Broyden's rank-one update through that step); after a
         slower one the Jacobian is computed afresh (where the step made the residual worse, at the point
         before it). ``jacobian`` (at a nearby solution) replaces the first one. At most ``polish_iterations``
-        Jacobians and ``chord_iterations`` chord steps.
+        Jacobians and ``chord_iterations`` chord steps; none that would likely end ``budget`` s after ``t0``.
         """
         it, res, jacs, chords = 0, math.nan, 0, 0
         given = None if jacobian is None else np.asarray(jacobian, dtype=float)
         while True:  # a Jacobian at v (the given one first), then steps with it held while they contract
-            if time.perf_counter() - t0 > budget:
+            if not (self.jacobian_cost if given is None else self.residual_cost).fits(t0, budget):
                 return None, it, res, "budget exhausted while polishing"
             it += 1
             if given is None:
                 if jacs >= self.polish_iterations:
                     return None, it, res, "warm-started Newton did not converge"
-                r, jac = pb.residual_jac(x0, v)
+                r, jac = self.jacobian_cost.run(pb.residual_jac, x0, v)
                 jacs, fresh = jacs + 1, True  # the next step is Newton's: its Jacobian is at the point it leaves
             else:
-                r, jac, given = pb.residual(x0, v), given, None
+                r, jac, given = self.residual_cost.run(pb.residual, x0, v), given, None
                 chords, fresh = chords + 1, False
             if r is None:
                 return None, it, res, "warm-started Newton left the map's domain"
@@ -280,10 +277,10 @@ class Deadbeat3D:
                 before, v = v, v + np.linalg.lstsq(jac, -r, rcond=None)[0]
                 if chords >= self.chord_iterations:
                     break  # no chord step left: a Jacobian at v
-                if time.perf_counter() - t0 > budget:
+                if not self.residual_cost.fits(t0, budget):
                     return None, it, res, "budget exhausted while polishing"
                 it += 1
-                r = pb.residual(x0, v)
+                r_before, r = r, self.residual_cost.run(pb.residual, x0, v)
                 chords += 1
                 if r is None and fresh:
                     return None, it, res, "warm-started Newton left the map's domain"
@@ -292,6 +289,9 @@ class Deadbeat3D:
                     if n > res and not fresh:  # before v where the held Jacobian's step left the map or made it worse
                         v = before
                     break
+                if self.secant_updates:  # Broyden: the held Jacobian made to fit the step just taken (no rollout)
+                    step = v - before
+                    jac = jac + np.outer((r - r_before) - jac @ step, step) / float(step @ step)
                 res, fresh = n, False
 
     def verified(self, pb: DeadbeatProblem, x0: np.ndarray, sch: np.ndarray, step_index: int, *, iterations: int,
@@ -466,7 +466,7 @@ class DeadbeatController3D(Controller):
         u, plan = self._from_plan(s, plan) if valid and plan is not None else (None, None)
         fallback, reason, path = False, "", "plan"
         if u is None:
-            u, path = self._from_law(s, plan, budget), "law"
+            u, path = self._from_law(s, plan, t0, budget), "law"
         if u is None:
             fallback, reason, path = True, "state outside the law's box: online Newton solve", "online"
             u = self._online(s, budget) if valid else None
@@ -496,8 +496,10 @@ class DeadbeatController3D(Controller):
             return plan.control, plan
         return None, (plan if gap < self.plan_guess_radius else None)
 
-    def _from_law(self, s: np.ndarray, plan: Plan | None, budget: float) -> np.ndarray | None:
-        """Return the law's control in its box, polished to exact deadbeat when the budget allows (None outside)."""
+    def _from_law(self, s: np.ndarray, plan: Plan | None, t0: float, budget: float) -> np.ndarray | None:
+        """Return the law's control in its box, polished to exact deadbeat when the budget allows (None outside).
+
+        Each guess's polish gets ``polish_share`` of the budget, and never more than is left of it (s from t0)."""
         table = self.law.schedule(s, self.lane_y)
         if table is None:
             return None
@@ -508,7 +510,8 @@ class DeadbeatController3D(Controller):
             x = s.copy()
             x[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
             for g in guesses:
-                sch = self.db.solve(x, self.synergy, "path", guess=g, budget=self.polish_share * budget)
+                left = budget - (time.perf_counter() - t0)
+                sch = self.db.solve(x, self.synergy, "path", guess=g, budget=min(self.polish_share * budget, left))
                 if sch.ok:
                     return self._keep(sch)
         return u

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..numerics.budget import StepCost
 from ..physics.maps import CONTROL_NAMES, RowThreads, step_batch
 from ..physics.params import RegulatorWeights
 from .command import Command, Controller, as_fallback
@@ -113,19 +114,17 @@ def _brent(evaluate, reg: Regulator, bracket: np.ndarray, xatol: float, start: S
 
     Brent takes one candidate at a time where a zoom stage takes a grid: 6-8 evaluations to the zoom's
     resolution instead of its 3 x 16 (docs/bench: ``nlqr-exact_search_ab``). It stops before an evaluation
-    that would likely overrun the budget (as long as the last one took), keeping the best so far.
+    that would likely overrun the budget (as long as the longest recent one took), keeping the best so far.
     """
     from scipy.optimize import minimize_scalar
 
-    best, last = [start], [0.0]
+    best, evaluation = [start], StepCost()
 
     def cost(u: float) -> float:
-        now = time.perf_counter()
-        if now - t0 + last[0] > budget:
+        if not evaluation.fits(t0, budget):
             raise _BudgetSpent
         grid = np.array([[u]])
-        x_next, j = _costs(evaluate, reg, grid)
-        last[0] = time.perf_counter() - now
+        x_next, j = evaluation.run(_costs, evaluate, reg, grid)
         if j[0] < best[0].cost:
             best[0] = SearchResult(grid[0], x_next[0].copy(), float(j[0]), 0, 0)
         return float(min(j[0], BRENT_FAILED_COST))

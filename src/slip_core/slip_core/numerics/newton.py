@@ -14,6 +14,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .budget import StepCost
+
 #: Residual 2-norm at which a Newton solve has converged.
 NEWTON_TOL = 1e-10
 
@@ -27,27 +29,31 @@ def newton_continuation(
     max_iter: int = 8,
     min_increment: float = 1e-3,
     budget: float = math.inf,
+    cost: StepCost | None = None,
 ) -> tuple[np.ndarray | None, int, int, float, str]:
     """Return (u, newton iterations, continuation steps, residual, reason) solving r(x_target, u) = 0.
 
     ``residual_jac(x, u)`` returns (r, dr/du) or (None, None) where the map fails.  Continuation
     runs along x_ref -> x_target; the Newton step is the least-squares (minimum-norm) solution.
+    No ``residual_jac`` call starts that would likely end past ``budget`` (s): as long as the longest
+    recent one in ``cost`` (the caller's, kept across solves; else this solve's own) took.
     """
-    t0 = time.perf_counter()
+    cost = cost if cost is not None else StepCost(clock=time.perf_counter)
+    t0 = cost.clock()
     lam, inc = 0.0, 1.0
     u = np.asarray(u_ref, dtype=float).copy()
     iters = steps = 0
     res = math.nan
     while lam < 1.0:
-        if time.perf_counter() - t0 > budget:
-            return None, iters, steps, res, "budget exhausted"
         target = min(1.0, lam + inc)
         x = x_ref + target * (x_target - x_ref)
         v = u.copy()
         ok = False
         used = 0
         for _ in range(max_iter):
-            r, jac = residual_jac(x, v)
+            if not cost.fits(t0, budget):
+                return None, iters, steps, res, "budget exhausted"
+            r, jac = cost.run(residual_jac, x, v)
             iters += 1
             used += 1
             if r is None:

@@ -268,3 +268,37 @@ def step_serial(states, controls, m, l0, g, c, min_apex, collapse, out, codes):
             controls[i, 0], controls[i, 1], controls[i, 2], controls[i, 3],
             m, l0, g, c, min_apex, collapse, out[i], rec,
         )
+
+
+@njit(cache=True, nogil=True)
+def rollout_serial(x0, schedules, m, l0, g, c, min_apex, collapse, max_speed, max_height, apexes, ok):
+    """Run each control schedule (M, N, 4) for N steps from apex x0 in one thread: apexes (M, N, 5), ok (M,).
+
+    Each step is ``step_kernel`` with ``step_batch``'s admission rules (a state beyond ``max_speed`` or
+    ``max_height``, or a control with |theta| >= pi/2 or a stiffness <= 0, fails as NON_FINITE); a schedule
+    stops at its first failed step, and the apexes from there on are NaN.
+    """
+    n_rows, n_steps = schedules.shape[0], schedules.shape[1]
+    out = np.empty(N_OUT)
+    rec = np.empty((0, 7))
+    half_pi = 0.5 * math.pi
+    for i in range(n_rows):
+        s0, s1, s2, s3, s4 = x0[0], x0[1], x0[2], x0[3], x0[4]
+        good = True
+        for k in range(n_steps):
+            if good:
+                th, ph, kc, kd = schedules[i, k, 0], schedules[i, k, 1], schedules[i, k, 2], schedules[i, k, 3]
+                if abs(s1) > max_speed or abs(s3) > max_speed or s4 > max_height:
+                    good = False
+                elif not (abs(th) < half_pi and kc > 0.0 and kd > 0.0):
+                    good = False
+                else:
+                    good = step_kernel(s0, s1, s2, s3, s4, th, ph, kc, kd, m, l0, g, c, min_apex, collapse,
+                                       out, rec) == _NONE
+            if good:
+                s0, s1, s2, s3, s4 = out[OUT_X], out[OUT_VX], out[OUT_Y], out[OUT_VY], out[OUT_Z]
+                apexes[i, k, 0], apexes[i, k, 1], apexes[i, k, 2], apexes[i, k, 3], apexes[i, k, 4] = s0, s1, s2, s3, s4
+            else:
+                for j in range(5):
+                    apexes[i, k, j] = math.nan
+        ok[i] = good

@@ -253,6 +253,25 @@ def step_batch(states, controls, params: SlipParams, parallel: bool | None = Non
     return BatchResult(codes=codes, apex=out[:, 0:5], times=times)
 
 
+def rollout(x0, schedules, params: SlipParams) -> tuple[np.ndarray, np.ndarray]:
+    """Return (apexes (M, N, 5), ok (M,)) of M control schedules (M, N, 4) run for N steps from apex x0.
+
+    The steps and their admission are ``step_batch``'s (the same bits for every schedule that succeeds),
+    in one compiled loop: no Python between the steps, so a short schedule costs its physics (~50 us a
+    step) instead of ~0.15 ms of wrapping per step. The apexes of a schedule after its first failed step are NaN.
+    """
+    x = np.ascontiguousarray(x0, dtype=float).ravel()
+    sch = np.ascontiguousarray(schedules, dtype=float)
+    if x.shape != (5,) or sch.ndim != 3 or sch.shape[2] != 4:
+        raise ValueError(f"rollout takes an apex (5,) and schedules (M, N, 4), got {x.shape} and {sch.shape}")
+    apexes = np.empty((sch.shape[0], sch.shape[1], 5))
+    ok = np.empty(sch.shape[0], dtype=np.bool_)
+    dyn.rollout_serial(x, sch, params.mass, params.leg_length, params.gravity, params.damping,
+                       params.min_apex_height_ratio * params.leg_length, params.collapse_ratio, MAX_APEX_SPEED,
+                       MAX_APEX_HEIGHT_RATIO * params.leg_length, apexes, ok)
+    return apexes, ok
+
+
 @dataclass(frozen=True)
 class Trajectory:
     """Full body trajectory of one step: time (s), position and velocity (m, m/s), phase labels."""

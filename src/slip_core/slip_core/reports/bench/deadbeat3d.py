@@ -54,12 +54,13 @@ def bench_deadbeat3d(repeat: int = 300) -> dict:
 
 
 def chord_ab(law, states: list[np.ndarray]) -> dict:
-    """Return the law's Newton polish timed (ms) with the Jacobian held while it works (the default), held
-    while each step halves the residual (session 10's rate) and plain Newton (a Jacobian every iteration),
-    alternated state by state in this process, and the ratios."""
+    """Return the law's Newton polish timed (ms) with the Jacobian held while it works and Broyden-updated after
+    each step (the default), held without the update, held while each step halves the residual (session 10's
+    rate) and plain Newton (a Jacobian every iteration), alternated state by state in this process, and the ratios."""
     from ...control.deadbeat3d import Deadbeat3D
 
-    solvers = {"chord": Deadbeat3D(), "chord, rate 1/2": Deadbeat3D(chord_rate=0.5),
+    solvers = {"chord + secant": Deadbeat3D(), "chord": Deadbeat3D(secant_updates=False),
+               "chord, rate 1/2": Deadbeat3D(chord_rate=0.5, secant_updates=False),
                "newton": Deadbeat3D(chord_iterations=0)}
     times: dict[str, list[float]] = {k: [] for k in solvers}
     solved = dict.fromkeys(solvers, 0)
@@ -71,6 +72,8 @@ def chord_ab(law, states: list[np.ndarray]) -> dict:
             times[name].append(time.perf_counter() - t0)
     out = {k: {**summary(np.array(t), 1e3, "ms"), "solved": solved[k]} for k, t in times.items()}
     out["newton_over_chord_p50"] = out["newton"]["p50"] / out["chord"]["p50"]
+    out["chord_over_chord_secant_p50"] = out["chord"]["p50"] / out["chord + secant"]["p50"]
+    out["chord_over_chord_secant_p90"] = out["chord"]["p90"] / out["chord + secant"]["p90"]
     out["rate_half_over_chord_p90"] = out["chord, rate 1/2"]["p90"] / out["chord"]["p90"]
     return out
 
