@@ -1,6 +1,8 @@
 """The run-time rules without ROS, on a fake clock: the simulator's step loop and the controller's solve runner."""
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -579,6 +581,30 @@ def test_real_time_settings_reach_every_thread_or_are_refused_in_one_line():
         with pytest.raises(RealtimeRefused) as e:
             apply_realtime(settings)
         assert e.value.strerror.startswith(why) and "\n" not in e.value.strerror
+
+
+def test_the_recorder_can_run_every_thread_under_sched_idle_even_one_that_has_ended():
+    from slip_core.runtime.realtime import OsCalls, run_in_background
+
+    seen = []
+
+    def set_idle(tid: int) -> None:
+        if tid == 12:
+            raise ProcessLookupError(tid)  # the thread ended since it was listed
+        seen.append(tid)
+
+    assert run_in_background(OsCalls(threads=lambda: [11, 12, 13], set_idle=set_idle)) == "SCHED_IDLE"
+    assert seen == [11, 13]
+
+
+def test_sched_idle_reaches_every_thread_and_one_started_later():
+    """The real call, in a child process (the test's own would stay at SCHED_IDLE)."""
+    code = ("import os, threading; from slip_core.runtime.realtime import run_in_background; run_in_background(); "
+            "out = []; t = threading.Thread(target=lambda: out.append(os.sched_getscheduler(0))); t.start(); t.join(); "
+            "print(os.sched_getscheduler(0) == os.SCHED_IDLE, out[0] == os.SCHED_IDLE)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["True", "True"]
 
 
 def test_histogram_percentiles_are_hdrhistograms_own_from_one_pass():

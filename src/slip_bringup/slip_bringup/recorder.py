@@ -30,6 +30,7 @@ from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import BagWriter
 from slip_core.runtime import topics
 from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, stopped_by_shutdown
+from slip_core.runtime.realtime import run_in_background
 from slip_core.runtime.spin import PollBackoff
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
@@ -60,6 +61,9 @@ PARAMETERS = [
         description="lower this process's CPU priority by this much (os.nice): the control loop "
                     "comes first when the cores are busy",
         integer_range=[IntegerRange(from_value=0, to_value=19, step=1)])),
+    ("sched_idle", False, ParameterDescriptor(
+        description="run every thread of the recorder under SCHED_IDLE: only on a core the nodes leave free, and "
+                    "never preempting them on waking (nice alone does not promise that)")),
     ("flush_period", 0.5, ParameterDescriptor(
         description="flush the open chunk this often, s (bounds what a crash loses)",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
@@ -195,6 +199,8 @@ def main(args: list[str] | None = None) -> int:
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     os.nice(int(node.get_parameter("nice").value))
+    if node.get_parameter("sched_idle").value:
+        node.get_logger().info(f"scheduling: {run_in_background()}")
     freeze_heap()
     try:
         ex.spin()

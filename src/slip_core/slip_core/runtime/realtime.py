@@ -51,6 +51,7 @@ class OsCalls:
     set_affinity: Callable[[int, set[int]], None] = lambda tid, cpus: os.sched_setaffinity(tid, cpus)
     available_cpus: Callable[[], set[int]] = lambda: set(range(os.cpu_count() or 1))
     lock_memory: Callable[[], None] = lambda: _mlockall(MCL_CURRENT | MCL_FUTURE)
+    set_idle: Callable[[int], None] = lambda tid: os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
 
 
 def _each_thread(call, tid: int, value) -> None:
@@ -104,3 +105,16 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
                                   "CAP_SYS_NICE or an rtprio limit: ulimit -r, or /etc/security/limits.conf)") from None
         done.append(f"SCHED_FIFO {s.priority}")
     return done
+
+
+def run_in_background(calls: OsCalls | None = None) -> str:
+    """Put every thread of this process under SCHED_IDLE (threads started later inherit it); return the phrase.
+
+    A SCHED_IDLE thread runs only on a core that no normal or real-time thread wants, and never preempts one
+    when it wakes, which ``nice`` alone does not promise (a niced thread that slept still preempts on waking).
+    Lowering a policy needs no privilege.
+    """
+    calls = calls or OsCalls()
+    for tid in calls.threads():
+        _each_thread(lambda t, _: calls.set_idle(t), tid, None)
+    return "SCHED_IDLE"

@@ -51,7 +51,8 @@ ENGINE = {"plant.engine": "mujoco"}
 #: vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording, and the
 #: recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both nodes,
 #: each setting alone (SCHED_FIFO, mlockall, one CPU per node). Then nlqr-nn expecting the apex one period
-#: after the last instead of when the simulator announces it; the simulator's command window (at the
+#: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder under
+#: SCHED_IDLE (default: nice 10); the simulator's command window (at the
 #: earliest recent answer, the default, vs at the apex) and the exact search on two threads (the default) vs
 #: one, with nlqr-exact. The last two step the MuJoCo plant in the simulator (its cost per hop; with
 #: $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
@@ -73,6 +74,8 @@ ROS_RUNS = (
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-nn/period-estimate/record", "nlqr-nn", "2d", {"spin": "busy_poll", "announced_apex": False}),
     RosRun("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}),
+    RosRun("deadbeat/recorder-idle/record", "deadbeat", "2d", {"spin": "busy_poll"},
+           recorder_params={"sched_idle": True}),
     RosRun("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-exact/window-at-apex/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "apex"}),
