@@ -1,10 +1,10 @@
 """A solve's time budget: start a solver step only where it is likely to end inside the budget.
 
 A solver that checks its clock only before each step overruns its budget by up to one step; in the 3D
-deadbeat polish a step is a Jacobian (nine two-step rollouts, 2-6 ms on two shared cores) against a budget
-of ~7 ms. :class:`StepCost` remembers how long the last few steps of one kind took, so the solver can stop
-before a step that would end past the budget and answer with what it has. It is a memory of the machine's
-speed, not solver state: under an infinite budget it changes no answer.
+deadbeat polish a step is a Jacobian (nine two-step rollouts: 1.5 ms in-process, 3-6 ms on two shared
+cores) against a budget of ~7 ms. :class:`StepCost` remembers how long the last few steps of one kind
+took, so the solver can stop before a step that would end past the budget and answer with what it has.
+It is a memory of the machine's speed, not solver state: under an infinite budget it changes no answer.
 """
 
 from __future__ import annotations

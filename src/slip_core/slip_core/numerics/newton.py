@@ -9,7 +9,6 @@ systems are both handled.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 
 import numpy as np
@@ -38,7 +37,7 @@ def newton_continuation(
     No ``residual_jac`` call starts that would likely end past ``budget`` (s): as long as the longest
     recent one in ``cost`` (the caller's, kept across solves; else this solve's own) took.
     """
-    cost = cost if cost is not None else StepCost(clock=time.perf_counter)
+    cost = cost if cost is not None else StepCost()
     t0 = cost.clock()
     lam, inc = 0.0, 1.0
     u = np.asarray(u_ref, dtype=float).copy()
