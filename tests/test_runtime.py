@@ -674,8 +674,6 @@ def test_a_solver_step_starts_only_where_the_longest_recent_one_would_still_end_
 
 
 def test_newton_continuation_stops_before_a_jacobian_that_would_end_past_its_budget():
-    import numpy as np
-
     from slip_core.numerics.budget import StepCost
     from slip_core.numerics.newton import newton_continuation
 
