@@ -131,6 +131,13 @@ def _result(code: int, out: np.ndarray) -> StepResult:
 _NO_REC = np.empty((0, 7))
 
 
+def _kernel_args(params: SlipParams) -> tuple[float, float, float, float, float, float]:
+    """Return the kernels' physics arguments: mass (kg), leg length (m), gravity (m/s^2), damping (N s/m), the
+    lowest admissible apex (m) and the leg's collapse ratio."""
+    return (params.mass, params.leg_length, params.gravity, params.damping,
+            params.min_apex_height_ratio * params.leg_length, params.collapse_ratio)
+
+
 def step(state, control, params: SlipParams) -> StepResult:
     """Return the outcome of one exact apex-to-apex step; raises ValueError for bad input.
 
@@ -142,9 +149,7 @@ def step(state, control, params: SlipParams) -> StepResult:
     validate_inputs(s, c, params)
     out = np.empty(dyn.N_OUT)
     code = dyn.step_kernel(
-        s[0], s[1], s[2], s[3], s[4], c[0], c[1], c[2], c[3],
-        params.mass, params.leg_length, params.gravity, params.damping,
-        params.min_apex_height_ratio * params.leg_length, params.collapse_ratio, out, _NO_REC,
+        s[0], s[1], s[2], s[3], s[4], c[0], c[1], c[2], c[3], *_kernel_args(params), out, _NO_REC,
     )
     return _result(code, out)
 
@@ -239,8 +244,7 @@ def step_batch(states, controls, params: SlipParams, parallel: bool | None = Non
     n = s.shape[0]
     out = np.empty((n, dyn.N_OUT))
     codes = np.empty(n, dtype=np.int64)
-    args = (params.mass, params.leg_length, params.gravity, params.damping,
-            params.min_apex_height_ratio * params.leg_length, params.collapse_ratio)
+    args = _kernel_args(params)
     if threads is not None:
         threads.map_rows(lambda r: dyn.step_serial(s[r], c[r], *args, out[r], codes[r]), n)
     else:
@@ -258,7 +262,8 @@ def rollout(x0, schedules, params: SlipParams) -> tuple[np.ndarray, np.ndarray]:
 
     The steps and their admission are ``step_batch``'s (the same bits for every schedule that succeeds),
     in one compiled loop: no Python between the steps, so a short schedule costs its physics (~50 us a
-    step) instead of ~0.15 ms of wrapping per step. The apexes of a schedule after its first failed step are NaN.
+    step) instead of the ~0.25 ms a step of calling ``step_batch`` once per step. The apexes of a schedule
+    after its first failed step are NaN.
     """
     x = np.ascontiguousarray(x0, dtype=float).ravel()
     sch = np.ascontiguousarray(schedules, dtype=float)
@@ -266,9 +271,8 @@ def rollout(x0, schedules, params: SlipParams) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"rollout takes an apex (5,) and schedules (M, N, 4), got {x.shape} and {sch.shape}")
     apexes = np.empty((sch.shape[0], sch.shape[1], 5))
     ok = np.empty(sch.shape[0], dtype=np.bool_)
-    dyn.rollout_serial(x, sch, params.mass, params.leg_length, params.gravity, params.damping,
-                       params.min_apex_height_ratio * params.leg_length, params.collapse_ratio, MAX_APEX_SPEED,
-                       MAX_APEX_HEIGHT_RATIO * params.leg_length, apexes, ok)
+    dyn.rollout_serial(x, sch, *_kernel_args(params), MAX_APEX_SPEED, MAX_APEX_HEIGHT_RATIO * params.leg_length,
+                       apexes, ok)
     return apexes, ok
 
 
