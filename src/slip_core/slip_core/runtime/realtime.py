@@ -54,9 +54,10 @@ class OsCalls:
     set_idle: Callable[[int], None] = lambda tid: os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
 
 
-def _each_thread(call, tid: int, value) -> None:
+def _each_thread(call: Callable[[int], None], tid: int) -> None:
+    """Apply call to thread tid; a thread that ended since it was listed is skipped."""
     try:
-        call(tid, value)
+        call(tid)
     except ProcessLookupError:
         pass  # the thread ended since it was listed
 
@@ -86,7 +87,7 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
             raise RealtimeRefused(errno.EINVAL, f"cpu_affinity={s.cpus!r}: this machine has CPUs "
                                                 f"{sorted(s.calls.available_cpus())}, not {sorted(missing)}")
         for tid in s.calls.threads():
-            _each_thread(s.calls.set_affinity, tid, cpus)
+            _each_thread(lambda t: s.calls.set_affinity(t, cpus), tid)
         done.append(f"CPUs {sorted(cpus)}")
     if s.lock_memory:
         try:
@@ -99,7 +100,7 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
     if s.priority:
         try:
             for tid in s.calls.threads():
-                _each_thread(s.calls.set_fifo, tid, s.priority)
+                _each_thread(lambda t: s.calls.set_fifo(t, s.priority), tid)
         except PermissionError:
             raise RealtimeRefused(errno.EPERM, f"sched_priority={s.priority}: the OS refuses SCHED_FIFO (needs "
                                   "CAP_SYS_NICE or an rtprio limit: ulimit -r, or /etc/security/limits.conf)") from None
@@ -116,5 +117,5 @@ def run_in_background(calls: OsCalls | None = None) -> str:
     """
     calls = calls or OsCalls()
     for tid in calls.threads():
-        _each_thread(lambda t, _: calls.set_idle(t), tid, None)
+        _each_thread(calls.set_idle, tid)
     return "SCHED_IDLE"
