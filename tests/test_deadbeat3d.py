@@ -172,7 +172,8 @@ def test_the_polish_starts_no_jacobian_that_would_end_past_its_budget():
 
 def test_predicted_apex_takes_the_plan_and_low_apexes_skip_the_continuation(models_dir):
     """An apex the last exact schedule predicted is answered by its next control, with no Newton; under a
-    real-time budget an apex below the law's box (no two-step law there) never gets the 40-60 ms continuation."""
+    real-time budget an apex below the law's box (no two-step law there) never gets the 40-60 ms continuation, and
+    under the node's 14 ms not the warm-started Newton either (it converged for none of the pushes measured)."""
     from slip_core.control.deadbeat3d import DeadbeatController3D
     from slip_core.control.factory import make_controller
     from slip_core.physics.maps import step
@@ -205,7 +206,11 @@ def test_predicted_apex_takes_the_plan_and_low_apexes_skip_the_continuation(mode
     ctl.reset()
     ctl.db.calls = []
     c = ctl.solve(low, 0.0145)
-    assert ctl.db.calls == [True] and c.fallback and "NLQR" in c.reason  # warm-started Newton only, then NLQR
+    assert ctl.db.calls == [] and c.fallback and "NLQR" in c.reason  # the node's budget: all of it to the NLQR
+    ctl.reset()
+    ctl.db.calls = []
+    c = ctl.solve(low, 0.05)
+    assert ctl.db.calls == [True] and c.fallback  # from outside_min_budget: Newton warm-started at the box's edge
     ctl.reset()
     ctl.db.calls = []
     ctl.solve(low, math.inf)

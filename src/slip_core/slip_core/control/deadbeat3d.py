@@ -392,7 +392,9 @@ class DeadbeatController3D(Controller):
 
     Tuning, with units: ``polish_min_budget`` (s) is the least budget for polishing the law's answer;
     ``polish_share`` and ``continuation_share`` the shares of the budget a polish or a continuation may
-    take; ``outside_share`` the share of a warm-started Newton outside the box (the NLQR gets the rest);
+    take; ``outside_share`` the share of a warm-started Newton outside the box (the NLQR gets the rest), tried
+    only from a budget of ``outside_min_budget`` (s; under the node's 14 ms it converged for none of the pushes
+    measured, docs/reproduction.md, so there the NLQR gets the whole budget);
     ``continuation_min_budget`` (s) the budget from which an apex outside the box gets the continuation
     from the reference. An apex within ``plan_match`` (2-norm over vx, y, vy, z; m, m/s) of the plan's
     is the one it predicted, so its control is exact; one within ``plan_guess_radius`` starts Newton
@@ -409,6 +411,7 @@ class DeadbeatController3D(Controller):
     def __init__(self, law: DeadbeatLaw3D, db: Deadbeat3D, synergy: str = "E1s", nlqr: Controller | None = None, *,
                  polish: bool = True, polish_min_budget: float = 0.010, polish_share: float = 0.5,
                  continuation_min_budget: float = 0.100, continuation_share: float = 0.5, outside_share: float = 0.2,
+                 outside_min_budget: float = 0.030,
                  plan_match: float = 1e-9, plan_guess_radius: float = 1e-3, branches: BranchTable3D | None = None,
                  branch_share: float = 0.3, branch_radius: float = 0.25) -> None:
         self.law, self.db, self.synergy = law, db, synergy
@@ -426,7 +429,7 @@ class DeadbeatController3D(Controller):
         self.polish = polish  # refine the law's answer by Newton (exact deadbeat) when the budget allows
         self.polish_min_budget, self.polish_share = polish_min_budget, polish_share
         self.continuation_min_budget, self.continuation_share = continuation_min_budget, continuation_share
-        self.outside_share = outside_share
+        self.outside_share, self.outside_min_budget = outside_share, outside_min_budget
         self.plan_match, self.plan_guess_radius = plan_match, plan_guess_radius
         self._plan: Plan | None = None
 
@@ -522,9 +525,11 @@ class DeadbeatController3D(Controller):
         x0[0] = self.db.x_star[0]  # path criteria: the in-line position does not matter
         if budget >= self.continuation_min_budget:
             sch = self.db.solve(x0, self.synergy, "path", budget=self.continuation_share * budget)
-        else:
+        elif budget >= self.outside_min_budget:
             guess = self.law.schedule(x0, self.lane_y, clamp=True).ravel()
             sch = self.db.solve(x0, self.synergy, "path", guess=guess, budget=self.outside_share * budget)
+        else:
+            return None  # too little time for Newton from the box's edge to converge: the NLQR gets all of it
         return self._keep(sch) if sch.ok else None
 
     def _from_branches(self, s: np.ndarray, t0: float, budget: float) -> tuple[np.ndarray | None, int]:

@@ -9,8 +9,9 @@ and never raises for a bad state (see :class:`~slip_core.control.command.Control
   Fallback: ``dlqr``.
 - ``deadbeat``: the offline law of :mod:`slip_core.control.deadbeat2d` read by interpolation;
   outside the law's domain ``nlqr-nn-kd``, checked by one exact step, else ``nlqr-exact``.
-- 3D model: ``deadbeat`` (law, online Newton, then ``nlqr-nn-3d``); ``deadbeat-branches`` (the same, and
-  before the NLQR the law's other branches from their stored solutions); ``nlqr-p2-3d``, ``nlqr-nn-3d``
+- 3D model: ``deadbeat`` (law, online Newton, then ``nlqr-nn-3d`` on a coarser first grid);
+  ``deadbeat-branches`` (the same, and before the NLQR the law's other branches from their stored
+  solutions); ``nlqr-p2-3d``, ``nlqr-nn-3d``
   (fallback: the reference gait's control).
 
 Loading a controller imports only the run-time layers: no scikit-learn, tqdm, matplotlib or trainer.
@@ -31,6 +32,7 @@ from .lqr import InfiniteHorizonLQR, OneStepLQR
 from .nlqr import (
     EXACT_SEARCH,
     EXACT_SEARCH_2U,
+    FALLBACK_SEARCH_4U,
     NLQR,
     SURROGATE_SEARCH,
     SURROGATE_SEARCH_2U,
@@ -123,8 +125,9 @@ def _make_3d(name: str, models_dir: str) -> Controller:
     if name in ("deadbeat", "deadbeat-branches"):
         from .deadbeat3d import DeadbeatController3D
 
-        return DeadbeatController3D.from_dir(models_dir, nlqr=_make_3d("nlqr-nn-3d", models_dir),
-                                             branches=name == "deadbeat-branches")
+        nlqr = SprinterNLQR(load_model("nn-3d", models_dir, SPRINTER_3D), "nlqr-nn-3d", fit_sprinter_gait(),
+                            search=FALLBACK_SEARCH_4U)
+        return DeadbeatController3D.from_dir(models_dir, nlqr=nlqr, branches=name == "deadbeat-branches")
     if name in ("nlqr-p2-3d", "nlqr-nn-3d"):
         return SprinterNLQR(load_model(name[len("nlqr-"):], models_dir, SPRINTER_3D), name, fit_sprinter_gait())
     raise ValueError(f"the 3D model runs {', '.join(CONTROLLER_NAMES_3D)}, not {name!r}")

@@ -326,6 +326,10 @@ EXACT_SEARCH_2U = ZoomSearch(points=((160, 9), (16, 8), (16, 8), (16, 8)))
 Q_3D = (1.0, 100.0, 1.0, 100.0)
 #: Four controls: 8^4 candidates, then 3 x 5^4.
 SURROGATE_SEARCH_4U = ZoomSearch(points=(8, 5, 5, 5))
+#: The 3D deadbeat's NLQR, for the apexes no two-step law corrects: 5^4 candidates, then 3 x 5^4. Over 150
+#: pushes (vx 0.1 m/s, vy 0.15 m/s, y 2 cm, z 5 mm) and 10 steps each it left the gait's cost, falls and final
+#: error as 8^4 did, in 3.8 instead of 7.8 ms (docs/reproduction.md, session 14); the NLQR on its own keeps 8^4.
+FALLBACK_SEARCH_4U = ZoomSearch(points=(5, 5, 5, 5))
 
 
 class SprinterNLQR(NLQR):
@@ -333,14 +337,14 @@ class SprinterNLQR(NLQR):
 
     lane_changes = True
 
-    def __init__(self, model, name: str, gait) -> None:
+    def __init__(self, model, name: str, gait, search: ZoomSearch = SURROGATE_SEARCH_4U) -> None:
         dom = model.domain
         bounds = np.array([dom[3], dom[4], dom[5], dom[6]])  # the controls' training box
         reg = Regulator(gait.params, np.array([gait.apex_speed, 0.0, 0.0, gait.apex_height]), CONTROL_NAMES,
                         np.array(gait.control()), bounds, RegulatorWeights(state=Q_3D, control=(0.1,)))
         self.lane = [0.0]  # lateral position (m) the step regulates y to
         super().__init__(reg, name, surrogate_predictor_3d(model, self.lane),
-                         lambda s: model.in_domain(s[[1, 3, 4]], margin=0.05), SURROGATE_SEARCH_4U,
+                         lambda s: model.in_domain(s[[1, 3, 4]], margin=0.05), search,
                          fallback=ConstantControl(gait.control(), reg.x0), state_size=5, model=model)
 
     def set_lane(self, y: float) -> None:
