@@ -366,7 +366,8 @@ def apply_first_step_policy(db: Deadbeat3D, x0: np.ndarray, n_iter: int, synergy
 
 #: The budget split of the controller with the other branches (``deadbeat-branches``), measured over the pushes
 #: of ``slip deadbeat-pushes`` under the node's 14 ms (``slip bench --only deadbeat3d``): outside the law's box the
-#: local warm start gets 10 % (it converged for none of them in real time at 20 %), each other branch up to 70 %.
+#: local warm start gets 10 % (it converged for none of them in real time at 20 %; since session 14 it runs only
+#: from ``outside_min_budget``, so under 14 ms it is skipped), each other branch up to 70 %.
 BRANCHES_TUNING = {"outside_share": 0.1, "branch_share": 0.7}
 
 
