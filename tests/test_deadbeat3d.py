@@ -316,6 +316,27 @@ def test_3d_nlqr_on_a_surrogate_stabilises_a_lateral_push(models_dir, name):
     assert abs(x[2]) < 0.01 and abs(x[3]) < 0.02 and abs(x[1] - 8.2215) < 0.02
 
 
+def test_a_push_below_the_laws_box_is_corrected_exactly_by_the_nlqr_step_then_the_law(models_dir):
+    """Below the law's box the NLQR (on its 5^4 first grid) takes the first step, and its apex is one the law
+    corrects exactly in two more (a budget short of outside_min_budget, ample for the NLQR on any machine)."""
+    from slip_core.control.factory import make_controller
+    from slip_core.physics.params import SPRINTER_3D
+
+    ctl = make_controller("deadbeat", models_dir, SPRINTER_3D, model="3d")
+    x = ctl.db.x_star.copy()
+    x[[1, 4]] += (0.04, -0.007)  # 7 mm low: below the box's -3 mm
+    paths = []
+    for _ in range(3):
+        c = ctl.solve(x, 0.9 * ctl.outside_min_budget)
+        paths.append(ctl.last_path)
+        apex, ok = ctl.db.rollout(x, np.asarray(c.control(), dtype=float).reshape(1, 1, 4))
+        assert ok[0], paths
+        x = apex[0, 0]
+    assert paths[0] == "nlqr" and paths[1] in ("law", "plan"), paths
+    # exact deadbeat: the Newton tolerance (1e-10) on the residual, and one more exact step of the plan
+    assert np.linalg.norm((x - ctl.db.x_star)[1:]) < 1e-8, paths
+
+
 def test_3d_deadbeat_outside_its_domain_falls_back_to_the_surrogate_nlqr(models_dir):
     from slip_core.control.factory import make_controller
     from slip_core.physics.params import SPRINTER_3D

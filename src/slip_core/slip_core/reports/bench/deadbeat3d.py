@@ -1,8 +1,10 @@
-"""Section deadbeat3d: the 3D law read, the run-time controller, the full Newton continuation, and each path of
-the controller with the law's other branches over the seeded pushes of ``slip deadbeat-pushes``."""
+"""Section deadbeat3d: the 3D law read, the run-time controller, the full Newton continuation, each path of
+the controller with the law's other branches over the seeded pushes of ``slip deadbeat-pushes``, and the
+controller outside the law's box against its previous settings, with their cost to the gait."""
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -50,6 +52,67 @@ def bench_deadbeat3d(repeat: int = 300) -> dict:
     out["targets_p99_ms"] = {"law_read": 0.2, "full_newton_continuation": 50.0}
     out["law_polish_chord_ab"] = chord_ab(ctl.law, states[:120])
     out["branch_paths"] = bench_branch_paths(models)
+    out["outside_the_box_ab"] = outside_the_box_ab(models)
+    return out
+
+
+#: Pushes of the ros bench's size (sigma of vx in m/s, of z in m) for the outside-the-box A/B, and its seed.
+ROS_PUSH_SIGMA, ROS_PUSH_SEED = (0.05, 0.005), 7
+#: Q of the gait cost: the 3D NLQR's weights on (vx, y, vy, z).
+GAIT_COST_WEIGHTS = np.array([1.0, 100.0, 1.0, 100.0])
+
+
+def outside_the_box_ab(models: str, pushes: int = 200, steps: int = 8, budget: float = BUDGET_3D) -> dict:
+    """Return the 3D deadbeat's solve times (ms) per path and its cost to the gait, for the default (the NLQR's
+    5^4 first grid, no warm Newton under 14 ms) against the NLQR's 8^4 and the warm Newton, alternated push by push.
+
+    Each push (the ros bench's size) is followed for ``steps`` closed-loop steps on the exact map, every solve
+    with ``budget`` s; the gait cost is the sum over them of the Q-weighted squared apex error (vx, y, vy, z)."""
+    from ...control.deadbeat3d import Deadbeat3D
+    from ...control.factory import make_controller
+    from ...control.nlqr import SURROGATE_SEARCH_4U
+    from ...physics.params import SPRINTER_3D
+
+    db = Deadbeat3D()
+    rng = np.random.default_rng(ROS_PUSH_SEED)
+    x0s = np.tile(db.x_star, (pushes, 1))
+    x0s[:, 1] += rng.normal(0.0, ROS_PUSH_SIGMA[0], pushes)
+    x0s[:, 4] += rng.normal(0.0, ROS_PUSH_SIGMA[1], pushes)
+    variants = {"default": make_controller("deadbeat", models, SPRINTER_3D, model="3d")}
+    variants["NLQR 8^4 first"] = make_controller("deadbeat", models, SPRINTER_3D, model="3d")
+    variants["NLQR 8^4 first"].nlqr.search = SURROGATE_SEARCH_4U
+    variants["NLQR 8^4 first, warm Newton"] = make_controller("deadbeat", models, SPRINTER_3D, model="3d")
+    variants["NLQR 8^4 first, warm Newton"].nlqr.search = SURROGATE_SEARCH_4U
+    variants["NLQR 8^4 first, warm Newton"].outside_min_budget = 0.0
+    rows = [1, 2, 3, 4]
+    times = {k: {} for k in variants}
+    costs = {k: [] for k in variants}
+    for ctl in variants.values():  # load the compiled kernels of every path first
+        for x in x0s[:3]:
+            ctl.reset()
+            ctl.solve(x, budget)
+    for x0 in x0s:
+        for name, ctl in variants.items():
+            ctl.reset()
+            x, cost = x0.copy(), 0.0
+            for _ in range(steps):
+                t = time.perf_counter()
+                c = ctl.solve(x, budget)
+                times[name].setdefault(ctl.last_path, []).append(time.perf_counter() - t)
+                apex, ok = db.rollout(x, np.asarray(c.control(), dtype=float).reshape(1, 1, 4))
+                if not ok[0]:
+                    cost = math.inf
+                    break
+                x = apex[0, 0].copy()
+                e = (x - db.x_star)[rows]
+                cost += float(GAIT_COST_WEIGHTS @ (e * e))
+            costs[name].append(cost)
+    out: dict = {"pushes": pushes, "steps": steps, "budget_ms": 1e3 * budget}
+    for name in variants:
+        c = np.array(costs[name])
+        out[name] = {**{f"solve_{p}": summary(np.array(t), 1e3, "ms") for p, t in sorted(times[name].items())},
+                     "falls": int(np.sum(~np.isfinite(c))),
+                     "gait_cost_p90": float(np.percentile(c, 90)), "gait_cost_max": float(c.max())}
     return out
 
 
