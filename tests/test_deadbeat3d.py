@@ -38,8 +38,7 @@ def test_rank_argument_of_appendix_b(db):
 def test_two_step_correction_to_1e6(db, synergy):
     s = db.solve(lateral(db), synergy)
     assert s.ok, s.reason
-    assert s.apex_error[1] <= 1e-6
-    assert s.solve_time < 0.5  # the full Newton-continuation solve (its time: slip bench --only deadbeat3d)
+    assert s.apex_error[1] <= 1e-6  # its time is slip bench --only deadbeat3d's, never a test's
 
 
 @pytest.mark.parametrize("synergy", ["E1", "G"])

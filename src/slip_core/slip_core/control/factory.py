@@ -9,7 +9,7 @@ and never raises for a bad state (see :class:`~slip_core.control.command.Control
   Fallback: ``dlqr``.
 - ``deadbeat``: the offline law of :mod:`slip_core.control.deadbeat2d` read by interpolation;
   outside the law's domain ``nlqr-nn-kd``, checked by one exact step, else ``nlqr-exact``.
-- 3D model: ``deadbeat`` (law, online Newton, then ``nlqr-nn-3d`` on a coarser first grid);
+- 3D model: ``deadbeat`` (law, online Newton where the budget allows, then ``nlqr-nn-3d`` on a coarser grid);
   ``deadbeat-branches`` (the same, and before the NLQR the law's other branches from their stored
   solutions); ``nlqr-p2-3d``, ``nlqr-nn-3d``
   (fallback: the reference gait's control).
