@@ -49,23 +49,34 @@ def draw_pushes(db: Deadbeat3D, n: int = PUSHES, seed: int = PUSH_SEED) -> np.nd
     return x
 
 
-def two_steps(ctl: DeadbeatController3D, db: Deadbeat3D, x0: np.ndarray,
-              budget: float = math.inf) -> tuple[float, list[str], list[float]]:
-    """Return (2-norm apex error after two controlled steps on the exact map (inf if a step fails), the path
-    that answered each step, each solve's time in s)."""
+def closed_loop(ctl: DeadbeatController3D, db: Deadbeat3D, x0: np.ndarray, steps: int,
+                budget: float = math.inf) -> tuple[list[np.ndarray], list[str], list[float]]:
+    """Return (the apexes after each controlled step on the exact map, stopping at a failed step; the path
+    that answered each solve; each solve's time in s) of ``steps`` steps from apex x0, from a reset controller."""
     ctl.reset()
-    x, paths, times = np.asarray(x0, dtype=float), [], []
-    for _ in range(2):
+    x, apexes, paths, times = np.asarray(x0, dtype=float), [], [], []
+    for _ in range(steps):
         t = time.perf_counter()
         c = ctl.solve(x, budget)
         times.append(time.perf_counter() - t)
         paths.append(ctl.last_path)
         apex, ok = db.rollout(x, np.asarray(c.control(), dtype=float).reshape(1, 1, 4))
         if not ok[0]:
-            return math.inf, paths, times
+            break
         x = apex[0, 0]
+        apexes.append(x)
+    return apexes, paths, times
+
+
+def two_steps(ctl: DeadbeatController3D, db: Deadbeat3D, x0: np.ndarray,
+              budget: float = math.inf) -> tuple[float, list[str], list[float]]:
+    """Return (2-norm apex error after two controlled steps on the exact map (inf if a step fails), the path
+    that answered each step, each solve's time in s)."""
+    apexes, paths, times = closed_loop(ctl, db, x0, 2, budget)
+    if len(apexes) < 2:
+        return math.inf, paths, times
     rows = list(CRITERIA["path"])
-    return float(np.linalg.norm((x - db.reference(2))[rows])), paths, times
+    return float(np.linalg.norm((apexes[-1] - db.reference(2))[rows])), paths, times
 
 
 def branch_pushes(models_dir: str, n: int = PUSHES, seed: int = PUSH_SEED, budget: float = math.inf,

@@ -72,6 +72,7 @@ def outside_the_box_ab(models: str, pushes: int = 200, steps: int = 8, budget: f
     from ...control.factory import make_controller
     from ...control.nlqr import SURROGATE_SEARCH_4U
     from ...physics.params import SPRINTER_3D
+    from ..branch_pushes import closed_loop
 
     db = Deadbeat3D()
     rng = np.random.default_rng(ROS_PUSH_SEED)
@@ -93,20 +94,11 @@ def outside_the_box_ab(models: str, pushes: int = 200, steps: int = 8, budget: f
             ctl.solve(x, budget)
     for x0 in x0s:
         for name, ctl in variants.items():
-            ctl.reset()
-            x, cost = x0.copy(), 0.0
-            for _ in range(steps):
-                t = time.perf_counter()
-                c = ctl.solve(x, budget)
-                times[name].setdefault(ctl.last_path, []).append(time.perf_counter() - t)
-                apex, ok = db.rollout(x, np.asarray(c.control(), dtype=float).reshape(1, 1, 4))
-                if not ok[0]:
-                    cost = math.inf
-                    break
-                x = apex[0, 0].copy()
-                e = (x - db.x_star)[rows]
-                cost += float(GAIT_COST_WEIGHTS @ (e * e))
-            costs[name].append(cost)
+            apexes, paths, ts = closed_loop(ctl, db, x0, steps, budget)
+            for p, t in zip(paths, ts):
+                times[name].setdefault(p, []).append(t)
+            e = (np.array(apexes) - db.x_star)[:, rows] if apexes else np.zeros((0, 4))
+            costs[name].append(float(np.sum((e * e) @ GAIT_COST_WEIGHTS)) if len(apexes) == steps else math.inf)
     out: dict = {"pushes": pushes, "steps": steps, "budget_ms": 1e3 * budget}
     for name in variants:
         c = np.array(costs[name])
