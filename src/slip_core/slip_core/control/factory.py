@@ -36,7 +36,9 @@ from .nlqr import (
     NLQR,
     SURROGATE_SEARCH,
     SURROGATE_SEARCH_2U,
+    SURROGATE_SEARCH_4U,
     SprinterNLQR,
+    ZoomSearch,
     exact_predictor,
     surrogate_predictor,
 )
@@ -120,17 +122,21 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
 
 
 def _make_3d(name: str, models_dir: str) -> Controller:
-    from ..physics.gaits import fit_sprinter_gait
-
     if name in ("deadbeat", "deadbeat-branches"):
         from .deadbeat3d import DeadbeatController3D
 
-        nlqr = SprinterNLQR(load_model("nn-3d", models_dir, SPRINTER_3D), "nlqr-nn-3d", fit_sprinter_gait(),
-                            search=FALLBACK_SEARCH_4U)
+        nlqr = _sprinter_nlqr("nlqr-nn-3d", models_dir, FALLBACK_SEARCH_4U)
         return DeadbeatController3D.from_dir(models_dir, nlqr=nlqr, branches=name == "deadbeat-branches")
     if name in ("nlqr-p2-3d", "nlqr-nn-3d"):
-        return SprinterNLQR(load_model(name[len("nlqr-"):], models_dir, SPRINTER_3D), name, fit_sprinter_gait())
+        return _sprinter_nlqr(name, models_dir)
     raise ValueError(f"the 3D model runs {', '.join(CONTROLLER_NAMES_3D)}, not {name!r}")
+
+
+def _sprinter_nlqr(name: str, models_dir: str, search: ZoomSearch = SURROGATE_SEARCH_4U) -> SprinterNLQR:
+    """Return the named 3D surrogate NLQR (nlqr-p2-3d, nlqr-nn-3d) with its search."""
+    from ..physics.gaits import fit_sprinter_gait
+
+    return SprinterNLQR(load_model(name[len("nlqr-"):], models_dir, SPRINTER_3D), name, fit_sprinter_gait(), search)
 
 
 def fallback_for(model: str, params: SlipParams) -> Controller:
