@@ -40,7 +40,11 @@ def test_array_predictor_equals_sklearn(paper, grid, kind):
     # GP: sklearn scales inputs before differencing, we difference then scale; with a near-singular
     # kernel matrix the weights alpha are large and amplify that rounding to ~1e-8
     tol = 1e-7 if kind == "gp" else 1e-10
-    np.testing.assert_allclose(s.predict(x[te]), ref, rtol=tol, atol=tol)
+    # NN: the activations are float32 (numpy's SIMD tanh); the bound follows from their rounding and the weights
+    atol = s.nn_error_bound() + tol if kind == "nn" else np.full(ref.shape[1], tol)
+    got = s.predict(x[te])
+    for o in range(ref.shape[1]):
+        np.testing.assert_allclose(got[:, o], ref[:, o], rtol=tol, atol=float(atol[o]))
     # the batch path used by the controllers gives the same numbers
     np.testing.assert_allclose(s.predict_controls(x[te[0], :2], x[te, 2:3]),
                                s.predict(np.column_stack([np.tile(x[te[0], :2], (len(te), 1)), x[te, 2:3]])),

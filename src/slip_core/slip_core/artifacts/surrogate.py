@@ -4,7 +4,8 @@ A surrogate is fitted with scikit-learn (``slip_core.learning.estimators``) and 
 model file is an ``.npz`` read with ``allow_pickle=False`` plus a JSON header, so loading a
 model never executes code from the file.  Prediction evaluates the fitted model from those
 arrays (polynomial features times coefficients; the GP posterior mean k(x, X) alpha; the MLP's
-forward pass); ``tests/test_surrogates.py`` checks it against scikit-learn's own ``predict``.
+forward pass, its activations in float32); ``tests/test_surrogates.py`` checks it against scikit-learn's own
+``predict`` (the MLP's within ``Surrogate.nn_error_bound``).
 
 Inputs are the state columns then the control columns (names in ``input_names``), standardised
 with the training mean and scale; each output is its own model, as in the paper.
@@ -81,23 +82,26 @@ def _p2_kernel(z, coef, intercept, y_mean, y_scale):
 
 @njit(cache=True, nogil=True)
 def _nn_hidden(z, w, b):
-    """Return the hidden pre-activations (N, n_out * h) of every output's network, one row per input."""
+    """Return the hidden pre-activations (N, n_out * h), summed in float64 and stored as float32, one row per input."""
     n, d = z.shape
     m = w.shape[1]
-    out = np.empty((n, m))
+    out = np.empty((n, m), dtype=np.float32)
+    acc = np.empty(m)
     for i in range(n):
         for j in range(m):
-            out[i, j] = b[j]
+            acc[j] = b[j]
         for k in range(d):
             zk = z[i, k]
             for j in range(m):  # contiguous: vectorised
-                out[i, j] += zk * w[k, j]
+                acc[j] += zk * w[k, j]
+        for j in range(m):
+            out[i, j] = acc[j]
     return out
 
 
 @njit(cache=True, nogil=True)
 def _nn_output(t, w2, b2, y_mean, y_scale):
-    """Return the outputs (N, n_out) in SI units from the hidden activations t (N, n_out * h)."""
+    """Return the outputs (N, n_out) in SI units from the hidden activations t (N, n_out * h), summed in float64."""
     n = t.shape[0]
     n_out, h = w2.shape
     out = np.empty((n, n_out))
@@ -110,11 +114,19 @@ def _nn_output(t, w2, b2, y_mean, y_scale):
     return out
 
 
-def _nn_evaluate(z: np.ndarray, packed: tuple[np.ndarray, np.ndarray], a: dict[str, np.ndarray]) -> np.ndarray:
-    """Return the one-hidden-layer tanh networks' outputs (N, n_out) for standardised inputs z.
+#: The most the float32 activations move one hidden unit's output (dimensionless, tanh's range): the
+#: pre-activation's rounding to float32 (2^-24 relative, times max |a| sech^2(a) = 0.45) plus numpy's float32
+#: tanh (within 2 ulp, 2 x 2^-24 below 1), rounded up to 2^-22. ``Surrogate.nn_error_bound`` scales it to outputs.
+NN_ACTIVATION_ERROR = 2.0**-22
 
-    numpy's tanh is vectorised (SIMD) where numba's is a scalar libm call, which dominated the 3D NLQR's
-    first stage (its 8^4 candidates times the hidden units).
+
+def _nn_evaluate(z: np.ndarray, packed: tuple[np.ndarray, np.ndarray], a: dict[str, np.ndarray]) -> np.ndarray:
+    """Return the one-hidden-layer tanh networks' outputs (N, n_out, SI units) for standardised inputs z.
+
+    The activations are float32: numpy's float32 tanh is SIMD (AVX2) where its float64 tanh is a scalar loop on
+    this kind of machine, 13 ns a value against 2.6; it was two thirds of the 3D NLQR's solve (its 4 x 5^4
+    candidates times 70 hidden units: 3.8 against 1.8 ms, docs/reproduction.md). Both sums stay float64, so the
+    outputs move by at most ``Surrogate.nn_error_bound`` (~1e-6 of the outputs' units, 1e-3 of the fit's error).
     """
     hidden = _nn_hidden(z, packed[0], packed[1])
     np.tanh(hidden, out=hidden)
@@ -199,6 +211,13 @@ class Surrogate:
             u = np.asarray(control, dtype=float).ravel()
             ok = ok and np.all(np.isfinite(u)) and np.all(u >= lo[ns:] - 1e-12) and np.all(u <= hi[ns:] + 1e-12)
         return bool(ok)
+
+    def nn_error_bound(self) -> np.ndarray:
+        """Return the most the float32 activations move each output of an NN surrogate (outputs' SI units)."""
+        if self.kind != "nn":
+            raise ValueError(f"a {self.kind} surrogate has no activations")
+        a = self.arrays
+        return NN_ACTIVATION_ERROR * np.abs(a["w2"]).sum(axis=1) * np.abs(a["y_scale"])
 
     def n_constants(self) -> int:
         """Return the number of fitted constants per output (the paper counts these)."""
