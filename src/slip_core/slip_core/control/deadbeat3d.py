@@ -159,6 +159,12 @@ class DeadbeatProblem:
 #: the law's box, p99 7.1 against 8.2 ms and max 8.2 against 11.8; pushes of the ros bench's size (std
 #: 0.05 m/s, 10 mm, 3 mm), p90 7.8 against 11.8 ms; the same p50 and the same solves (docs/reproduction.md).
 CHORD_RATE = 0.25
+#: A step from a fresh Jacobian that leaves more than this share of the residual has stalled: Newton near a root
+#: converges quadratically. Where no two-step law exists (the law's box is a fit, and its edge at z* - 3 mm is
+#: the edge of the solutions), the polish stalls at residuals of ~5e-4: after ``STALLS`` such steps it stops
+#: instead of spending all ``polish_iterations`` Jacobians on it. Over the 1000 apexes of a ros bench run this
+#: cut those 8 polishes from 8 Jacobians (~6 ms) to 3 or 4, and no polish that converged before stopped.
+STALL_RATE, STALLS = 0.5, 2
 
 
 class Deadbeat3D:
@@ -168,14 +174,16 @@ class Deadbeat3D:
     Newton at each continuation step and ``polish_iterations`` the warm-started Newton; no touchdown
     angle comes closer than ``angle_margin`` (rad) to horizontal. A warm-started solve holds its Jacobian
     for as long as each residual is at most ``chord_rate`` of the one before (at most ``chord_iterations``
-    such steps, see :meth:`polish`), updated by Broyden's secant after each one with ``secant_updates``.
+    such steps, see :meth:`polish`), updated by Broyden's secant after each one with ``secant_updates``; it
+    gives up after ``stalls`` steps from a fresh Jacobian that each left more than ``stall_rate`` of the residual.
     Under a budget, no Jacobian or residual is started that would likely end past it: ``jacobian_cost`` and
     ``residual_cost`` remember how long the last ones took.
     """
 
     def __init__(self, gait: ReferenceGait3D | None = None, lane_y: float = 0.0, *, tol: float = NEWTON_TOL,
                  newton_iterations: int = 8, polish_iterations: int = 8, angle_margin: float = 1e-3,
-                 chord_iterations: int = 12, chord_rate: float = CHORD_RATE, secant_updates: bool = True) -> None:
+                 chord_iterations: int = 12, chord_rate: float = CHORD_RATE, secant_updates: bool = True,
+                 stall_rate: float = STALL_RATE, stalls: int = STALLS) -> None:
         self.gait = gait or fit_sprinter_gait()
         self.params = self.gait.params
         self.u_star = np.array(self.gait.control())
@@ -186,6 +194,7 @@ class Deadbeat3D:
         self.tol, self.newton_iterations, self.polish_iterations = tol, newton_iterations, polish_iterations
         self.angle_margin = angle_margin
         self.chord_iterations, self.chord_rate, self.secant_updates = chord_iterations, chord_rate, secant_updates
+        self.stall_rate, self.stalls = stall_rate, stalls
         self.jacobian_cost, self.residual_cost = StepCost(), StepCost()  # kept across solves (s)
 
     def reference(self, k: int) -> np.ndarray:
@@ -252,9 +261,10 @@ class Deadbeat3D:
         ``secant_updates``, the held Jacobian then takes Broyden's rank-one update through that step); after a
         slower one the Jacobian is computed afresh (where the step made the residual worse, at the point
         before it). ``jacobian`` (at a nearby solution) replaces the first one. At most ``polish_iterations``
-        Jacobians and ``chord_iterations`` chord steps; none that would likely end ``budget`` s after ``t0``.
+        Jacobians and ``chord_iterations`` chord steps; none that would likely end ``budget`` s after ``t0``; and
+        at most ``stalls`` - 1 Newton steps from a fresh Jacobian that left more than ``stall_rate`` of the residual.
         """
-        it, res, jacs, chords = 0, math.nan, 0, 0
+        it, res, jacs, chords, stalls = 0, math.nan, 0, 0, 0
         given = None if jacobian is None else np.asarray(jacobian, dtype=float)
         while True:  # a Jacobian at v (the given one first), then steps with it held while they contract
             if not (self.jacobian_cost if given is None else self.residual_cost).fits(t0, budget):
@@ -285,6 +295,10 @@ class Deadbeat3D:
                 if r is None and fresh:
                     return None, it, res, "warm-started Newton left the map's domain"
                 n = math.inf if r is None else float(np.linalg.norm(r))
+                if fresh and n > self.stall_rate * res:
+                    stalls += 1
+                    if stalls >= self.stalls:
+                        return None, it, res, "warm-started Newton stalled (no two-step law near this apex?)"
                 if n > self.chord_rate * res:  # the held Jacobian stopped working: one at v, or at the point
                     if n > res and not fresh:  # before v where the held Jacobian's step left the map or made it worse
                         v = before
