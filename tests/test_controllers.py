@@ -334,3 +334,70 @@ def test_exact_nlqr_counts_its_local_and_global_solves(models_dir):
     stats = ctl.stats()
     assert stats["global_searches"] >= 1 and stats["local_certified"] >= 1
     assert stats["global_searches"] + stats["local_certified"] == 4
+
+
+def _linear_4u_problem(shift):
+    """The 3D NLQR's regulator on a linear map x_next = x0 + A (u - u0 - shift): (reg, evaluate, A, rows)."""
+    from slip_core.control.nlqr import Q_3D
+    from slip_core.control.regulator import Regulator
+    from slip_core.physics.maps import CONTROL_NAMES
+    from slip_core.physics.params import SPRINTER_3D, RegulatorWeights
+
+    k = SPRINTER_3D.stiffness
+    u0 = np.array([0.48, 0.0, k, k])
+    bounds = np.column_stack([u0 - (0.05, 0.2, 0.25 * k, 0.25 * k), u0 + (0.07, 0.2, 0.3 * k, 0.3 * k)])
+    reg = Regulator(SPRINTER_3D, np.array([8.2, 0.0, 0.0, 0.886]), CONTROL_NAMES, u0, bounds,
+                    RegulatorWeights(state=Q_3D, control=(0.1,)))
+    a = np.array([[-20.0, 0.0, 1e-4, -2e-4], [0.0, 0.3, 0.0, 0.0], [0.0, 2.0, 0.0, 0.0], [0.5, 0.0, 2e-6, 3e-6]])
+    rows = []
+
+    def evaluate(u):
+        rows.append(len(u))
+        return reg.x0 + (u - u0 - shift) @ a.T, np.ones(len(u), dtype=bool)
+
+    return reg, evaluate, a, rows
+
+
+def _least_squares_reference(reg, a, shift, box):
+    """Return the bounded linear least-squares minimiser of the regulator's cost (scipy's lsq_linear)."""
+    from scipy.optimize import lsq_linear
+
+    sq, sr = np.sqrt(reg._q), np.sqrt(reg._r)
+    m = np.vstack([sq[:, None] * a, np.diag(sr)])
+    b = np.concatenate([sq * (a @ (reg.u0 + shift)), sr * reg.u0])
+    return lsq_linear(m, b, bounds=(box[:, 0], box[:, 1]), tol=1e-14).x
+
+
+@pytest.mark.parametrize("shift_theta,bound", [(0.02, False), (0.2, True)])
+def test_gauss_newton_search_reaches_the_bounded_least_squares_minimum(shift_theta, bound):
+    """On a linear map the cost is a bounded linear least squares: Gauss-Newton from the 5^4 grid's best reaches
+    scipy's lsq_linear minimiser (inside the box, and with theta held at its bound when the minimum lies past it),
+    where the zoom's 3 x 5^4 more candidates stop at their resolution, with a higher cost."""
+    from slip_core.control.nlqr import FALLBACK_SEARCH_4U, FALLBACK_ZOOM_4U
+
+    shift = np.array([shift_theta, 0.05, 300.0, -500.0])
+    reg, evaluate, a, rows = _linear_4u_problem(shift)
+    box = reg.bounds
+    ref = _least_squares_reference(reg, a, shift, box)
+    assert (abs(ref[0] - box[0, 1]) < 1e-12) == bound
+    gn = FALLBACK_SEARCH_4U.run(evaluate, reg, 0.0, math.inf, None, box)
+    gn_rows, zoom = sum(rows), FALLBACK_ZOOM_4U.run(evaluate, reg, 0.0, math.inf, None, box)
+    span = box[:, 1] - box[:, 0]
+    # forward differences are exact on a linear map: one step lands on the minimiser, to rounding
+    assert np.max(np.abs((gn.u - ref) / span)) < 1e-9
+    j_ref = reg.cost(evaluate(ref[None])[0], ref[None])[0]
+    assert gn.cost <= j_ref * (1 + 1e-9) + 1e-15 and zoom.cost > gn.cost
+    assert gn_rows < sum(rows) - gn_rows  # and in fewer model rows than the zoom
+
+
+def test_gauss_newton_search_without_time_keeps_the_first_grids_best():
+    """With the budget spent, no Gauss-Newton step starts: the answer is the first grid's best."""
+    import time
+
+    from slip_core.control.nlqr import FALLBACK_SEARCH_4U
+
+    reg, evaluate, _, rows = _linear_4u_problem(np.array([0.02, 0.05, 300.0, -500.0]))
+    first = FALLBACK_SEARCH_4U.first.run(evaluate, reg, 0.0, math.inf, None, reg.bounds)
+    rows.clear()
+    out = FALLBACK_SEARCH_4U.run(evaluate, reg, time.perf_counter(), 1e-9, None, reg.bounds)
+    assert rows == [5**4] and np.array_equal(out.u, first.u) and out.cost == first.cost

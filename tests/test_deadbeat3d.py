@@ -169,6 +169,42 @@ def test_the_polish_starts_no_jacobian_that_would_end_past_its_budget():
     assert t[0] == 4.0 and it == 2  # nothing started that would end past 4.5 s
 
 
+def test_a_polish_that_stalls_stops_after_two_stalled_newton_steps():
+    """r(v) = v^2 + 1 has no root: each Newton step from a fresh Jacobian leaves more than half the residual, so
+    the polish stops at the second such step, long before its 8 Jacobians, and says why."""
+    jacobians = []
+
+    class Rootless:
+        def residual(self, x, v):
+            return v**2 + 1.0
+
+        def residual_jac(self, x, v):
+            jacobians.append(1)
+            return v**2 + 1.0, np.diag(2.0 * v)
+
+    db = Deadbeat3D()
+    v, it, res, why = db.polish(Rootless(), np.zeros(5), np.array([0.3]), math.inf, 0.0)
+    assert v is None and why.startswith("warm-started Newton stalled")
+    assert len(jacobians) <= db.stalls + 1 < db.polish_iterations
+
+
+def test_the_polish_near_the_edge_of_the_solutions_stalls_early_and_the_law_answers(models_dir, monkeypatch):
+    """Just inside the law's box at z* - 2.7 mm (a ros bench apex) there is no exact two-step law: the polish
+    gives up after at most stalls + 2 Jacobians (it took all 8 before), and the law's own schedule answers."""
+    from slip_core.control.deadbeat3d import DeadbeatController3D, DeadbeatProblem
+
+    jacobians = []
+    residual_jac = DeadbeatProblem.residual_jac
+    monkeypatch.setattr(DeadbeatProblem, "residual_jac", lambda pb, x, v: jacobians.append(1) or residual_jac(pb, x, v))
+    ctl = DeadbeatController3D.from_dir(models_dir)
+    x = ctl.db.x_star.copy()
+    x[[1, 4]] += (-0.0066, -0.0027)
+    c = ctl.solve(x, math.inf)
+    assert ctl.last_path == "law" and ctl._plan is None  # answered by the law, unpolished
+    assert np.allclose(c.control(), ctl.law(x), rtol=0, atol=1e-12)
+    assert len(jacobians) <= ctl.db.stalls + 2
+
+
 def test_predicted_apex_takes_the_plan_and_low_apexes_skip_the_continuation(models_dir):
     """An apex the last exact schedule predicted is answered by its next control, with no Newton; under a
     real-time budget an apex below the law's box (no two-step law there) never gets the 40-60 ms continuation, and

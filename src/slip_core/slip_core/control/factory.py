@@ -37,6 +37,7 @@ from .nlqr import (
     SURROGATE_SEARCH,
     SURROGATE_SEARCH_2U,
     SURROGATE_SEARCH_4U,
+    GaussNewtonSearch,
     SprinterNLQR,
     ZoomSearch,
     exact_predictor,
@@ -132,7 +133,8 @@ def _make_3d(name: str, models_dir: str) -> Controller:
     raise ValueError(f"the 3D model runs {', '.join(CONTROLLER_NAMES_3D)}, not {name!r}")
 
 
-def _sprinter_nlqr(name: str, models_dir: str, search: ZoomSearch = SURROGATE_SEARCH_4U) -> SprinterNLQR:
+def _sprinter_nlqr(name: str, models_dir: str,
+                  search: ZoomSearch | GaussNewtonSearch = SURROGATE_SEARCH_4U) -> SprinterNLQR:
     """Return the named 3D surrogate NLQR (nlqr-p2-3d, nlqr-nn-3d) with its search."""
     from ..physics.gaits import fit_sprinter_gait
 

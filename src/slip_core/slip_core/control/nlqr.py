@@ -219,12 +219,88 @@ class LocalFirstSearch:
         return bool(np.all(clear_lo) and np.all(clear_hi))
 
 
+@dataclass(frozen=True)
+class GaussNewtonSearch:
+    """A coarse grid first, then projected Gauss-Newton on the cost's weighted residuals from its best candidate.
+
+    The NLQR cost is a weighted sum of squares (:meth:`Regulator.residuals`), so where the model is smooth (a
+    surrogate) Gauss-Newton converges to the local minimum the grid's best cell lies in, where zoom stages only
+    approach it by the grid's resolution. Each iteration costs two model calls of a few rows: forward differences
+    in ``fd_step`` of each control's span (well above the float32 activations' 1e-6), then the step and three
+    halvings of it, of which the cheapest is kept. Controls at a bound that the gradient pushes outward are held
+    there. It stops after ``iterations``, when no step lowers the cost, or when a step moves less than ``tol``
+    (of the span). Why not ``scipy.optimize.least_squares``: to convergence there the same problem took 8 ms (20
+    evaluations of one row, 0.4 ms each with its Python overhead) against 1.5 ms here with 4 steps (session 15).
+    """
+
+    first: ZoomSearch = ZoomSearch(points=(5,))
+    iterations: int = 3
+    fd_step: float = 1e-3
+    tol: float = 1e-7
+
+    @property
+    def points(self) -> tuple[int | tuple[int, ...], ...]:
+        """Return the first grid's stages (what a budget-cut message counts)."""
+        return self.first.points
+
+    def run(self, evaluate, reg: Regulator, t0: float, budget: float, warm: np.ndarray | None,
+            bounds: np.ndarray | None = None) -> SearchResult:
+        """Return the first grid's SearchResult refined by Gauss-Newton while the budget (s from t0) allows."""
+        box = reg.bounds if bounds is None else bounds
+        best = self.first.run(evaluate, reg, t0, budget, warm, box)
+        if best.u is None or not math.isfinite(best.cost):
+            return best
+        lo, span = box[:, 0], np.maximum(box[:, 1] - box[:, 0], 1e-300)  # a degenerate control stays put
+        w = (best.u - lo) / span  # the controls in units of their span: the box is [0, 1]^n
+        iteration = StepCost()
+        for _ in range(self.iterations):
+            if not iteration.fits(t0, budget):
+                break
+            step = iteration.run(self._step, evaluate, reg, lo, span, w, best)
+            if step is None:
+                break  # no step lowers the cost: a local minimum, to the model's resolution
+            w_next, best = step
+            moved, w = float(np.max(np.abs(w_next - w))), w_next
+            if moved < self.tol:
+                break
+        return best
+
+    def _step(self, evaluate, reg: Regulator, lo: np.ndarray, span: np.ndarray, w: np.ndarray,
+              best: SearchResult) -> tuple[np.ndarray, SearchResult] | None:
+        """Return (w, SearchResult) after one projected Gauss-Newton step from w, or None where none lowers the cost."""
+        h = np.where(w + self.fd_step <= 1.0, self.fd_step, -self.fd_step)  # forward, inward at the upper bound
+        pts = lo + np.vstack([w, w + np.diag(h)]) * span
+        x, ok = evaluate(pts)
+        if not np.all(ok):
+            return None
+        r = reg.residuals(x, pts)
+        jac = ((r[1:] - r[0]) / h[:, None]).T  # d residuals / d w
+        grad = jac.T @ r[0]
+        free = ~(((w <= 0.0) & (grad > 0)) | ((w >= 1.0) & (grad < 0)))  # held: at a bound, pushed outward
+        if not free.any():
+            return None
+        step = np.zeros_like(w)
+        step[free] = np.linalg.lstsq(jac[:, free], -r[0], rcond=None)[0]
+        cand = np.clip(w[None, :] + GN_STEP_LENGTHS[:, None] * step[None, :], 0.0, 1.0)
+        u = lo + cand * span
+        x_next, j = _costs(evaluate, reg, u)
+        k = int(np.argmin(j))
+        if not j[k] < best.cost:
+            return None
+        return cand[k], SearchResult(u[k].copy(), x_next[k].copy(), float(j[k]), best.stages, best.planned)
+
+
+#: The Gauss-Newton step and its halvings, tried in one model call.
+GN_STEP_LENGTHS = np.array([1.0, 0.5, 0.25, 0.125])
+
+
 class NLQR(Controller):
     """One-step NLQR on a model of the step map, with a declared fallback for states it cannot answer."""
 
     state_fields = ("_warm", "searches")
 
-    def __init__(self, reg: Regulator, name: str, predict, domain_check, search: ZoomSearch | LocalFirstSearch, *,
+    def __init__(self, reg: Regulator, name: str, predict, domain_check,
+                 search: ZoomSearch | LocalFirstSearch | GaussNewtonSearch, *,
                  fallback: Controller, state_size: int = 2, bounded: bool = True, model=None) -> None:
         self.reg, self.name, self.search = reg, name, search
         self.model = model  # the surrogate it solves on (None: the exact map)
@@ -326,10 +402,15 @@ EXACT_SEARCH_2U = ZoomSearch(points=((160, 9), (16, 8), (16, 8), (16, 8)))
 Q_3D = (1.0, 100.0, 1.0, 100.0)
 #: Four controls: 8^4 candidates, then 3 x 5^4.
 SURROGATE_SEARCH_4U = ZoomSearch(points=(8, 5, 5, 5))
-#: The 3D deadbeat's NLQR, for the apexes no two-step law corrects: 5^4 candidates, then 3 x 5^4. Over 150
-#: pushes (vx 0.1 m/s, vy 0.15 m/s, y 2 cm, z 5 mm) and 10 steps each it left the gait's cost, falls and final
-#: error as 8^4 did, in 3.8 instead of 7.8 ms (docs/reproduction.md, session 14); the NLQR on its own keeps 8^4.
-FALLBACK_SEARCH_4U = ZoomSearch(points=(5, 5, 5, 5))
+#: Session 14's search of the 3D deadbeat's NLQR: 5^4 candidates, then 3 x 5^4. Over 150 pushes (vx 0.1 m/s,
+#: vy 0.15 m/s, y 2 cm, z 5 mm) and 10 steps each it left the gait's cost, falls and final error as 8^4 did, in
+#: 3.8 instead of 7.8 ms (docs/reproduction.md, session 14). Kept as the baseline of ``outside_the_box_ab``.
+FALLBACK_ZOOM_4U = ZoomSearch(points=(5, 5, 5, 5))
+#: The 3D deadbeat's NLQR, for the apexes no two-step law corrects: 5^4 candidates, then 3 Gauss-Newton steps.
+#: Over 150 pushes (the ros bench's vx and z, vy 0.05 m/s) and 8 steps each: 1.28 against the zoom's 1.88 ms p50,
+#: the same gait cost (p50 7.2e-4 against 7.4e-4, p90 4.8e-3 both) and no fall; 2 steps cost 1.08 ms and 12 %
+#: more at p50, 4 steps 1.50 ms and 9 % less (docs/reproduction.md, session 15).
+FALLBACK_SEARCH_4U = GaussNewtonSearch(ZoomSearch(points=(5,)), iterations=3)
 
 
 class SprinterNLQR(NLQR):
@@ -337,7 +418,7 @@ class SprinterNLQR(NLQR):
 
     lane_changes = True
 
-    def __init__(self, model, name: str, gait, search: ZoomSearch = SURROGATE_SEARCH_4U) -> None:
+    def __init__(self, model, name: str, gait, search: ZoomSearch | GaussNewtonSearch = SURROGATE_SEARCH_4U) -> None:
         dom = model.domain
         bounds = np.array([dom[3], dom[4], dom[5], dom[6]])  # the controls' training box
         reg = Regulator(gait.params, np.array([gait.apex_speed, 0.0, 0.0, gait.apex_height]), CONTROL_NAMES,

@@ -47,6 +47,10 @@ class Regulator:
         du = u - self.u0
         return (dx * dx) @ self._q + (du * du) @ self._r
 
+    def residuals(self, x_next: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Return the weighted residuals (N, n_x + n_u) whose squares sum, row by row, to :meth:`cost`."""
+        return np.column_stack([(x_next - self.x0) * np.sqrt(self._q), (u - self.u0) * np.sqrt(self._r)])
+
     def bounds_for(self, z: float) -> np.ndarray | None:
         """Return the control box for an apex at height z (m), touchdown limit applied; None if empty."""
         b = self.bounds.copy()

@@ -64,13 +64,14 @@ GAIT_COST_WEIGHTS = np.array([1.0, 100.0, 1.0, 100.0])
 
 def outside_the_box_ab(models: str, pushes: int = 200, steps: int = 8, budget: float = BUDGET_3D) -> dict:
     """Return the 3D deadbeat's solve times (ms) per path and its cost to the gait, for the default (the NLQR's
-    5^4 first grid, no warm Newton under 14 ms) against the NLQR's 8^4 and the warm Newton, alternated push by push.
+    5^4 grid then Gauss-Newton, no warm Newton under 14 ms) against session 14's zoom (5^4 then 3 x 5^4), the 8^4
+    zoom and the warm Newton, alternated push by push.
 
     Each push (the ros bench's size) is followed for ``steps`` closed-loop steps on the exact map, every solve
     with ``budget`` s; the gait cost is the sum over them of the Q-weighted squared apex error (vx, y, vy, z)."""
     from ...control.deadbeat3d import Deadbeat3D
     from ...control.factory import make_controller
-    from ...control.nlqr import SURROGATE_SEARCH_4U
+    from ...control.nlqr import FALLBACK_ZOOM_4U, SURROGATE_SEARCH_4U
     from ...physics.params import SPRINTER_3D
     from ..branch_pushes import closed_loop
 
@@ -80,6 +81,8 @@ def outside_the_box_ab(models: str, pushes: int = 200, steps: int = 8, budget: f
     x0s[:, 1] += rng.normal(0.0, ROS_PUSH_SIGMA[0], pushes)
     x0s[:, 4] += rng.normal(0.0, ROS_PUSH_SIGMA[1], pushes)
     variants = {"default": make_controller("deadbeat", models, SPRINTER_3D, model="3d")}
+    variants["NLQR zoom 5^4 x 4"] = make_controller("deadbeat", models, SPRINTER_3D, model="3d")
+    variants["NLQR zoom 5^4 x 4"].nlqr.search = FALLBACK_ZOOM_4U
     variants["NLQR 8^4 first"] = make_controller("deadbeat", models, SPRINTER_3D, model="3d")
     variants["NLQR 8^4 first"].nlqr.search = SURROGATE_SEARCH_4U
     variants["NLQR 8^4 first, warm Newton"] = make_controller("deadbeat", models, SPRINTER_3D, model="3d")
