@@ -37,6 +37,9 @@ def test_the_surrogate_section_gives_ordered_percentiles_per_model():
         for kind in ("per_point_batch64", "single_call"):
             t = res[f"{name}_{kind}"]
             assert 0 < t["p50"] <= t["p90"] <= t["p99"] <= t["max"] and t["unit"] == "us"
+    ab = res["nn_activations_ab"]  # float32 against float64 activations: the outputs within the stated bound
+    assert all(0 <= d <= b for d, b in zip(ab["max_output_difference"], ab["nn_error_bound"], strict=True))
+    assert ab["float32_activations"]["n"] == ab["float64_activations"]["n"] > 0
 
 
 def test_the_floor_is_noisy_when_the_hypervisor_steals_or_the_busy_loop_freezes():

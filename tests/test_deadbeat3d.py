@@ -127,8 +127,8 @@ def test_broydens_update_of_the_held_jacobian_reaches_the_same_schedule_in_fewer
     rollouts = []
     residual, residual_jac = DeadbeatProblem.residual, DeadbeatProblem.residual_jac
     monkeypatch.setattr(DeadbeatProblem, "residual", lambda pb, x, v: rollouts.append(1) or residual(pb, x, v))
-    monkeypatch.setattr(DeadbeatProblem, "residual_jac",
-                        lambda pb, x, v: rollouts.append(9) or residual_jac(pb, x, v))  # 2n + 1 schedules
+    monkeypatch.setattr(DeadbeatProblem, "residual_jac",  # n + 1 schedules (forward differences)
+                        lambda pb, x, v, forward=False: rollouts.append(5) or residual_jac(pb, x, v, forward))
     ctl = DeadbeatController3D.from_dir(models_dir)
     rng = np.random.default_rng(5)
     used = {True: 0, False: 0}
@@ -158,7 +158,7 @@ def test_the_polish_starts_no_jacobian_that_would_end_past_its_budget():
             t[0] += 1.0
             return v - 1.0
 
-        def residual_jac(self, x, v):
+        def residual_jac(self, x, v, forward=False):
             t[0] += 3.0
             return v - 1.0, 4.0 * np.eye(1)
 
@@ -178,7 +178,7 @@ def test_a_polish_that_stalls_stops_after_two_stalled_newton_steps():
         def residual(self, x, v):
             return v**2 + 1.0
 
-        def residual_jac(self, x, v):
+        def residual_jac(self, x, v, forward=False):
             jacobians.append(1)
             return v**2 + 1.0, np.diag(2.0 * v)
 
@@ -195,7 +195,8 @@ def test_the_polish_near_the_edge_of_the_solutions_stalls_early_and_the_law_answ
 
     jacobians = []
     residual_jac = DeadbeatProblem.residual_jac
-    monkeypatch.setattr(DeadbeatProblem, "residual_jac", lambda pb, x, v: jacobians.append(1) or residual_jac(pb, x, v))
+    monkeypatch.setattr(DeadbeatProblem, "residual_jac",
+                        lambda pb, x, v, forward=False: jacobians.append(1) or residual_jac(pb, x, v, forward))
     ctl = DeadbeatController3D.from_dir(models_dir)
     x = ctl.db.x_star.copy()
     x[[1, 4]] += (-0.0066, -0.0027)

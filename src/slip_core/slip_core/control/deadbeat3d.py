@@ -27,7 +27,7 @@ import numpy as np
 
 from ..artifacts.laws import BranchTable3D, DeadbeatLaw3D, load_branch_table_3d, load_law_3d
 from ..numerics.budget import StepCost
-from ..numerics.differences import FD_STEP, fd_points, fd_residual_jac
+from ..numerics.differences import FD_STEP, fd_forward_points, fd_forward_residual_jac, fd_points, fd_residual_jac
 from ..numerics.newton import NEWTON_TOL, newton_continuation
 from ..physics.gaits import ReferenceGait3D, fit_sprinter_gait
 from ..physics.maps import rollout
@@ -141,15 +141,19 @@ class DeadbeatProblem:
         apex, ok = self.db.rollout(x, sch)
         return apex[0, -1, self.rows] - self.target if ok[0] else None
 
-    def residual_jac(self, x: np.ndarray, v: np.ndarray):
-        """Return (residual, Jacobian) in v of the N-step map from apex x, or (None, None) where it fails."""
-        sch = np.stack([self.to_schedule(row) for row in fd_points(v, FD_STEP)])
+    def residual_jac(self, x: np.ndarray, v: np.ndarray, forward: bool = False):
+        """Return (residual, Jacobian) in v of the N-step map from apex x, or (None, None) where it fails.
+
+        Central differences (2n + 1 schedules) by default; ``forward`` takes n + 1 (error 1e-6 of the step's
+        scale instead of 1e-12: enough for the chord method's Jacobian, which only has to contract)."""
+        points, jac_of = (fd_forward_points, fd_forward_residual_jac) if forward else (fd_points, fd_residual_jac)
+        sch = np.stack([self.to_schedule(row) for row in points(v, FD_STEP)])
         if np.any(np.abs(sch[:, :, 0]) >= math.pi / 2 - self.db.angle_margin) or np.any(sch[:, :, 2:] <= 0):
             return None, None
         apex, ok = self.db.rollout(x, sch)
         if not np.all(ok):
             return None, None
-        return fd_residual_jac(apex[:, -1, self.rows], self.target, FD_STEP)
+        return jac_of(apex[:, -1, self.rows], self.target, FD_STEP)
 
 
 #: A held Jacobian's step must cut the residual to this share of the last one, else a fresh Jacobian is
@@ -176,6 +180,7 @@ class Deadbeat3D:
     for as long as each residual is at most ``chord_rate`` of the one before (at most ``chord_iterations``
     such steps, see :meth:`polish`), updated by Broyden's secant after each one with ``secant_updates``; it
     gives up after ``stalls`` steps from a fresh Jacobian that each left more than ``stall_rate`` of the residual.
+    Its Jacobians are forward differences with ``forward_differences`` (n + 1 rollouts of the schedule, not 2n + 1).
     Under a budget, no Jacobian or residual is started that would likely end past it: ``jacobian_cost`` and
     ``residual_cost`` remember how long the last ones took.
     """
@@ -183,7 +188,7 @@ class Deadbeat3D:
     def __init__(self, gait: ReferenceGait3D | None = None, lane_y: float = 0.0, *, tol: float = NEWTON_TOL,
                  newton_iterations: int = 8, polish_iterations: int = 8, angle_margin: float = 1e-3,
                  chord_iterations: int = 12, chord_rate: float = CHORD_RATE, secant_updates: bool = True,
-                 stall_rate: float = STALL_RATE, stalls: int = STALLS) -> None:
+                 stall_rate: float = STALL_RATE, stalls: int = STALLS, forward_differences: bool = True) -> None:
         self.gait = gait or fit_sprinter_gait()
         self.params = self.gait.params
         self.u_star = np.array(self.gait.control())
@@ -194,7 +199,7 @@ class Deadbeat3D:
         self.tol, self.newton_iterations, self.polish_iterations = tol, newton_iterations, polish_iterations
         self.angle_margin = angle_margin
         self.chord_iterations, self.chord_rate, self.secant_updates = chord_iterations, chord_rate, secant_updates
-        self.stall_rate, self.stalls = stall_rate, stalls
+        self.stall_rate, self.stalls, self.forward_differences = stall_rate, stalls, forward_differences
         self.jacobian_cost, self.residual_cost = StepCost(), StepCost()  # kept across solves (s)
 
     def reference(self, k: int) -> np.ndarray:
@@ -273,7 +278,7 @@ class Deadbeat3D:
             if given is None:
                 if jacs >= self.polish_iterations:
                     return None, it, res, "warm-started Newton did not converge"
-                r, jac = self.jacobian_cost.run(pb.residual_jac, x0, v)
+                r, jac = self.jacobian_cost.run(pb.residual_jac, x0, v, self.forward_differences)
                 jacs, fresh = jacs + 1, True  # the next step is Newton's: its Jacobian is at the point it leaves
             else:
                 r, jac, given = self.residual_cost.run(pb.residual, x0, v), given, None

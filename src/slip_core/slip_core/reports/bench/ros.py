@@ -54,8 +54,10 @@ ENGINE = {"plant.engine": "mujoco"}
 #: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder under
 #: SCHED_IDLE (default: nice 10); the simulator's command window (at the
 #: earliest recent answer, the default, vs at the apex) and the exact search on two threads (the default) vs
-#: one, with nlqr-exact. The last two step the MuJoCo plant in the simulator (its cost per hop; with
-#: $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
+#: one, with nlqr-exact; the 3D deadbeat answering in the apex callback (inline) against its worker and
+#: watchdog (the default for a controller whose solve is not ``bounded``), and both its nodes under SCHED_FIFO. The last two step the MuJoCo plant in
+#: the simulator (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the
+#: learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
@@ -81,6 +83,9 @@ ROS_RUNS = (
            sim_params={"command_window": "apex"}),
     RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
+    RosRun("deadbeat-3d/inline/record", "deadbeat", "3d", {"spin": "busy_poll", "answer": "inline"}),
+    RosRun("deadbeat-3d/fifo/record", "deadbeat", "3d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
+           sim_params={"sched_priority": RT_PRIORITY}),
     RosRun("nlqr-p2/engine/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params=ENGINE),
     RosRun("nlqr-p2-kd/engine/record", "nlqr-p2-kd", "2d", {"spin": "busy_poll"}, sim_params=ENGINE),
 )
