@@ -52,11 +52,11 @@ ENGINE = {"plant.engine": "mujoco"}
 #: recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both nodes,
 #: each setting alone (SCHED_FIFO, mlockall, one CPU per node). Then nlqr-nn expecting the apex one period
 #: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder under
-#: SCHED_IDLE (default: nice 10); the simulator's command window (at the
-#: earliest recent answer, the default, vs at the apex) and the exact search on two threads (the default) vs
-#: one, with nlqr-exact; the 3D deadbeat answering in the apex callback (inline) against its worker and
-#: watchdog (the default for a controller whose solve is not ``bounded``), and both its nodes under SCHED_FIFO. The last two step the MuJoCo plant in
-#: the simulator (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the
+#: SCHED_IDLE (default: nice 10); the simulator's command window (at the earliest recent answer, the default,
+#: vs at the apex) and the exact search on two threads (the default) vs one, with nlqr-exact; the 3D deadbeat
+#: answering in the apex callback (inline) against its worker and watchdog (the default for a controller whose
+#: solve is not ``bounded``), and both its nodes under SCHED_FIFO. The last two step the MuJoCo plant in the
+#: simulator (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the
 #: learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
