@@ -144,8 +144,8 @@ class DeadbeatProblem:
     def residual_jac(self, x: np.ndarray, v: np.ndarray, forward: bool = False):
         """Return (residual, Jacobian) in v of the N-step map from apex x, or (None, None) where it fails.
 
-        Central differences (2n + 1 schedules) by default; ``forward`` takes n + 1 (error 1e-6 of the step's
-        scale instead of 1e-12: enough for the chord method's Jacobian, which only has to contract)."""
+        Central differences (2n + 1 schedules) by default; ``forward`` takes n + 1 (truncation error O(FD_STEP),
+        ~1e-6 relative, instead of O(FD_STEP^2): enough for the chord method's Jacobian, which only has to contract)."""
         points, jac_of = (fd_forward_points, fd_forward_residual_jac) if forward else (fd_points, fd_residual_jac)
         sch = np.stack([self.to_schedule(row) for row in points(v, FD_STEP)])
         if np.any(np.abs(sch[:, :, 0]) >= math.pi / 2 - self.db.angle_margin) or np.any(sch[:, :, 2:] <= 0):

@@ -8,7 +8,10 @@ step's answer is added as a candidate (warm start).  A narrow feasible window of
 (0.6 deg at (1.0, 0.95)) is found because the first grid is finer than it.  On the exact map the search
 is local first (``LocalFirstSearch``): along a trajectory the answer moves little from apex to apex, so a
 small grid around the warm start, checked against a coarse scan of the whole box, answers most apexes,
-and the whole grid runs only where that check fails.
+and the whole grid runs only where that check fails. On a smooth surrogate with four controls (the 3D
+deadbeat's NLQR) one coarse grid is followed by projected Gauss-Newton steps on the cost's residuals
+(``GaussNewtonSearch``): the best grid cell's local minimum, as good as the zoom stages' answer in fewer model
+calls.
 """
 
 from __future__ import annotations

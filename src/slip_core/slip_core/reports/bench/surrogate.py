@@ -34,7 +34,7 @@ def bench_surrogate(repeat: int = 2000) -> dict:
 def nn_activations_ab(repeat: int = 300) -> dict:
     """Return one 3D NLQR stage's prediction (nn-3d, 5^4 candidates; ms) with the float32 activations (the default)
     against float64 ones, alternated in one process, and the largest output difference against its bound."""
-    from ...artifacts.surrogate import _nn_hidden, _nn_output, _standardise, load_model
+    from ...artifacts.surrogate import _nn_output, _standardise, load_model
     from ...physics.params import SPRINTER_3D
 
     m = load_model("nn-3d", default_models_dir(), SPRINTER_3D)
@@ -44,8 +44,8 @@ def nn_activations_ab(repeat: int = 300) -> dict:
     u = rng.uniform(dom[3:, 0], dom[3:, 1], (5**4, 4))
     state = dom[:3].mean(axis=1)
 
-    def float64_activations() -> np.ndarray:
-        hidden = _nn_hidden(_standardise(state, u, a["x_mean"], a["x_scale"]), w1, b1).astype(np.float64)
+    def float64_activations() -> np.ndarray:  # the same network with every intermediate in float64
+        hidden = _standardise(state, u, a["x_mean"], a["x_scale"]) @ w1 + b1
         return _nn_output(np.tanh(hidden), a["w2"], a["b2"], a["y_mean"], a["y_scale"])
 
     def float32_activations() -> np.ndarray:
