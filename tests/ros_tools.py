@@ -7,6 +7,7 @@ import time
 
 from conftest import MODELS, ROOT
 from slip_core.io.launcher import Launch, read_json, run_demo, wait_for_file
+from slip_core.runtime.progress_file import read_progress
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
 
@@ -23,13 +24,9 @@ def wait_progress(path, n, timeout=120.0):
     """Wait until the simulator's progress file reaches n steps; return the count."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        try:
-            with open(path) as fh:
-                k = int(fh.read().strip() or 0)
-            if k >= n:
-                return k
-        except (OSError, ValueError):
-            pass
+        k = read_progress(path)
+        if k >= n:
+            return k
         time.sleep(0.05)
     raise TimeoutError(f"progress {path} did not reach {n}")
 

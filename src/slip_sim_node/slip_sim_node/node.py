@@ -34,6 +34,7 @@ from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, stopped_by_shutdown
 from slip_core.runtime.parameters import SIM_PARAMETERS, ros_descriptor, startup_values
+from slip_core.runtime.progress_file import ProgressFile
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.settings import LiveSettings, SimSettings
 from slip_core.runtime.sim_loop import SimLoop
@@ -70,7 +71,7 @@ class SlipSim(Node):
         self.sim = self.loop.sim
         self.run_id = s.run_id or time.strftime("run-%Y%m%d-%H%M%S")
         self.summary_path = s.summary_path
-        self.progress_path = s.progress_path
+        self.progress = ProgressFile(s.progress_path) if s.progress_path else None
         self.wait_for_controller = s.wait_for_controller
         step(self.sim.state, self.sim.fallback_control(), self.cfg.params)  # compile before any endpoint exists
         self.pub_apex = self.create_publisher(ApexState, topics.APEX_STATE, QOS)
@@ -242,9 +243,8 @@ class SlipSim(Node):
             frames = step_frames(state, out.control, self.cfg.params, self.marker_rate, self.cfg.plant)
             self.frames.add(frames, apex_time, self.loop.cfg.real_time_factor, out.step)
             self._commanded[out.step] = out.control
-        if self.progress_path:
-            with open(self.progress_path, "w", encoding="ascii") as fh:
-                fh.write(str(self.sim.step_index))
+        if self.progress is not None:
+            self.progress.set(self.sim.step_index)  # handed to a writer thread: no file I/O on the step's path
         if out.failure:
             self.get_logger().warning(f"step {out.step}: fell ({out.failure.name})"
                                    + ("; reset to the initial state" if out.reset else ""))
@@ -378,6 +378,10 @@ class SlipSim(Node):
     def finish(self) -> None:
         """Publish final diagnostics, write the summary, and stop spinning."""
         self.publish_diagnostics()
+        if self.progress is not None:
+            self.progress.close()
+            if self.progress.error:
+                self.get_logger().warning(self.progress.error)
         self.get_logger().info(f"done: {json.dumps(self.write_summary())}")
         self.done = True
 

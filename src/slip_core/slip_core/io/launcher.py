@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from ..runtime.progress_file import read_progress
 from ..runtime.topics import normalize_namespace, recording_regex
 
 
@@ -182,7 +183,7 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
                         raise RuntimeError(f"{p.name} exited with status {p.popen.returncode}: {last_line}")
                 if time.monotonic() > t_end:
                     raise RuntimeError("demo timed out")
-                n = _read_progress(progress_path)
+                n = read_progress(progress_path)
                 if monitor is not None:
                     monitor(n, launch)
                 if n > last:
@@ -236,12 +237,4 @@ def process_usage(pid: int) -> tuple[float, float]:
         return rss, cpu
     except (OSError, StopIteration, ValueError, IndexError):
         return math.nan, math.nan
-
-
-def _read_progress(path: str) -> int:
-    try:
-        with open(path, encoding="ascii") as fh:
-            return int(fh.read().strip() or 0)
-    except (OSError, ValueError):
-        return 0
 
