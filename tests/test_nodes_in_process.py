@@ -7,6 +7,7 @@ import time
 import pytest
 import rclpy
 from rclpy.parameter import Parameter
+from ros_tools import wait_progress
 
 from conftest import MODELS
 from slip_core.runtime.latency import time_to_seconds
@@ -144,7 +145,8 @@ def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_
         node.on_deadline()
         out = outcomes[-1]
         assert out.step == 0 and out.controller == "test" and not out.deadline_missed and out.failure == 0
-        assert out.touchdown_angle == theta and (tmp_path / "progress").read_text() == "1"
+        assert out.touchdown_angle == theta
+        assert wait_progress(str(tmp_path / "progress"), 1) == 1  # its writer thread writes the count
         assert math.isfinite(node.apex_clock.due)  # lockstep: the next apex is due at once, on the apex clock
         # the outcome announces it, for the controller to be ready then
         assert time_to_seconds(out.next_apex_time) == pytest.approx(node.apex_clock.due, abs=1e-6)

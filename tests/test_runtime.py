@@ -717,7 +717,7 @@ def test_progress_file_hands_the_count_to_its_writer_and_set_never_waits_for_the
     pf.set(500)
     pf.close(timeout=30.0)
     assert read_progress(path) == 500  # the latest count wins, and close writes it
-    assert pf.error is None and not any(t.name == "progress-file" for t in threading.enumerate())
+    assert pf.error is None and not any(t.name == f"progress-file {path}" for t in threading.enumerate())
 
 
 def test_progress_file_readers_see_whole_numbers_only_and_a_bad_path_is_one_line(tmp_path):

@@ -24,7 +24,7 @@ class ProgressFile:
         self._closed = False
         self._error: str | None = None
         self._cv = threading.Condition()
-        self._thread = threading.Thread(target=self._run, name="progress-file", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"progress-file {path}", daemon=True)
         self._thread.start()
 
     def set(self, steps: int) -> None:
