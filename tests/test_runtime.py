@@ -692,28 +692,28 @@ def test_newton_continuation_stops_before_a_jacobian_that_would_end_past_its_bud
 
 # ---------------------------------------------------------------------------------------- ProgressFile
 def test_progress_file_hands_the_count_to_its_writer_and_set_never_waits_for_the_filesystem(tmp_path):
-    import os
     import threading
     import time
 
     from slip_core.runtime.progress_file import ProgressFile, read_progress
 
+    release = threading.Event()
+
+    class Stalled(ProgressFile):  # its writes wait, as a truncation waits for the journal, until released
+        def _write(self, steps: int) -> None:
+            release.wait()
+            super()._write(steps)
+
     path = str(tmp_path / "progress")
-    os.mkfifo(f"{path}.tmp")  # the writer's first open blocks until someone reads: a filesystem that stalls
-    pf = ProgressFile(path)
+    pf = Stalled(path)
     for n in range(1, 200):  # the node's thread goes on while its writer is stuck
         pf.set(n)
-    assert read_progress(path) == 0  # nothing written yet: the writer is still in its first open
-    fd = os.open(f"{path}.tmp", os.O_RDONLY | os.O_NONBLOCK)  # unblock it, and take what it wrote
-    data, give_up = b"", time.monotonic() + 60.0  # a hang guard, not a budget
-    while not data and time.monotonic() < give_up:
-        try:
-            data = os.read(fd, 64)
-        except BlockingIOError:
-            pass
+    assert read_progress(path) == 0  # nothing written yet: the writer is still in its first write
+    release.set()
+    give_up = time.monotonic() + 60.0  # a hang guard, not a budget
+    while read_progress(path) == 0 and time.monotonic() < give_up:
         time.sleep(0.01)
-    os.close(fd)
-    assert 1 <= int(data) <= 199  # one of the counts handed over, whole
+    assert 1 <= read_progress(path) <= 199  # one of the counts handed over, whole
     pf.set(500)
     pf.close(timeout=30.0)
     assert read_progress(path) == 500  # the latest count wins, and close writes it
@@ -742,7 +742,8 @@ def test_progress_file_readers_see_whole_numbers_only_and_a_bad_path_is_one_line
     assert read_progress(path) == 2999
     assert seen == sorted(seen) and set(seen) <= set(range(3000))  # never a torn, larger or older number
 
-    bad = ProgressFile(str(tmp_path / "no-such-dir" / "progress"))
+    (tmp_path / "a-file").write_text("")  # a path under a file cannot be written (a missing folder is made)
+    bad = ProgressFile(str(tmp_path / "a-file" / "progress"))
     bad.set(5)  # does not raise on the node's thread
     bad.close(timeout=30.0)
-    assert bad.error is not None and "no-such-dir" in bad.error and "\n" not in bad.error
+    assert bad.error is not None and "a-file" in bad.error and "\n" not in bad.error

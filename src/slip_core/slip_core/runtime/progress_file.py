@@ -10,8 +10,9 @@ a temporary file renamed over the old one: the reader sees one whole number or t
 
 from __future__ import annotations
 
-import os
 import threading
+
+from ..artifacts.files import atomic_write
 
 
 class ProgressFile:
@@ -19,7 +20,6 @@ class ProgressFile:
 
     def __init__(self, path: str) -> None:
         self.path = path
-        self._tmp = f"{path}.tmp"
         self._pending: int | None = None
         self._closed = False
         self._error: str | None = None
@@ -58,10 +58,9 @@ class ProgressFile:
 
     def _write(self, steps: int) -> None:
         try:
-            with open(self._tmp, "w", encoding="ascii") as fh:
+            with atomic_write(self.path, "w") as fh:
                 fh.write(str(steps))
-            os.replace(self._tmp, self.path)
-        except OSError as exc:  # a progress bar is not worth a node: keep the first error for the summary
+        except OSError as exc:  # a progress bar is not worth a node: keep the first error, the node logs it
             if self._error is None:
                 self._error = f"progress file {self.path}: {exc}"
 
