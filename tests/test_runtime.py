@@ -386,7 +386,7 @@ def test_arrival_estimate_opens_the_command_window_at_the_earliest_recent_answer
     bp.expect(at=1.0 + est.earliest(), until=1.02)  # apex published at 1.0
     assert bp.timeout(1.001) == pytest.approx(0.007) and bp.timeout(1.0085) == 0.0
     # the simulator loop keeps it: a command accepted 9 ms after its apex went out makes the next one due then
-    loop = make_loop()
+    loop = make_loop(command_window="earliest")
     p = loop.publish_apex(10.0)
     assert p.command_due == 10.0  # no answer yet: due at once
     loop.on_command(10.009, 0, NOMINAL, "nlqr-exact")
@@ -398,6 +398,16 @@ def test_arrival_estimate_opens_the_command_window_at_the_earliest_recent_answer
     at_apex.on_command(10.009, 0, NOMINAL, "nlqr-exact")
     p2 = at_apex.publish_apex(at_apex.on_deadline(p.deadline).next_due)
     assert p2.command_due == p2.stamp
+    # the default never turns hot: the simulator blocks until DDS delivers the command
+    never = make_loop()
+    p = never.publish_apex(10.0)
+    never.on_command(10.009, 0, NOMINAL, "nlqr-exact")
+    p2 = never.publish_apex(never.on_deadline(p.deadline).next_due)
+    assert p.command_due == p2.command_due == math.inf
+    bp.expect(at=p2.command_due, until=p2.deadline)
+    assert bp.timeout(p2.stamp) == bp.idle  # blocks (up to the idle cap) right up to the deadline
+    with pytest.raises(ValueError, match="command_window must be one of earliest, apex, none"):
+        LoopConfig(command_window="soon")
 
 
 @pytest.mark.parametrize("fallback", ["lqr", "nominal", "hold_last"])

@@ -61,9 +61,10 @@ PARAMETERS = [
         description="lower this process's CPU priority by this much (os.nice): the control loop "
                     "comes first when the cores are busy",
         integer_range=[IntegerRange(from_value=0, to_value=19, step=1)])),
-    ("sched_idle", False, ParameterDescriptor(
+    ("sched_idle", True, ParameterDescriptor(
         description="run every thread of the recorder under SCHED_IDLE: only on a core the nodes leave free, and "
-                    "never preempting them on waking (nice alone does not promise that)")),
+                    "never time-slicing with a solve on its core (nice alone does not promise that); false: "
+                    "the normal scheduler at `nice`")),
     ("flush_period", 0.5, ParameterDescriptor(
         description="flush the open chunk this often, s (bounds what a crash loses)",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
@@ -200,7 +201,11 @@ def main(args: list[str] | None = None) -> int:
     ex.add_node(node)
     os.nice(int(node.get_parameter("nice").value))
     if node.get_parameter("sched_idle").value:
-        node.get_logger().info(f"scheduling: {run_in_background()}")
+        try:
+            node.get_logger().info(f"scheduling: {run_in_background()}")
+        except OSError as e:  # a sandbox that refuses the policy: record anyway, at nice
+            node.get_logger().warning(f"scheduling: SCHED_IDLE refused ({e.strerror}); recording at nice "
+                                      f"{node.get_parameter('nice').value}")
     freeze_heap()
     try:
         ex.spin()

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from ..artifacts.files import default_models_dir
 from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
 from .realtime import parse_cpus
+from .sim_loop import COMMAND_WINDOWS
 from .simulation import FALLBACKS, ON_FALL
 from .spin import SPIN_MODES
 
@@ -149,12 +150,14 @@ SIM_PARAMETERS = (
     P("progress_path", "", "keep the number of completed steps in this file"),
     P("diagnostics_period", 1.0, "period of /diagnostics, s", 0.05, 60.0),
     P("spin", "busy_poll", "executor wait: 'blocking' (sleep until DDS wakes the node) or 'busy_poll' (keep "
-                               "the core awake from just before an apex is due until its command arrives)",
+                               "the core awake from just before an apex is due until it is out, and for its "
+                               "command as command_window says)",
       choices=SPIN_MODES),
-    P("command_window", "earliest", "busy_poll: when the wait for a command turns hot: 'earliest' (at the "
-                                    "earliest of the last 16 answers' delays, so a slow solve has the core to "
-                                    "itself until then) or 'apex' (as soon as the apex is out)",
-      choices=("earliest", "apex")),
+    P("command_window", "none", "busy_poll: when the wait for a command turns hot: 'none' (never: the wait "
+                                "blocks until DDS delivers the command, so the controller's solve and the "
+                                "recorder have the cores), 'earliest' (at the earliest of the last 16 answers' "
+                                "delays) or 'apex' (as soon as the apex is out)",
+      choices=COMMAND_WINDOWS),
     # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
     # does not allow it
     P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",

@@ -25,6 +25,10 @@ from .spin import ArrivalEstimate
 ERROR_MISS_RATIO = 0.05
 
 
+#: When the simulator's wait for a command turns hot (busy-polled): see LoopConfig.command_window.
+COMMAND_WINDOWS = ("earliest", "apex", "none")
+
+
 @dataclass(frozen=True)
 class LoopConfig:
     """Timing of the simulator loop (s, on the node clock)."""
@@ -33,15 +37,17 @@ class LoopConfig:
     lockstep: bool = False  # step as soon as the command arrives instead of at the deadline
     stall_threshold: float = 0.020  # a deadline timer this late means the machine froze
     max_steps: int = 0  # 0 = unlimited
-    command_window: str = "earliest"  # when a command is due: 'earliest' recent answer delay, or 'apex' (at once)
+    # when the wait for a command turns hot: 'none' (never: it blocks until DDS delivers the command, and the
+    # cores are the solve's and the recorder's), 'earliest' recent answer delay, or 'apex' (at once)
+    command_window: str = "none"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.real_time_factor) and self.real_time_factor > 0):
             raise ValueError(f"real_time_factor must be a positive finite number, got {self.real_time_factor!r}")
         if self.max_steps < 0:
             raise ValueError(f"steps must be >= 0, got {self.max_steps!r}")
-        if self.command_window not in ("earliest", "apex"):
-            raise ValueError(f"command_window must be 'earliest' or 'apex', got {self.command_window!r}")
+        if self.command_window not in COMMAND_WINDOWS:
+            raise ValueError(f"command_window must be one of {', '.join(COMMAND_WINDOWS)}, got {self.command_window!r}")
 
     @classmethod
     def from_settings(cls, s) -> LoopConfig:
@@ -59,7 +65,8 @@ class PublishedApex:
     stamp: float  # now: when the message goes out
     deadline: float  # apex_time + the step's budget (a late timer shortens the time left, as in physics)
     delay: float  # s from now until the deadline (0 when it has passed)
-    command_due: float  # when its command tends to come: stamp + the earliest recent answer delay (or stamp)
+    command_due: float  # when the wait for its command turns hot: stamp + the earliest recent answer delay (or
+    # stamp; inf: never)
 
 
 @dataclass(frozen=True)
@@ -155,7 +162,7 @@ class SimLoop:
         self._apex_time, self._published = apex_time, now
         self._awaiting = (a.step, deadline)
         self._received, self._rejected = None, False
-        due = now + (self.answer_delay.earliest() if self.cfg.command_window == "earliest" else 0.0)
+        due = now + {"earliest": self.answer_delay.earliest(), "apex": 0.0, "none": math.inf}[self.cfg.command_window]
         return PublishedApex(a, apex_time, now, deadline, max(0.0, deadline - now), due)
 
     def awaiting_command(self, now: float) -> bool:
