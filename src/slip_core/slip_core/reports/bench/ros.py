@@ -55,10 +55,10 @@ ENGINE = {"plant.engine": "mujoco"}
 #: nice 10 (default: SCHED_IDLE), and both (session 17's defaults). Then nlqr-nn expecting the apex one period
 #: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder at nice 10;
 #: nlqr-exact's command window (never hot, the default, vs at the apex and at the earliest answer) and its
-#: search on two threads (the default) vs one; the 3D deadbeat answering in the apex callback (inline) against its worker and watchdog (the default
-#: for a controller whose solve is not ``bounded``), and both its nodes under SCHED_FIFO. The last two step
-#: the MuJoCo plant in the simulator (its cost per hop; with $SLIP_MODELS at models fitted to the engine's
-#: bags, nlqr-p2-kd is the learned one).
+#: search on two threads (the default) vs one; the 3D deadbeat answering in the apex callback (inline) against
+#: its worker and watchdog (the default for a controller whose solve is not ``bounded``), and both its nodes
+#: under SCHED_FIFO. The last two step the MuJoCo plant in the simulator (its cost per hop; with $SLIP_MODELS
+#: at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
