@@ -5,6 +5,8 @@ import subprocess
 import sys
 from argparse import Namespace
 
+import pytest
+
 from slip_core.cli.main import build_parser
 from slip_core.reports.bench import SECTIONS, BenchOptions
 
@@ -74,3 +76,112 @@ def test_each_run_is_judged_against_its_own_steal_share_as_well_as_the_floor():
     assert nn["floor_during_run"] == "quiet" and nn["latency_p99_over_idle_round_trip_p99"]["met"]
     assert nn["sim_timer_p99_ms"]["met"] and not db["sim_timer_p99_ms"]["met"]
     assert db["floor_during_run"].startswith("noisy (the hypervisor stole 7.6 % of CPU time)")
+
+
+# ------------------------------------------------------------------------------------ scheduler trace
+def _switch(cpu: int, ts: float, prev: tuple[str, int], state: str, nxt: tuple[str, int]) -> str:
+    """One sched_switch line as tracefs prints it."""
+    return (f"{prev[0]:>16}-{prev[1]:<6} [{cpu:03d}] d..2. {ts:.6f}: sched_switch: prev_comm={prev[0]} "
+            f"prev_pid={prev[1]} prev_prio=120 prev_state={state} ==> next_comm={nxt[0]} next_pid={nxt[1]} "
+            "next_prio=120")
+
+
+#: Four context switches on core 0 and two on core 1 (comm names with spaces and dashes, as threads have).
+CTL, SIM, REC = ("slip_controller", 11), ("slip sim-x", 22), ("rec-33", 33)
+TRACE = ["# tracer: nop",
+         _switch(0, 100.0, ("swapper/0", 0), "R", CTL), _switch(0, 100.001, CTL, "R", SIM),
+         _switch(0, 100.0015, SIM, "S", CTL), _switch(1, 100.0002, ("swapper/1", 0), "R", REC),
+         _switch(1, 100.0007, REC, "S", ("swapper/1", 0)), _switch(0, 100.003, CTL, "S", ("swapper/0", 0))]
+
+
+def test_the_scheduler_trace_says_what_ran_on_each_core_in_a_stage_window():
+    from slip_core.reports.sched_trace import IDLE, comm_names, core_shares, parse_switches, stage_shares
+
+    runs = parse_switches(TRACE)
+    assert [(r.tid, r.start, r.end) for r in runs[0]][1:] == [(11, 100.0, 100.001), (22, 100.001, 100.0015),
+                                                             (11, 100.0015, 100.003), (0, 100.003, 100.003)]
+    assert runs[1][-1] == (100.0007, 100.003, 0, "swapper/1")  # the last run lasts to the trace's last event
+    assert comm_names(runs)[22] == "slip sim-x"
+    shares = core_shares(runs, 100.0005, 100.002)
+    assert shares[(0, 11)] == pytest.approx(0.0005 + 0.0005) and shares[(0, 22)] == pytest.approx(0.0005)
+    assert shares[(1, 33)] == pytest.approx(0.0002) and shares[(1, 0)] == pytest.approx(0.0013)
+    # windows on the node clock (offset 1000 s from the trace's): one slow (2.5 ms), one not (0.2 ms)
+    out = stage_shares([(1100.0005, 1100.003), (1100.0026, 1100.0028), (float("nan"), 1.0)], runs,
+                       {11: "controller:main", 22: "sim:main"}, offset=1000.0, slow=0.001, names=comm_names(runs))
+    assert out["windows"] == {"slow": 1, "rest": 1}
+    assert out["slow"]["window"] == pytest.approx(2.5) and out["slow"]["sim:main"] == pytest.approx(0.5)
+    assert out["slow"]["controller:main"] == pytest.approx(2.0)
+    assert out["slow"]["rec-33[33]"] == pytest.approx(0.2) and out["slow"][IDLE] == pytest.approx(2.3)
+    assert out["rest"] == {"window": pytest.approx(0.2), "controller:main": pytest.approx(0.2),
+                           IDLE: pytest.approx(0.2)}
+
+
+def test_thread_roles_name_every_thread_of_a_node_by_its_process(tmp_path):
+    import os
+    import threading
+
+    from slip_core.reports.sched_trace import thread_roles
+
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        roles = thread_roles({"me": os.getpid(), "gone": 2 ** 22 + 7})
+    finally:
+        stop.set()
+        t.join()
+    assert roles[os.getpid()] == "me:main" and roles[t.native_id].startswith("me:")  # named as the OS names it
+    assert roles[t.native_id] != "me:main"
+    assert all(r.startswith("me:") for r in roles.values())  # the ended process adds nothing
+
+
+def test_a_real_scheduler_trace_sees_this_thread_run_or_is_refused_in_one_line(tmp_path):
+    """On a machine that allows it (root, tracefs), a 20 ms busy loop on a named thread shows up in the trace
+    as about that long; elsewhere the trace and `slip bench --ros-sched-trace` refuse in one line."""
+    import os
+    import threading
+    import time
+
+    from slip_core.reports.sched_trace import (
+        TRACEFS,
+        SchedTrace,
+        TraceRefused,
+        core_shares,
+        parse_switches,
+        tracefs_refusal,
+    )
+
+    if tracefs_refusal() and os.geteuid() == 0 and os.path.isdir(TRACEFS):
+        subprocess.run(["mount", "-t", "tracefs", "nodev", TRACEFS], capture_output=True)
+    if why := tracefs_refusal():
+        assert "\n" not in why and "not writable" in why
+        with pytest.raises(TraceRefused, match="cannot trace the scheduler"):
+            SchedTrace(str(tmp_path / "t.txt")).__enter__()
+        r = _slip("bench", "--only", "ros", "--ros-sched-trace")
+        assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "cannot trace" in r.stderr
+        return
+    spans = {}
+
+    def busy():
+        t0 = time.time()
+        while time.time() - t0 < 0.020:
+            pass
+        spans["busy"] = (t0, time.time(), threading.get_native_id())
+
+    event = os.path.join(TRACEFS, "events/sched/sched_switch/enable")
+    with open(event) as fh:
+        before = fh.read().strip()
+    with SchedTrace(str(tmp_path / "t.txt"), buffer_kb=4096) as trace:
+        time.sleep(0.01)
+        th = threading.Thread(target=busy)
+        th.start()
+        th.join()
+        time.sleep(0.01)
+    t0, t1, tid = spans["busy"]
+    with open(trace.out_path) as fh:
+        runs = parse_switches(fh)
+    ran = sum(s for (_, t), s in core_shares(runs, t0 - trace.offset, t1 - trace.offset).items() if t == tid)
+    # it ran for most of its 20 ms on some core (a VM may steal some of it; the clocks agree to well under 1 ms)
+    assert 0.010 < ran <= (t1 - t0) + 0.001, ran
+    with open(event) as fh:
+        assert fh.read().strip() == before  # the event is put back as it was

@@ -148,6 +148,11 @@ def cmd_bench(args: argparse.Namespace) -> None:
     unknown = [n for n in names if n not in SECTIONS]
     if unknown:
         raise CliError(f"unknown bench section(s) {unknown}; known: {sorted(SECTIONS)}")
+    if args.ros_sched_trace:
+        from ..reports.sched_trace import tracefs_refusal
+
+        if why := tracefs_refusal():
+            raise CliError(why)
     log = None if args.json else (lambda line: print(line, file=sys.stderr))
     res = run_sections(names, BenchOptions.from_args(args), log=log)
     emit(args, res, lambda d: "\n".join(format_section(k, v) for k, v in d.items()))
@@ -217,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ros-runs", help="ros section: only these runs (keys such as nlqr-p2/blocking/record, or "
                                       "controller names; comma-separated)")
     p.add_argument("--ros-real-time-factor", type=float, help="real_time_factor of those runs (default 1.0)")
+    p.add_argument("--ros-sched-trace", action="store_true", default=None,
+                   help="ros section: record the kernel's context switches beside each run (tracefs, root) and "
+                        "give what ran on the cores in the slowest 5 %% of each stage's windows (sched_trace)")
     p.add_argument("--startup-runs", type=int, help="startup section: node starts per controller (default 5)")
     p.add_argument("--startup-baseline", metavar="TREE",
                    help="startup section: also time the controller node of this source tree (another commit's "

@@ -100,7 +100,7 @@ ROS_RUNS = (
 )
 
 
-def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ()) -> dict:
+def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (), sched_trace: bool = False) -> dict:
     """Return real-time end-to-end latency over ROS 2 for nlqr-p2 and nlqr-exact, the transport floor,
     recording on vs off, and SingleThreaded vs Events executor (separate processes, real DDS)."""
     import json
@@ -112,6 +112,7 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
 
     from ...io.launcher import find_executable, process_usage, ros_args, run_demo
     from ..freeze_probe import FreezeProbe, misses_against_freezes
+    from ..sched_trace import thread_roles
 
     models = default_models_dir()
     tmp = tempfile.mkdtemp(prefix="slip-bench-ros-")
@@ -158,15 +159,20 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
         usage: list[tuple[int, float]] = []  # (steps done, the simulator's CPU seconds)
         rec_usage: list[tuple[float, float]] = []  # (wall s, the recorder's CPU seconds)
 
-        def monitor(n: int, launch, usage=usage, rec_usage=rec_usage) -> None:
+        roles: dict[int, str] = {}  # thread id -> node:thread, for the scheduler trace
+
+        def monitor(n: int, launch, usage=usage, rec_usage=rec_usage, roles=roles) -> None:
             live = {p.name: p for p in launch.procs if p.popen.poll() is None}
+            if sched_trace and n in (1, 2):  # every thread exists once the simulator has stepped
+                roles.update(thread_roles({name: p.popen.pid for name, p in live.items()}))
             if n > 0 and "sim" in live:
                 usage.append((n, process_usage(live["sim"].popen.pid)[1]))
             if n > 0 and "recorder" in live:
                 rec_usage.append((time.monotonic(), process_usage(live["recorder"].popen.pid)[1]))
 
         cpu0 = psutil.cpu_times()
-        with FreezeProbe(freezes_file, priority=PROBE_PRIORITY):
+        tracer = _tracer(sched_trace, os.path.join(tmp, f"sched_{key.replace('/', '_')}.txt"))
+        with FreezeProbe(freezes_file, priority=PROBE_PRIORITY), tracer as trace:
             s = run_demo(opts, progress=True, monitor=monitor)
         steal = steal_share(cpu0, psutil.cpu_times())
         row = {k: s[k] for k in ("steps", "falls", "deadline_misses", "machine_stall_misses", "fallbacks",
@@ -191,6 +197,8 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = ())
         row["steal_share"] = round(steal, 4)  # the hypervisor's share of all CPU time during the run
         row["in_node_solve_p50_ms"] = s.get("stages", {}).get("solve", {}).get("p50")
         row["during_the_run"] = misses_against_freezes(s.get("bag"), freezes_file)
+        if sched_trace:
+            row["sched_trace"] = _trace_shares(trace, s.get("bag"), roles)
         out[key] = row
     # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
     # and against the same solve after the gait's idle gap (what the machine alone does to it)
@@ -300,6 +308,45 @@ def _floor_verdict(out: dict) -> dict:
             f"noisy ({'; '.join(noise)}): judge the latencies as ratios to the floor"}
 
 
+#: The stages whose windows the scheduler trace looks into: the controller's own share, and the apex's way in.
+TRACED_STAGES = {"in_controller": ("apex_received", "command_published"), "dds_in": ("apex_published",
+                                                                                        "apex_received")}
+#: The share of each stage's windows the trace calls slow: the slowest this fraction.
+SLOWEST = 0.05
+
+
+def _tracer(on: bool, path: str):
+    """Return a SchedTrace to path when on, else a context that does nothing (yielding None)."""
+    from contextlib import nullcontext
+
+    from ..sched_trace import SchedTrace
+
+    return SchedTrace(path) if on else nullcontext()
+
+
+def _trace_shares(trace, bag: str | None, roles: dict[int, str]) -> dict | str:
+    """Return, per traced stage, what ran on the cores in its slowest windows against the rest (or why not)."""
+    from ...io.bags import read_bag
+    from ...runtime.latency import time_to_seconds
+    from ...runtime.topics import STEP_OUTCOME, absolute
+    from ..sched_trace import comm_names, parse_switches, stage_shares
+
+    if trace is None or not bag:
+        return "not traced: no trace or no bag"
+    with open(trace.out_path, encoding="ascii", errors="replace") as fh:
+        runs = parse_switches(fh)
+    outcomes = read_bag(bag).messages.get(absolute(STEP_OUTCOME), [])
+    out: dict = {}
+    for stage, (a, b) in TRACED_STAGES.items():
+        windows = [(time_to_seconds(getattr(o, a)), time_to_seconds(getattr(o, b))) for o in outcomes]
+        lengths = sorted(w[1] - w[0] for w in windows if np.isfinite(w[1] - w[0]))
+        if not lengths:
+            continue
+        slow = lengths[min(len(lengths) - 1, int((1 - SLOWEST) * len(lengths)))]
+        out[stage] = stage_shares(windows, runs, roles, trace.offset, slow, comm_names(runs))
+    return out
+
+
 def run(*, options: BenchOptions) -> dict:
     """Return the section's results for the options' steps, real-time factor and runs."""
-    return bench_ros(options.ros_steps, options.ros_real_time_factor, options.ros_runs)
+    return bench_ros(options.ros_steps, options.ros_real_time_factor, options.ros_runs, options.ros_sched_trace)
