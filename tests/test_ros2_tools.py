@@ -80,8 +80,12 @@ def live(tmp_path_factory):
     run = RunningLaunch(tmp, steps="0", bags_dir=str(tmp / "bags"), run_id="live", models_dir=MODELS)
     run.bag = str(tmp / "bags" / "live")
     run.tmp = tmp
-    run.wait_for(r"\[slip_sim\]: slip_sim ready", 180)
-    retry(lambda: ros2("topic", "echo", "--once", "/slip/step_outcome", timeout=60).returncode == 0, 120)
+    try:
+        run.wait_for(r"\[slip_sim\]: slip_sim ready", 180)
+        retry(lambda: ros2("topic", "echo", "--once", "/slip/step_outcome", timeout=60).returncode == 0, 120)
+    except BaseException:
+        run.stop()  # a launch that never came up must not outlive the tests (its nodes stay in the domain)
+        raise
     yield run
     run.stop()
 
