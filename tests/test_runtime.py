@@ -398,8 +398,8 @@ def test_arrival_estimate_opens_the_command_window_at_the_earliest_recent_answer
     at_apex.on_command(10.009, 0, NOMINAL, "nlqr-exact")
     p2 = at_apex.publish_apex(at_apex.on_deadline(p.deadline).next_due)
     assert p2.command_due == p2.stamp
-    # the default never turns hot: the simulator blocks until DDS delivers the command
-    never = make_loop()
+    # 'none' never turns hot: the simulator blocks until DDS delivers the command
+    never = make_loop(command_window="none")
     p = never.publish_apex(10.0)
     never.on_command(10.009, 0, NOMINAL, "nlqr-exact")
     p2 = never.publish_apex(never.on_deadline(p.deadline).next_due)
