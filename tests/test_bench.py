@@ -102,18 +102,22 @@ def test_the_scheduler_trace_says_what_ran_on_each_core_in_a_stage_window():
                                                              (11, 100.0015, 100.003), (0, 100.003, 100.003)]
     assert runs[1][-1] == (100.0007, 100.003, 0, "swapper/1")  # the last run lasts to the trace's last event
     assert comm_names(runs)[22] == "slip sim-x"
+    #: timestamps near 100 s are spaced 1.4e-14 s apart in float64: sums of a few differences are exact to 1e-12 s
+    exact = {"abs": 1e-12, "rel": 0}
     shares = core_shares(runs, 100.0005, 100.002)
-    assert shares[(0, 11)] == pytest.approx(0.0005 + 0.0005) and shares[(0, 22)] == pytest.approx(0.0005)
-    assert shares[(1, 33)] == pytest.approx(0.0002) and shares[(1, 0)] == pytest.approx(0.0013)
+    assert shares[(0, 11)] == pytest.approx(0.001, **exact) and shares[(0, 22)] == pytest.approx(0.0005, **exact)
+    assert shares[(1, 33)] == pytest.approx(0.0002, **exact) and shares[(1, 0)] == pytest.approx(0.0013, **exact)
     # windows on the node clock (offset 1000 s from the trace's): one slow (2.5 ms), one not (0.2 ms)
     out = stage_shares([(1100.0005, 1100.003), (1100.0026, 1100.0028), (float("nan"), 1.0)], runs,
                        {11: "controller:main", 22: "sim:main"}, offset=1000.0, slow=0.001, names=comm_names(runs))
     assert out["windows"] == {"slow": 1, "rest": 1}
-    assert out["slow"]["window"] == pytest.approx(2.5) and out["slow"]["sim:main"] == pytest.approx(0.5)
-    assert out["slow"]["controller:main"] == pytest.approx(2.0)
-    assert out["slow"]["rec-33[33]"] == pytest.approx(0.2) and out["slow"][IDLE] == pytest.approx(2.3)
-    assert out["rest"] == {"window": pytest.approx(0.2), "controller:main": pytest.approx(0.2),
-                           IDLE: pytest.approx(0.2)}
+    # stage_shares rounds to 1 us (3 decimals of ms): the values below are exact at that rounding
+    ms = {"abs": 1e-9, "rel": 0}
+    assert out["slow"]["window"] == pytest.approx(2.5, **ms) and out["slow"]["sim:main"] == pytest.approx(0.5, **ms)
+    assert out["slow"]["controller:main"] == pytest.approx(2.0, **ms)
+    assert out["slow"]["rec-33[33]"] == pytest.approx(0.2, **ms) and out["slow"][IDLE] == pytest.approx(2.3, **ms)
+    assert out["rest"] == {"window": pytest.approx(0.2, **ms), "controller:main": pytest.approx(0.2, **ms),
+                           IDLE: pytest.approx(0.2, **ms)}
 
 
 def test_thread_roles_name_every_thread_of_a_node_by_its_process(tmp_path):

@@ -16,6 +16,7 @@ import math
 import os
 import re
 import time
+from bisect import bisect_right
 from collections import Counter, defaultdict
 from collections.abc import Iterable
 from typing import NamedTuple
@@ -70,7 +71,11 @@ class SchedTrace:
         for name in ("trace_clock", "buffer_size_kb", SWITCH_EVENT):
             with open(self._path(name), encoding="ascii") as fh:
                 text = fh.read().strip()
-            self._saved[name] = re.search(r"\[(\w+)\]", text).group(1) if name == "trace_clock" else text
+            if name == "trace_clock":  # '[local] global ...': the bracketed one is in use
+                text = re.search(r"\[(\w+)\]", text).group(1)
+            elif name == "buffer_size_kb":  # an unused buffer reads '7 (expanded: 1408)': the number to write
+                text = text.split()[0]
+            self._saved[name] = text
         self._write("tracing_on", 0)
         self._write("trace_clock", "mono")
         self._write("buffer_size_kb", self.buffer_kb)
@@ -156,25 +161,13 @@ def core_shares(runs: dict[int, list[Run]], t0: float, t1: float) -> Counter:
     """Return {(cpu, tid): s} that each thread ran on each core inside [t0, t1] (monotonic clock, s)."""
     out: Counter = Counter()
     for cpu, rs in runs.items():
-        i = _first(rs, t0)
+        i = max(0, bisect_right(rs, t0, key=lambda r: r.start) - 1)  # the run under way at t0
         while i < len(rs) and rs[i].start < t1:
             overlap = min(t1, rs[i].end) - max(t0, rs[i].start)
             if overlap > 0:
                 out[(cpu, rs[i].tid)] += overlap
             i += 1
     return out
-
-
-def _first(rs: list[Run], t: float) -> int:
-    """Index of the last run starting at or before t (0 if none): a bisection on the starts."""
-    lo, hi = 0, len(rs)
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if rs[mid].start <= t:
-            lo = mid + 1
-        else:
-            hi = mid
-    return max(0, lo - 1)
 
 
 def stage_shares(windows: list[tuple[float, float]], runs: dict[int, list[Run]], roles: dict[int, str],
