@@ -14,7 +14,15 @@ import time
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, EmitEvent, LogInfo, OpaqueFunction, RegisterEventHandler, Shutdown
+from launch.actions import (
+    DeclareLaunchArgument,
+    EmitEvent,
+    LogInfo,
+    OpaqueFunction,
+    RegisterEventHandler,
+    Shutdown,
+    TimerAction,
+)
 from launch.event_handlers import OnProcessExit
 from launch.events import matches_action
 from launch.substitutions import LaunchConfiguration
@@ -39,6 +47,8 @@ ARGUMENTS = (
     ("namespace", "", "ROS namespace of every node and topic (hopper1: /hopper1/slip/apex_state, "
                       "/hopper1/slip_controller); several hoppers share one ROS graph"),
     ("markers", "true", "publish /slip/markers (the hopper for Foxglove or RViz; config/foxglove_layout.json)"),
+    ("configure_timeout", "120", "s: stop the launch with an error if the controller is not configured by then "
+                                 "(its lifecycle service never answered)"),
 )
 
 
@@ -52,9 +62,12 @@ def shutdown_once(reason: str) -> OpaqueFunction:
     return OpaqueFunction(function=lambda context: [] if context.is_shutdown else [Shutdown(reason=reason)])
 
 
-def once(key: str, first: list, later=None) -> OpaqueFunction:
-    """Return an action that yields ``first`` the first time it runs and ``later`` (or nothing) after."""
-    fired: set[str] = set()
+def once(key: str, first: list, later=None, fired: set[str] | None = None) -> OpaqueFunction:
+    """Return an action that yields ``first`` the first time it runs and ``later`` (or nothing) after.
+
+    ``fired`` (shared with the caller) receives ``key`` when it first runs.
+    """
+    fired = set() if fired is None else fired
 
     def run(context):
         if key in fired:
@@ -92,6 +105,16 @@ def _setup(context):
                                  "run_parameters": json.dumps({**a, "models_dir": models}, sort_keys=True),
                                  "models_dir": models, "topic_regex": recording_regex(ns)}]))
 
+    fired: set[str] = set()  # "activate": the controller is configured; "start": it is active
+    timeout = float(a["configure_timeout"])
+
+    def configured_in_time(context):
+        """Stop the launch with one line if the controller is still not configured (launch exits 1)."""
+        if "activate" in fired or context.is_shutdown:
+            return []
+        raise RuntimeError(f"the controller {controller.node_name} was not configured within {timeout:g} s "
+                           "(its change_state service never answered; README, 'When a launch hangs')")
+
     def transition(tid):
         return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(controller), transition_id=tid))
 
@@ -101,7 +124,8 @@ def _setup(context):
         RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="configuring",
                                                goal_state="inactive",
                                                entities=[once("activate",
-                                                              [transition(Transition.TRANSITION_ACTIVATE)])])),
+                                                              [transition(Transition.TRANSITION_ACTIVATE)],
+                                                              fired=fired)])),
         RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="activating",
                                                goal_state="active",
                                                entities=[once("start", [LogInfo(msg="controller active"), sim],
@@ -113,6 +137,7 @@ def _setup(context):
         RegisterEventHandler(OnProcessExit(target_action=controller,
                                            on_exit=[shutdown_once("the controller exited")])),
         transition(Transition.TRANSITION_CONFIGURE),
+        TimerAction(period=timeout, actions=[OpaqueFunction(function=configured_in_time)]),
     ]
     return actions
 
