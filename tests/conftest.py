@@ -14,13 +14,6 @@ MODELS = os.path.join(ROOT, "models")
 # Every ROS process a test starts inherits this: a domain of its own, discovery on loopback only.
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-DDS_PROFILE = os.path.join(ROOT, "tests", "fastdds_udp_loopback.xml")
-if os.environ.get("SLIP_TEST_DDS", "udp") != "default":
-    # UDP on 127.0.0.1, no shared memory: the suite SIGKILLs nodes, and a killed participant's shared-memory
-    # port makes later ones deaf to each other (the profile's comment says more). LOCALHOST would add shared
-    # memory back, so the range is SUBNET and the profile's whitelist keeps discovery on the loopback.
-    os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = DDS_PROFILE
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
@@ -42,6 +35,5 @@ def paper():
 
 
 def pytest_report_header(config):
-    udp = os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") == DDS_PROFILE
     return (f"slip-stack tests, python {sys.version.split()[0]}, workspace {WS}, "
-            f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}, DDS {'UDP loopback' if udp else 'default transports'}")
+            f"ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']}")

@@ -73,8 +73,8 @@ def test_a_launch_twice_in_a_row_exits_0_each_time_with_its_bag(tmp_path):
 
 
 def test_a_controller_not_configured_in_time_ends_the_launch_with_exit_1_and_one_line(tmp_path):
-    # 0.1 s is shorter than any controller takes to start (a Python process, rclpy, the model): the launch's own
-    # watchdog must fire, name the node and end the run, where launch_ros alone would wait forever
+    # 0.1 s is shorter than any controller takes to start (a Python process, rclpy, the model): the launch must
+    # name the node and end the run, where launch_ros alone would wait for the answer forever
     run = RunningLaunch(tmp_path, steps="5", record="false", markers="false", configure_timeout="0.1",
                         models_dir=MODELS)
     try:
@@ -82,9 +82,9 @@ def test_a_controller_not_configured_in_time_ends_the_launch_with_exit_1_and_one
     finally:
         run.stop()
     out = run.output()
-    said = [ln for ln in out.splitlines() if "was not configured within" in ln]
+    said = [ln for ln in out.splitlines() if "was not made active within" in ln]
     assert rc == 1, out[-3000:]
-    assert len(said) == 1 and "/slip_controller was not configured within 0.1 s" in said[0], out[-3000:]
+    assert len(said) == 1 and "the controller /slip_controller was not made active within 0.1 s" in said[0], out[-3000:]
     assert "slip_sim" not in out, out[-3000:]  # the simulator never started
 
 

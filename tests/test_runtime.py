@@ -757,3 +757,38 @@ def test_progress_file_readers_see_whole_numbers_only_and_a_bad_path_is_one_line
     bad.set(5)  # does not raise on the node's thread
     bad.close(timeout=30.0)
     assert bad.error is not None and "a-file" in bad.error and "\n" not in bad.error
+
+
+# -------------------------------------------------------------------------------- lifecycle requests, on a fake clock
+def test_a_transition_request_lost_at_first_contact_is_sent_again_and_an_answer_lost_counts_as_done():
+    from slip_core.runtime.lifecycle_retry import TransitionRetry
+
+    r = TransitionRetry("configure", retry_after=3.0, timeout=60.0, max_requests=3)
+    r.sent(10.0)
+    assert not r.ask_state(12.9) and r.ask_state(13.0)
+    assert r.decide(13.0, "unconfigured") == "resend"  # the node never saw it
+    r.sent(13.0)
+    assert not r.ask_state(15.0) and r.ask_state(16.0)
+    assert r.decide(16.0, "configuring") == "wait"  # it did: still working (a warm-up can take many seconds)
+    assert not r.ask_state(18.0) and r.ask_state(19.0)  # asked again retry_after s later, not sent again
+    assert r.decide(19.0, None) == "wait"  # busy in on_configure: its get_state is not answered either
+    assert r.decide(22.0, "inactive") == "done"  # configured; only the answer was lost
+    assert r.remaining(22.0) == pytest.approx(48.0, abs=1e-12)
+
+
+def test_a_transition_request_gives_up_after_its_timeout_or_its_requests():
+    from slip_core.runtime.lifecycle_retry import TransitionRetry
+
+    r = TransitionRetry("activate", retry_after=1.0, timeout=10.0, max_requests=2)
+    r.sent(0.0)
+    assert r.decide(1.0, "inactive") == "resend"
+    r.sent(1.0)
+    assert r.decide(2.0, "inactive") == "give up"  # two requests, neither arrived
+    slow = TransitionRetry("configure", retry_after=1.0, timeout=10.0)
+    slow.sent(0.0)
+    assert slow.decide(9.9, "configuring") == "wait" and slow.decide(10.0, "configuring") == "give up"
+    assert slow.decide(10.0, "inactive") == "done"  # the goal state wins even at the deadline
+    with pytest.raises(ValueError, match="transition must be one of"):
+        TransitionRetry("jump")
+    with pytest.raises(ValueError, match="retry_after"):
+        TransitionRetry("configure", retry_after=0.0)

@@ -1,8 +1,10 @@
 """Launch the stack on a full ROS 2 install: ``ros2 launch slip_bringup demo.launch.py [steps:=200] ...``.
 
 The controller is a managed node: the launch configures it (load, verify, warm up), activates it, and
-only then starts the simulator. A controller that refuses to configure shuts the launch down, and so
-does the simulator's exit (``steps:=N``) or the controller's. Each run records into a bag directory of
+only then starts the simulator. slip_lifecycle makes both transitions, sending a request again that was
+lost. A controller that refuses to configure shuts the launch down, one that does not answer within
+``configure_timeout`` s ends it with exit 1, and so does the simulator's exit (``steps:=N``) or the
+controller's (exit 0). Each run records into a bag directory of
 its own (``bags/<run_id>``), with the run id and the launch arguments stored in the bag. The models come
 from slip_bringup's share, so the launch works from any directory. Without ros2launch (ROS 2 from
 PyPI), ``slip demo`` starts the same executables in the same order.
@@ -16,20 +18,17 @@ from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import (
     DeclareLaunchArgument,
-    EmitEvent,
+    ExecuteProcess,
     LogInfo,
     OpaqueFunction,
     RegisterEventHandler,
     Shutdown,
-    TimerAction,
 )
 from launch.event_handlers import OnProcessExit
-from launch.events import matches_action
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import LifecycleNode, Node
 from launch_ros.event_handlers import OnStateTransition
-from launch_ros.events.lifecycle import ChangeState
-from lifecycle_msgs.msg import Transition
+from launch_ros.substitutions import ExecutableInPackage
 
 from slip_core.io.bags import unique_bag_dir
 from slip_core.runtime.topics import normalize_namespace, recording_regex
@@ -47,8 +46,8 @@ ARGUMENTS = (
     ("namespace", "", "ROS namespace of every node and topic (hopper1: /hopper1/slip/apex_state, "
                       "/hopper1/slip_controller); several hoppers share one ROS graph"),
     ("markers", "true", "publish /slip/markers (the hopper for Foxglove or RViz; config/foxglove_layout.json)"),
-    ("configure_timeout", "120", "s: stop the launch with an error if the controller is not configured by then "
-                                 "(its lifecycle service never answered)"),
+    ("configure_timeout", "120", "s for each of the controller's configure and activate; without an answer by "
+                                 "then the launch stops with exit 1"),
 )
 
 
@@ -62,12 +61,9 @@ def shutdown_once(reason: str) -> OpaqueFunction:
     return OpaqueFunction(function=lambda context: [] if context.is_shutdown else [Shutdown(reason=reason)])
 
 
-def once(key: str, first: list, later=None, fired: set[str] | None = None) -> OpaqueFunction:
-    """Return an action that yields ``first`` the first time it runs and ``later`` (or nothing) after.
-
-    ``fired`` (shared with the caller) receives ``key`` when it first runs.
-    """
-    fired = set() if fired is None else fired
+def once(key: str, first: list, later=None) -> OpaqueFunction:
+    """Return an action that yields ``first`` the first time it runs and ``later`` (or nothing) after."""
+    fired: set[str] = set()
 
     def run(context):
         if key in fired:
@@ -105,39 +101,35 @@ def _setup(context):
                                  "run_parameters": json.dumps({**a, "models_dir": models}, sort_keys=True),
                                  "models_dir": models, "topic_regex": recording_regex(ns)}]))
 
-    fired: set[str] = set()  # "activate": the controller is configured; "start": it is active
+    target = f"{ns}/slip_controller"
     timeout = float(a["configure_timeout"])
+    # configure + activate with slip_lifecycle, not launch_ros's ChangeState event: launch_ros sends each request
+    # once and waits for its answer without a limit, and a request sent at first contact can be lost (CI met it)
+    bring_up = ExecuteProcess(cmd=[ExecutableInPackage(executable="slip_lifecycle", package="slip_bringup"),
+                                   target, "configure", "activate", "--timeout", f"{timeout:g}"],
+                              name="slip_lifecycle", output="screen")
 
-    def configured_in_time(context):
-        """Stop the launch with one line if the controller is still not configured (launch exits 1)."""
-        if "activate" in fired or context.is_shutdown:
+    def brought_up(event, context):
+        """Start the simulator once the controller is active; stop the launch when it could not be made so."""
+        if context.is_shutdown:
             return []
-        raise RuntimeError(f"the controller {controller.node_name} was not configured within {timeout:g} s "
-                           "(its change_state service never answered; README, 'When a launch hangs')")
-
-    def transition(tid):
-        return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(controller), transition_id=tid))
+        if event.returncode == 0:
+            return [LogInfo(msg="controller active"), sim]
+        if event.returncode == 1:
+            return [shutdown_once("the controller refused to configure (see its log)")]
+        raise RuntimeError(f"the controller {target} was not made active within {timeout:g} s: it did not answer "
+                           "its lifecycle requests (slip_lifecycle's line above says which)")
 
     actions += [
-        # the first configure -> activate; the first activation -> start the simulator (a later
-        # `ros2 lifecycle set ... activate` only resumes answering); a failed configure -> shut down
-        RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="configuring",
-                                               goal_state="inactive",
-                                               entities=[once("activate",
-                                                              [transition(Transition.TRANSITION_ACTIVATE)],
-                                                              fired=fired)])),
+        bring_up,
+        RegisterEventHandler(OnProcessExit(target_action=bring_up, on_exit=brought_up)),
+        # a later `ros2 lifecycle set ... activate` only resumes answering: it starts nothing
         RegisterEventHandler(OnStateTransition(target_lifecycle_node=controller, start_state="activating",
                                                goal_state="active",
-                                               entities=[once("start", [LogInfo(msg="controller active"), sim],
-                                                              LogInfo(msg="controller active again"))])),
-        RegisterEventHandler(OnStateTransition(
-            target_lifecycle_node=controller, start_state="configuring", goal_state="unconfigured",
-            entities=[shutdown_once("the controller refused to configure (see its log)")])),
+                                               entities=[once("start", [], LogInfo(msg="controller active again"))])),
         RegisterEventHandler(OnProcessExit(target_action=sim, on_exit=[shutdown_once("the simulator finished")])),
         RegisterEventHandler(OnProcessExit(target_action=controller,
                                            on_exit=[shutdown_once("the controller exited")])),
-        transition(Transition.TRANSITION_CONFIGURE),
-        TimerAction(period=timeout, actions=[OpaqueFunction(function=configured_in_time)]),
     ]
     return actions
 
