@@ -106,17 +106,22 @@ def live(tmp_path_factory):
     run.stop()
 
 
-ECHO = {"/slip/apex_state": "time_to_touchdown:", "/slip/touchdown_command": "touchdown_angle:",
-        "/slip/step_outcome": "deadline_missed:", "/slip/markers": "markers:", "/diagnostics": "status:"}
+#: topic -> (its type, a field its echo shows). The type is given, as a user may: echo then subscribes at once,
+#: without asking the ros2 daemon, whose graph has lagged a live publisher by a whole test on a busy machine.
+ECHO = {"/slip/apex_state": ("slip_msgs/msg/ApexState", "time_to_touchdown:"),
+        "/slip/touchdown_command": ("slip_msgs/msg/TouchdownCommand", "touchdown_angle:"),
+        "/slip/step_outcome": ("slip_msgs/msg/StepOutcome", "deadline_missed:"),
+        "/slip/markers": ("visualization_msgs/msg/MarkerArray", "markers:"),
+        "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", "status:")}
 
 
 def test_every_topic_echoes_and_the_apex_comes_at_the_gaits_rate(live):
-    for topic, field in ECHO.items():
-        r = ros2("topic", "echo", "--once", topic, timeout=60)
+    for topic, (kind, field) in ECHO.items():
+        r = ros2("topic", "echo", "--once", topic, kind, timeout=60)
         assert r.returncode == 0 and field in r.stdout, (topic, r.stdout[-500:], r.stderr[-500:])
     # /rosout carries a line only when a node logs one: a run-time change makes the simulator log it
-    echo = subprocess.Popen(["nice", "-n", "19", "ros2", "topic", "echo", "--once", "/rosout"], text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    echo = subprocess.Popen(["nice", "-n", "19", "ros2", "topic", "echo", "--once", "/rosout", "rcl_interfaces/msg/Log"
+                             ], text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     try:
         for i in range(20):  # the echo's subscription may match after a log line: say it again, with a new
             # value each time (setting the value a parameter already has changes nothing, and logs nothing)
@@ -181,7 +186,7 @@ def test_param_set_refuses_with_the_reason_and_switches_at_an_apex(live):
         r = ros2("param", "set", "/slip_controller", "controller", name)
         assert "Set parameter successful" in r.stdout, r.stdout + r.stderr
         retry(lambda n=name: f"controller: {n}\n" in ros2("topic", "echo", "--once", "/slip/touchdown_command",
-                                                          timeout=60).stdout, 60)
+                                                          ECHO["/slip/touchdown_command"][0], timeout=60).stdout, 60)
 
 
 def test_an_atomic_set_with_one_bad_value_applies_nothing(live):

@@ -398,8 +398,8 @@ def test_arrival_estimate_opens_the_command_window_at_the_earliest_recent_answer
     at_apex.on_command(10.009, 0, NOMINAL, "nlqr-exact")
     p2 = at_apex.publish_apex(at_apex.on_deadline(p.deadline).next_due)
     assert p2.command_due == p2.stamp
-    # 'none' never turns hot: the simulator blocks until DDS delivers the command
-    never = make_loop(command_window="none")
+    # the default never turns hot: the simulator blocks until DDS delivers the command
+    never = make_loop()
     p = never.publish_apex(10.0)
     never.on_command(10.009, 0, NOMINAL, "nlqr-exact")
     p2 = never.publish_apex(never.on_deadline(p.deadline).next_due)
@@ -792,3 +792,12 @@ def test_a_transition_request_gives_up_after_its_timeout_or_its_requests():
         TransitionRetry("jump")
     with pytest.raises(ValueError, match="retry_after"):
         TransitionRetry("configure", retry_after=0.0)
+
+
+def test_a_node_stuck_in_its_teardown_prints_where_and_exits_1_instead_of_waiting_for_sigkill():
+    code = ("import time\nfrom slip_core.runtime.monitoring import limit_teardown\n"
+            "def destroy_node():\n    time.sleep(600)\n"
+            "limit_teardown(0.5)\ndestroy_node()\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, r.stderr
+    assert "Timeout" in r.stderr and "destroy_node" in r.stderr, r.stderr  # the stuck call, named

@@ -61,10 +61,10 @@ PARAMETERS = [
         description="lower this process's CPU priority by this much (os.nice): the control loop "
                     "comes first when the cores are busy",
         integer_range=[IntegerRange(from_value=0, to_value=19, step=1)])),
-    ("sched_idle", False, ParameterDescriptor(
+    ("sched_idle", True, ParameterDescriptor(
         description="run every thread of the recorder under SCHED_IDLE: only on a core the nodes leave free, and "
-                    "never time-slicing with a solve on its core (nice alone does not promise that); off by "
-                    "default: a starved SCHED_IDLE participant can stall DDS discovery for the others")),
+                    "never time-slicing with a solve on its core (nice alone does not promise that); false: "
+                    "the normal scheduler at `nice`")),
     ("flush_period", 0.5, ParameterDescriptor(
         description="flush the open chunk this often, s (bounds what a crash loses)",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),

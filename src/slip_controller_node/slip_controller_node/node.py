@@ -39,7 +39,13 @@ from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
 from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import set_time, time_to_seconds
-from slip_core.runtime.monitoring import DeadlineMonitor, freeze_heap, ignore_further_interrupts, stopped_by_shutdown
+from slip_core.runtime.monitoring import (
+    DeadlineMonitor,
+    freeze_heap,
+    ignore_further_interrupts,
+    limit_teardown,
+    stopped_by_shutdown,
+)
 from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, StartupRefused, ros_descriptor, startup_values
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.schedules import parse_lane_schedule
@@ -428,6 +434,7 @@ def main(args: list[str] | None = None) -> int:
             raise
     finally:
         ignore_further_interrupts()
+        limit_teardown()
         node.write_summary()
         if node.runner is not None:
             node.runner.close()

@@ -32,7 +32,7 @@ from slip_core.physics.maps import step
 from slip_core.runtime import topics
 from slip_core.runtime.apex_clock import ApexClock, CallbackLog
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
-from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, stopped_by_shutdown
+from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, limit_teardown, stopped_by_shutdown
 from slip_core.runtime.parameters import SIM_PARAMETERS, ros_descriptor, startup_values
 from slip_core.runtime.progress_file import ProgressFile
 from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
@@ -435,6 +435,7 @@ def main(args: list[str] | None = None) -> int:
         node.write_summary()
     finally:
         ignore_further_interrupts()
+        limit_teardown()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

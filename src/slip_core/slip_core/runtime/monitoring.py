@@ -6,6 +6,7 @@ is the only sorted window left; every run-long percentile is an HdrHistogram (ru
 
 from __future__ import annotations
 
+import faulthandler
 import gc
 import math
 import signal
@@ -39,6 +40,19 @@ def ignore_further_interrupts() -> None:
     each node once more; the second SIGINT must not cut a bag's last flush or a summary in half.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+#: s a node's clean-up may take once it stops (the launch escalates SIGINT to SIGTERM after 5 s).
+TEARDOWN_LIMIT = 4.0
+
+
+def limit_teardown(seconds: float = TEARDOWN_LIMIT) -> None:
+    """From now on, give the process ``seconds`` s to end: past that, print every thread's stack and exit 1.
+
+    A node stuck in its clean-up (a middleware call that never returns) would otherwise sit through the
+    launch's SIGTERM until its SIGKILL, 15 s later, and say nothing about where it was.
+    """
+    faulthandler.dump_traceback_later(seconds, exit=True)
 
 
 def stopped_by_shutdown(exc: BaseException, ok: Callable[[], bool]) -> bool:

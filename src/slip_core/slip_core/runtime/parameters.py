@@ -153,10 +153,10 @@ SIM_PARAMETERS = (
                                "the core awake from just before an apex is due until it is out, and for its "
                                "command as command_window says)",
       choices=SPIN_MODES),
-    P("command_window", "earliest", "busy_poll: when the wait for a command turns hot: 'earliest' (at the "
-                                    "earliest of the last 16 answers' delays), 'apex' (as soon as the apex is "
-                                    "out) or 'none' (never: the wait blocks until DDS delivers the command, so "
-                                    "the controller's solve and the recorder have the cores)",
+    P("command_window", "none", "busy_poll: when the wait for a command turns hot: 'none' (never: the wait "
+                                "blocks until DDS delivers the command, so the controller's solve and the "
+                                "recorder have the cores), 'earliest' (at the earliest of the last 16 answers' "
+                                "delays) or 'apex' (as soon as the apex is out)",
       choices=COMMAND_WINDOWS),
     # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
     # does not allow it

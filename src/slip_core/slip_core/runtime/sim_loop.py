@@ -37,9 +37,9 @@ class LoopConfig:
     lockstep: bool = False  # step as soon as the command arrives instead of at the deadline
     stall_threshold: float = 0.020  # a deadline timer this late means the machine froze
     max_steps: int = 0  # 0 = unlimited
-    # when the wait for a command turns hot: 'earliest' recent answer delay, 'apex' (at once), or 'none' (never:
-    # it blocks until DDS delivers the command, and the cores are the solve's and the recorder's)
-    command_window: str = "earliest"
+    # when the wait for a command turns hot: 'none' (never: it blocks until DDS delivers the command, and the
+    # cores are the solve's and the recorder's), 'earliest' recent answer delay, or 'apex' (at once)
+    command_window: str = "none"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.real_time_factor) and self.real_time_factor > 0):

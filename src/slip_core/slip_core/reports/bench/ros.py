@@ -47,14 +47,14 @@ PROBE_PRIORITY = 99
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
-#: The first twelve are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
+#: The first thirteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
 #: (inline vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording,
 #: the recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both
 #: nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command
-#: never hot, blocking (default: hot from the earliest recent answer), the recorder under SCHED_IDLE (default:
-#: nice 10). Then nlqr-nn expecting the apex one period after the last instead of when the simulator announces
-#: it; the 2D deadbeat with the recorder under SCHED_IDLE; nlqr-exact's command window (at the earliest
-#: answer, the default, vs at the apex and never hot) and its
+#: hot from the earliest recent answer (default: never hot, blocking), the recorder on the normal scheduler at
+#: nice 10 (default: SCHED_IDLE), and both (session 17's defaults). Then nlqr-nn expecting the apex one period
+#: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder at nice 10;
+#: nlqr-exact's command window (never hot, the default, vs at the apex and at the earliest answer) and its
 #: search on two threads (the default) vs one; the 3D deadbeat answering in the apex callback (inline) against
 #: its worker and watchdog (the default for a controller whose solve is not ``bounded``), and both its nodes
 #: under SCHED_FIFO. The last two step the MuJoCo plant in the simulator (its cost per hop; with $SLIP_MODELS
@@ -74,20 +74,22 @@ ROS_RUNS = (
            sim_params={"lock_memory": True}),
     RosRun("nlqr-p2/affinity/record", "nlqr-p2", "2d", {"spin": "busy_poll", "cpu_affinity": "1"},
            sim_params={"cpu_affinity": "0"}),
-    RosRun("nlqr-p2/sim-window-none/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
-           sim_params={"command_window": "none"}),
-    RosRun("nlqr-p2/recorder-idle/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
-           recorder_params={"sched_idle": True}),
+    RosRun("nlqr-p2/sim-window-earliest/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           sim_params={"command_window": "earliest"}),
+    RosRun("nlqr-p2/recorder-nice/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           recorder_params={"sched_idle": False}),
+    RosRun("nlqr-p2/both-undone/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           sim_params={"command_window": "earliest"}, recorder_params={"sched_idle": False}),
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-nn/period-estimate/record", "nlqr-nn", "2d", {"spin": "busy_poll", "announced_apex": False}),
     RosRun("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}),
-    RosRun("deadbeat/recorder-idle/record", "deadbeat", "2d", {"spin": "busy_poll"},
-           recorder_params={"sched_idle": True}),
+    RosRun("deadbeat/recorder-nice/record", "deadbeat", "2d", {"spin": "busy_poll"},
+           recorder_params={"sched_idle": False}),
     RosRun("nlqr-exact/busy_poll/record", "nlqr-exact", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-exact/window-at-apex/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "apex"}),
-    RosRun("nlqr-exact/window-none/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
-           sim_params={"command_window": "none"}),
+    RosRun("nlqr-exact/window-earliest/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
+           sim_params={"command_window": "earliest"}),
     RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
     RosRun("deadbeat-3d/inline/record", "deadbeat", "3d", {"spin": "busy_poll", "answer": "inline"}),
