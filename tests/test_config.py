@@ -40,15 +40,16 @@ def test_launch_file_is_valid_python_naming_installed_executables_and_describing
     src = open(LAUNCH_FILE).read()
     tree = ast.parse(src)
     compile(src, "demo.launch.py", "exec")
-    for exe in ("slip_sim", "slip_controller", "slip_recorder"):
+    for exe in ("slip_sim", "slip_controller", "slip_recorder", "slip_lifecycle"):
         assert f'executable="{exe}"' in src
-        find_executable("slip_bringup" if exe == "slip_recorder" else f"{exe}_node", exe)  # installed
+        find_executable("slip_bringup" if exe in ("slip_recorder", "slip_lifecycle") else f"{exe}_node", exe)
     args = next(ast.literal_eval(n.value) for n in ast.walk(tree) if isinstance(n, ast.Assign)
                 and getattr(n.targets[0], "id", "") == "ARGUMENTS")
     assert {a[0] for a in args} >= {"controller", "models_dir", "steps", "record", "bags_dir", "run_id"}
     assert all(len(a) == 3 and a[2] for a in args)  # every argument has a description
-    for needle in ("LifecycleNode(", "TRANSITION_CONFIGURE", "TRANSITION_ACTIVATE", '"autostart": False',
-                   "OnProcessExit(target_action=sim", "unique_bag_dir(", '"expected_subscribers": 2 if record'):
+    for needle in ("LifecycleNode(", '"configure", "activate"', "OnProcessExit(target_action=bring_up",
+                   '"autostart": False', "OnProcessExit(target_action=sim", "unique_bag_dir(",
+                   '"expected_subscribers": 2 if record'):
         assert needle in src, needle
 
 
