@@ -607,12 +607,17 @@ def test_the_recorder_can_run_every_thread_under_sched_idle_even_one_that_has_en
     assert seen == [11, 13]
 
 
+def _in_a_child(code: str) -> subprocess.CompletedProcess:
+    """Return the run of ``python -c code`` (what would change the test process itself runs in a child)."""
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+
+
 def test_sched_idle_reaches_every_thread_and_one_started_later():
     """The real call, in a child process (the test's own would stay at SCHED_IDLE)."""
     code = ("import os, threading; from slip_core.runtime.realtime import run_in_background; run_in_background(); "
             "out = []; t = threading.Thread(target=lambda: out.append(os.sched_getscheduler(0))); t.start(); t.join(); "
             "print(os.sched_getscheduler(0) == os.SCHED_IDLE, out[0] == os.SCHED_IDLE)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    r = _in_a_child(code)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["True", "True"]
 
@@ -798,6 +803,6 @@ def test_a_node_stuck_in_its_teardown_prints_where_and_exits_1_instead_of_waitin
     code = ("import time\nfrom slip_core.runtime.monitoring import limit_teardown\n"
             "def destroy_node():\n    time.sleep(600)\n"
             "limit_teardown(0.5)\ndestroy_node()\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    r = _in_a_child(code)
     assert r.returncode == 1, r.stderr
     assert "Timeout" in r.stderr and "destroy_node" in r.stderr, r.stderr  # the stuck call, named
