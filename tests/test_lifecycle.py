@@ -82,6 +82,24 @@ def test_configure_fails_with_the_reason_on_a_models_directory_that_does_not_ver
     assert "refusing to configure: no manifest.json in" in launch.tail("controller", 40)
 
 
+def test_a_transition_request_that_is_never_answered_is_sent_again_and_the_node_gets_there(tmp_path):
+    # a real node over DDS that holds its first change_state request unanswered, as a request lost at first
+    # contact looks to the client: slip_lifecycle must ask its state, find it still unconfigured, and send again
+    count = tmp_path / "requests"
+    node = subprocess.Popen([sys.executable, f"{HELPERS}/deaf_lifecycle.py", "/deaf", str(count)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        r = _lifecycle("/deaf", "configure", "activate")
+    finally:
+        node.send_signal(2)
+        node.wait(30)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().endswith("/deaf: active"), r.stdout
+    resent = [ln for ln in r.stderr.splitlines() if "sending it again" in ln]
+    assert len(resent) == 1 and "configure not answered in 3 s and still unconfigured" in resent[0], r.stderr
+    assert count.read_text() == "3"  # configure twice (the first held), activate once
+
+
 def test_reset_and_perturb_services(tmp_path):
     # the run has no step limit: a fixed-length run could end while a slow machine starts a service client
     # (it failed once so: "no service /slip_sim/reset" after the last step). It is stopped with SIGINT,
