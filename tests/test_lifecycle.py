@@ -100,6 +100,19 @@ def test_a_transition_request_that_is_never_answered_is_sent_again_and_the_node_
     assert count.read_text() == "3"  # configure twice (the first held), activate once
 
 
+def test_ctrl_c_while_slip_lifecycle_waits_for_a_node_exits_130_without_a_traceback():
+    import signal
+    import time
+
+    exe = find_executable("slip_bringup", "slip_lifecycle")
+    p = subprocess.Popen([exe, "/nobody", "configure", "--timeout", "120"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    time.sleep(8.0)  # well past its imports: it is waiting for /nobody's services
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "Traceback" not in err, err
+
+
 def test_reset_and_perturb_services(tmp_path):
     # the run has no step limit: a fixed-length run could end while a slow machine starts a service client
     # (it failed once so: "no service /slip_sim/reset" after the last step). It is stopped with SIGINT,

@@ -160,7 +160,13 @@ def test_interfaces_and_nodes_show_what_the_stack_declares(live):
                                    "/slip_controller/change_state: lifecycle_msgs/srv/ChangeState"),
               "/slip_recorder": ("Subscribers:", "/slip/step_outcome")}
     for node, lines in expect.items():
-        info = retry(lambda n=node: _node_info(n), 60)
+        # the daemon's graph fills in endpoint by endpoint (CI once saw the controller's publishers before its
+        # subscribers): wait for every expected line, not for the first answer
+        end = time.monotonic() + 60
+        info = _node_info(node)
+        while not all(x in info for x in lines) and time.monotonic() < end:
+            time.sleep(0.5)
+            info = _node_info(node)
         assert all(x in info for x in lines), (node, info)
 
 

@@ -5,7 +5,8 @@ A request that gets no answer within 3 s is checked against the node's state: on
 is still in the transition's start state) is sent again, one whose answer was lost (the node is in the goal
 state) counts as done. Exits 0 when every transition succeeded and prints the final state; 1 with one line
 naming the transition the node refused (its log says why: a model that does not verify, for one); 2 on bad
-usage; 3 with one line when the node did not answer within ``--timeout`` s (default 120) for each transition.
+usage; 3 with one line when the node did not answer within ``--timeout`` s (default 120) for each transition;
+130 on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 
 from slip_core.runtime.lifecycle_retry import TransitionRetry
+from slip_core.runtime.monitoring import stopped_by_shutdown
 
 TRANSITIONS = {"configure": Transition.TRANSITION_CONFIGURE, "activate": Transition.TRANSITION_ACTIVATE,
                "deactivate": Transition.TRANSITION_DEACTIVATE, "cleanup": Transition.TRANSITION_CLEANUP,
@@ -90,7 +92,8 @@ def _parse(args: list[str]) -> tuple[str, list[str], float] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the transitions in order; return 0 on success, 1 when one is refused, 2 on bad usage, 3 on no answer."""
+    """Run the transitions in order; return 0 on success, 1 when one is refused, 2 on bad usage, 3 on no answer
+    (130 on Ctrl-C)."""
     parsed = _parse(list(sys.argv[1:] if argv is None else argv))
     if parsed is None:
         print(f"usage: slip_lifecycle NODE {{{'|'.join(TRANSITIONS)}}} ... [--timeout S]", file=sys.stderr)
@@ -99,24 +102,33 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init()
     node = rclpy.create_node("slip_lifecycle")
     try:
-        change = node.create_client(ChangeState, f"{target}/change_state")
-        get = node.create_client(GetState, f"{target}/get_state")
-        end = time.monotonic() + timeout
-        if not (change.wait_for_service(timeout_sec=timeout)
-                and get.wait_for_service(timeout_sec=max(0.1, end - time.monotonic()))):
-            print(f"slip_lifecycle: {target} offers no lifecycle services (waited {timeout:g} s)", file=sys.stderr)
-            return 3
-        for name in transitions:
-            rc = _transition(node, change, get, target, name, timeout)
-            if rc == 1:
-                print(f"slip_lifecycle: {target}: transition {name} failed", file=sys.stderr)
-            if rc:
-                return rc
-        print(f"{target}: {_state(node, get) or 'unknown'}")
-        return 0
+        return _run(node, target, transitions, timeout)
+    except BaseException as e:  # noqa: BLE001 - Ctrl-C while it waits, in any of its forms: no traceback
+        if not stopped_by_shutdown(e, rclpy.ok):
+            raise
+        return 130
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _run(node, target: str, transitions: list[str], timeout: float) -> int:
+    """Run the transitions on ``target``; return main's exit code."""
+    change = node.create_client(ChangeState, f"{target}/change_state")
+    get = node.create_client(GetState, f"{target}/get_state")
+    end = time.monotonic() + timeout
+    if not (change.wait_for_service(timeout_sec=timeout)
+            and get.wait_for_service(timeout_sec=max(0.1, end - time.monotonic()))):
+        print(f"slip_lifecycle: {target} offers no lifecycle services (waited {timeout:g} s)", file=sys.stderr)
+        return 3
+    for name in transitions:
+        rc = _transition(node, change, get, target, name, timeout)
+        if rc == 1:
+            print(f"slip_lifecycle: {target}: transition {name} failed", file=sys.stderr)
+        if rc:
+            return rc
+    print(f"{target}: {_state(node, get) or 'unknown'}")
+    return 0
 
 
 if __name__ == "__main__":
