@@ -230,13 +230,39 @@ def test_param_dump_then_load_round_trips(live, node):
     assert ros2("param", "dump", node, check=True).stdout == first
 
 
+def _lifecycle_get(node: str) -> str:
+    """Return `ros2 lifecycle get NODE`'s output, asked again when it hangs.
+
+    ros2lifecycle waits for a service answer without a limit (ros2cli #853); CI saw one `get` hang for 60 s,
+    the request lost at first contact as our launch's once was. A user would press Ctrl-C and ask again.
+    """
+    for _ in range(3):
+        try:
+            return ros2("lifecycle", "get", node, timeout=20).stdout
+        except subprocess.TimeoutExpired:
+            continue
+    raise AssertionError(f"ros2 lifecycle get {node} hung three times")
+
+
+def _lifecycle_set(node: str, transition: str, state: str) -> None:
+    """`ros2 lifecycle set NODE TRANSITION`, asked again when it hangs and the node is not in ``state`` yet."""
+    for _ in range(3):
+        try:
+            r = ros2("lifecycle", "set", node, transition, timeout=20)
+            assert "Transitioning successful" in r.stdout, r.stdout + r.stderr
+            return
+        except subprocess.TimeoutExpired:
+            if state in _lifecycle_get(node):  # it arrived; only the answer was lost
+                return
+    raise AssertionError(f"ros2 lifecycle set {node} {transition} hung three times")
+
+
 def test_lifecycle_deactivate_and_activate_twice_keep_the_launch_running(live):
-    assert "active [3]" in ros2("lifecycle", "get", "/slip_controller").stdout
+    assert "active [3]" in _lifecycle_get("/slip_controller")
     for _ in range(2):
         for transition, state in (("deactivate", "inactive [2]"), ("activate", "active [3]")):
-            r = ros2("lifecycle", "set", "/slip_controller", transition)
-            assert "Transitioning successful" in r.stdout, r.stdout + r.stderr
-            assert state in ros2("lifecycle", "get", "/slip_controller").stdout
+            _lifecycle_set("/slip_controller", transition, state)
+            assert state in _lifecycle_get("/slip_controller")
             time.sleep(1.5)  # a few steps in each state (the verbs themselves take ~2 s each)
     assert live.proc.poll() is None, live.output()[-3000:]
     out = live.output()
