@@ -778,7 +778,7 @@ def test_a_transition_request_lost_at_first_contact_is_sent_again_and_an_answer_
     assert not r.ask_state(18.0) and r.ask_state(19.0)  # asked again retry_after s later, not sent again
     assert r.decide(19.0, None) == "wait"  # busy in on_configure: its get_state is not answered either
     assert r.decide(22.0, "inactive") == "done"  # configured; only the answer was lost
-    assert r.remaining(22.0) == pytest.approx(48.0, abs=1e-12)
+    assert r.remaining(22.0) == 48.0  # 10 + 60 - 22: small integers, exact in float64
 
 
 def test_a_transition_request_gives_up_after_its_timeout_or_its_requests():
