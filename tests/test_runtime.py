@@ -564,6 +564,31 @@ def test_a_late_apex_names_the_callback_it_waited_behind():
     assert spin_until(1.0, lambda: next(t)) == 1.2  # returns the first clock reading at or past the time
 
 
+def test_a_late_apex_whose_thread_was_off_the_cpu_is_the_machines_and_each_callback_counts_its_time_off_it():
+    from slip_core.runtime.apex_clock import NO_CALLBACK, OFF_CPU, ApexClock, CallbackLog
+
+    cpu = [0.0]
+    log = CallbackLog(late_threshold=0.0005, cpu_clock=lambda: cpu[0])
+    log.ran("markers", 9.9995, 10.004)
+    # 4 ms late, 3 of them off the CPU while the thread waited on the clock: the machine's, not the callback's
+    assert log.attribute(10.0, 10.004, off_cpu=0.003) == OFF_CPU
+    assert log.attribute(10.0, 10.004, off_cpu=0.001) == "markers"  # mostly on the CPU: what overlapped
+    assert log.attribute(20.0, 20.004, off_cpu=0.0) == NO_CALLBACK
+    now = [1.0]
+
+    def work() -> None:  # 5 ms of wall time, 2 ms of it on the CPU
+        now[0] += 0.005
+        cpu[0] += 0.002
+
+    log.timed("diagnostics", work, lambda: now[0])()
+    s = log.summary()
+    assert s["callbacks_off_cpu_ms"]["diagnostics"]["max"] == pytest.approx(3.0, rel=1e-3)
+    assert "markers" not in s["callbacks_off_cpu_ms"]  # recorded without a CPU time: no claim about it
+    assert s["late_apex_causes"][OFF_CPU]["n"] == 1
+    c = ApexClock.leading(0.010)
+    assert c.spin == 0.010 and c.guard == pytest.approx(0.013, abs=1e-15)  # others keep out 3 ms before it
+
+
 # ---------------------------------------------------------------------------------------- real-time scheduling
 def test_real_time_settings_reach_every_thread_or_are_refused_in_one_line():
     import errno

@@ -367,12 +367,15 @@ class SlipController(LifecycleNode):
         st = DiagnosticStatus(name=f"slip_controller: {self.name}", hardware_id=self.name, level=bytes([level]),
                               message=message)
         d = self.summary()
-        nested = {k: d.pop(k, {}) for k in ("late_apex_causes", "callbacks_ms", "deferred_ticks")}
+        nested = {k: d.pop(k, {}) for k in ("late_apex_causes", "callbacks_ms", "callbacks_off_cpu_ms",
+                                            "deferred_ticks")}
         st.values = [KeyValue(key=k, value=str(v)) for k, v in d.items()]
         st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
                       for k, v in nested["late_apex_causes"].items()]
         st.values += [KeyValue(key=f"callback_{k}_p99_ms", value=str(v["p99"]))
                       for k, v in nested["callbacks_ms"].items()]
+        st.values += [KeyValue(key=f"callback_{k}_off_cpu_p99_ms", value=str(v["p99"]))
+                      for k, v in nested["callbacks_off_cpu_ms"].items()]
         st.values += [KeyValue(key=f"deferred_ticks_{k}", value=str(v)) for k, v in nested["deferred_ticks"].items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -78,7 +78,7 @@ class SlipSim(Node):
         self.pub_outcome = self.create_publisher(StepOutcome, topics.STEP_OUTCOME, QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, QOS)
         # every callback is timed (CallbackLog), so a late apex names what it waited behind
-        self.apex_clock, self.cb_log = ApexClock(), CallbackLog()
+        self.apex_clock, self.cb_log = ApexClock.leading(s.apex_lead), CallbackLog()
         self.sub_cmd = self.create_subscription(TouchdownCommand, topics.TOUCHDOWN_COMMAND,
                                                 self._timed("command", self.on_command), QOS)
         self.create_subscription(Float64MultiArray, topics.PERTURB, self._timed("perturb", self.on_perturb), QOS)
@@ -134,16 +134,16 @@ class SlipSim(Node):
         system clock (the simulator is the time source), so the loop's deadlines compare with time.time()."""
         return self.apex_clock.deferring(name, fn, self.cb_log, time.time, hold=self.loop.awaiting_command)
 
-    def fire_apex(self) -> None:
-        """Publish the due apex now (the main loop has waited for it on the clock) and name what made it late."""
+    def fire_apex(self, waited_from: float, cpu_from: float) -> None:
+        """Publish the due apex now (the main loop has waited for it on the clock since ``waited_from``, its thread's
+        CPU time then ``cpu_from``, s) and name what made it late."""
         due = self.apex_clock.due
         self.apex_clock.clear()
-        now = time.time()
+        now, cpu = time.time(), self.cb_log.cpu_clock()
         self.loop.timer_fired(now, due)
-        self.cb_log.attribute(due, now)
-        t0 = time.time()
+        self.cb_log.attribute(due, now, off_cpu=(now - waited_from) - (cpu - cpu_from))
         self.publish_apex()
-        self.cb_log.ran("apex", t0, time.time())
+        self.cb_log.ran("apex", now, time.time(), self.cb_log.cpu_clock() - cpu)
 
     def _on_event(self) -> None:
         self._event.cancel()
@@ -356,7 +356,7 @@ class SlipSim(Node):
         st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id, level=bytes([level]), message=message)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items()
                      if k not in ("final_state", "latency_ms_last", "stages", "late_apex_causes", "callbacks_ms",
-                                  "deferred_ticks")]
+                                  "callbacks_off_cpu_ms", "deferred_ticks")]
         st.values += [KeyValue(key=f"{stage}_{q}_ms", value=str(v[q]))
                       for stage, v in s["stages"].items() for q in ("p50", "p99", "p99.9", "max")]
         st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
@@ -417,8 +417,9 @@ def main(args: list[str] | None = None) -> int:
         while rclpy.ok() and not node.done:
             now = time.time()
             if clock.spin_now(now):  # the last stretch before an apex: on the clock, outside the executor
+                cpu = node.cb_log.cpu_clock()
                 spin_until(clock.due, time.time)
-                node.fire_apex()
+                node.fire_apex(now, cpu)
                 continue
             t = clock.cap(now, node.poll.timeout(now) if busy else 0.1)
             ex.spin_once(timeout_sec=t)

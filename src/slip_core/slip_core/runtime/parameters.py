@@ -153,6 +153,8 @@ SIM_PARAMETERS = (
                                "the core awake from just before an apex is due until it is out, and for its "
                                "command as command_window says)",
       choices=SPIN_MODES),
+    P("apex_lead", 0.002, "leave the executor this long before an apex and wait for it on the clock (a busy wait: "
+                          "the simulator knows the apex time exactly), s", 0.0, 0.05),
     P("command_window", "none", "busy_poll: when the wait for a command turns hot: 'none' (never: the wait "
                                 "blocks until DDS delivers the command, so the controller's solve and the "
                                 "recorder have the cores), 'earliest' (at the earliest of the last 16 answers' "

@@ -47,11 +47,12 @@ PROBE_PRIORITY = 99
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
-#: The first thirteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
+#: The first fourteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
 #: (inline vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording,
 #: the recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both
 #: nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command
-#: hot from the earliest recent answer (default: never hot, blocking), the recorder on the normal scheduler at
+#: hot from the earliest recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex
+#: (default: 2 ms), the recorder on the normal scheduler at
 #: nice 10 (default: SCHED_IDLE), and both (session 17's defaults). Then nlqr-nn expecting the apex one period
 #: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder at nice 10;
 #: nlqr-exact's command window (never hot, the default, vs at the apex and at the earliest answer) and its
@@ -78,6 +79,7 @@ ROS_RUNS = (
            sim_params={"command_window": "earliest"}),
     RosRun("nlqr-p2/recorder-nice/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            recorder_params={"sched_idle": False}),
+    RosRun("nlqr-p2/apex-lead-10ms/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params={"apex_lead": 0.010}),
     RosRun("nlqr-p2/both-undone/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}, recorder_params={"sched_idle": False}),
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
@@ -183,6 +185,10 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (),
         row["late_apex_causes"] = s.get("late_apex_causes", {})
         row["controller_callbacks_ms"] = s.get("controller_callbacks_ms", {})
         row["controller_late_apex_causes"] = s.get("controller_late_apex_causes", {})
+        # each callback's wall time less its thread's CPU time: what the machine (steal), another thread or the GIL
+        # took from it; the rest of a callback's time is the stack's own
+        row["sim_callbacks_off_cpu_ms"] = s.get("sim_callbacks_off_cpu_ms", {})
+        row["controller_callbacks_off_cpu_ms"] = s.get("controller_callbacks_off_cpu_ms", {})
         # how well the controller expected each apex: caught inside its poll window, and the polling it cost
         row["controller_poll_window"] = {"apexes_caught": s.get("controller_apexes_in_poll_window"),
                                          "poll_ms_per_apex": s.get("controller_poll_ms_per_apex"),
@@ -309,8 +315,9 @@ def _floor_verdict(out: dict) -> dict:
 
 
 #: The stages whose windows the scheduler trace looks into: the controller's own share, and the apex's way in.
-TRACED_STAGES = {"in_controller": ("apex_received", "command_published"), "dds_in": ("apex_published",
-                                                                                        "apex_received")}
+TRACED_STAGES = {"sim_timer": ("apex_time", "apex_published"),
+                 "in_controller": ("apex_received", "command_published"),
+                 "dds_in": ("apex_published", "apex_received")}
 #: The share of each stage's windows the trace calls slow: the slowest this fraction.
 SLOWEST = 0.05
 
