@@ -96,6 +96,13 @@ def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_
         assert d["late_apex_causes"]["diagnostics"]["n"] == 1
         assert d["late_apex_causes"]["diagnostics"]["max"] >= 5.0  # ms: at least the 6 ms less the wait's start
         assert d["callbacks_ms"]["keep_warm"]["n"] == 1
+        # through the subscription's own callback: the apex is timed, and so is its time off the CPU (wall time less
+        # the thread's CPU time), never negative and never more than the callback's whole time
+        apex_sub = next(s for s in node.subscriptions if s.topic_name.endswith("apex_state"))
+        apex_sub.callback(_apex(2, 2.3, 1.06))
+        d = node.summary()
+        off, whole = d["callbacks_off_cpu_ms"]["apex"], d["callbacks_ms"]["apex"]
+        assert off["n"] == whole["n"] == 1 and 0.0 <= off["max"] <= whole["max"] * 1.001  # HdrHistogram: 3 digits
     finally:
         node.destroy_node()
 

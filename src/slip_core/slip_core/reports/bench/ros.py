@@ -47,12 +47,12 @@ PROBE_PRIORITY = 99
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
-#: The first fourteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
+#: The first fifteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
 #: (inline vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording,
 #: the recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both
 #: nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command
 #: hot from the earliest recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex
-#: (default: 2 ms), the recorder on the normal scheduler at
+#: (default: 2 ms), alone and with both nodes under SCHED_FIFO, the recorder on the normal scheduler at
 #: nice 10 (default: SCHED_IDLE), and both (session 17's defaults). Then nlqr-nn expecting the apex one period
 #: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder at nice 10;
 #: nlqr-exact's command window (never hot, the default, vs at the apex and at the earliest answer) and its
@@ -80,6 +80,8 @@ ROS_RUNS = (
     RosRun("nlqr-p2/recorder-nice/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            recorder_params={"sched_idle": False}),
     RosRun("nlqr-p2/apex-lead-10ms/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params={"apex_lead": 0.010}),
+    RosRun("nlqr-p2/fifo-apex-lead-10ms/record", "nlqr-p2", "2d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
+           sim_params={"sched_priority": RT_PRIORITY, "apex_lead": 0.010}),
     RosRun("nlqr-p2/both-undone/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}, recorder_params={"sched_idle": False}),
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
