@@ -157,7 +157,7 @@ def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_
         assert math.isfinite(node.apex_clock.due)  # lockstep: the next apex is due at once, on the apex clock
         # the outcome announces it, for the controller to be ready then
         assert time_to_seconds(out.next_apex_time) == pytest.approx(node.apex_clock.due, abs=1e-6)
-        node.fire_apex()
+        node.fire_apex(time.time(), node.cb_log.cpu_clock())  # as the main loop does after its clock wait
         assert apexes[-1].step == 1
         node.on_command(TouchdownCommand(step=1, touchdown_angle=math.nan))  # refused: the fallback answers
         node.on_deadline()

@@ -43,9 +43,10 @@ def _stamp(t) -> float:
     return t.sec + t.nanosec * 1e-9
 
 
-def _node_info(node: str) -> str:
-    """Return `ros2 node info NODE` once the node's endpoints are discovered ('' before)."""
-    r = ros2("node", "info", node)
+def _node_info(node: str, daemon: bool = True) -> str:
+    """Return `ros2 node info NODE` once the node's endpoints are discovered ('' before); ``daemon=False`` asks the
+    graph directly (`--no-daemon`) instead of the ros2 daemon's cache."""
+    r = ros2("node", "info", node, *(() if daemon else ("--no-daemon", "--spin-time", "2")))
     return r.stdout if r.returncode == 0 and "Publishers:" in r.stdout else ""
 
 
@@ -161,12 +162,14 @@ def test_interfaces_and_nodes_show_what_the_stack_declares(live):
               "/slip_recorder": ("Subscribers:", "/slip/step_outcome")}
     for node, lines in expect.items():
         # the daemon's graph fills in endpoint by endpoint (CI once saw the controller's publishers before its
-        # subscribers): wait for every expected line, not for the first answer
-        end = time.monotonic() + 60
+        # subscribers): wait for every expected line, not for the first answer. CI also saw the daemon's cache keep
+        # a partial view of the controller for a whole minute, so after 20 s the graph is also asked directly
+        start, tries = time.monotonic(), 0
         info = _node_info(node)
-        while not all(x in info for x in lines) and time.monotonic() < end:
+        while not all(x in info for x in lines) and time.monotonic() < start + 60:
             time.sleep(0.5)
-            info = _node_info(node)
+            tries += 1
+            info = _node_info(node, daemon=time.monotonic() < start + 20 or tries % 2 == 0)
         assert all(x in info for x in lines), (node, info)
 
 
