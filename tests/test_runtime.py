@@ -586,7 +586,9 @@ def test_a_late_apex_whose_thread_was_off_the_cpu_is_the_machines_and_each_callb
     assert "markers" not in s["callbacks_off_cpu_ms"]  # recorded without a CPU time: no claim about it
     assert s["late_apex_causes"][OFF_CPU]["n"] == 1
     c = ApexClock.leading(0.010)
-    assert c.spin == 0.010 and c.guard == pytest.approx(0.013, abs=1e-15)  # others keep out 3 ms before it
+    # others keep out 3 ms before it; 0.010 + 0.003 in float64: two rounded literals and one rounded sum, each
+    # within half an ulp of 0.013, so within 2 ulps in all
+    assert c.spin == 0.010 and c.guard == pytest.approx(0.013, abs=2 * math.ulp(0.013))
 
 
 # ---------------------------------------------------------------------------------------- real-time scheduling

@@ -28,14 +28,16 @@ OFF_CPU = "off the CPU (steal, preemption, the GIL)"
 OFF_CPU_SHARE = 0.5
 #: How much earlier than the clock wait (s) deferrable callbacks stop starting: the guard's margin over the lead.
 GUARD_MARGIN = 0.003
+#: The default clock wait before an apex (s): the simulator's ``apex_lead``.
+APEX_LEAD = 0.002
 
 
 @dataclass
 class ApexClock:
     """The next apex's due time (node clock, s) and the windows around it."""
 
-    spin: float = 0.002  # s before the apex: leave the executor and wait on the clock
-    guard: float = 0.005  # s before the apex: other callbacks do not start
+    spin: float = APEX_LEAD  # s before the apex: leave the executor and wait on the clock
+    guard: float = APEX_LEAD + GUARD_MARGIN  # s before the apex: other callbacks do not start
     due: float = field(default=math.inf, init=False)
 
     @classmethod

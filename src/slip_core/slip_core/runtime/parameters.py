@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 from ..artifacts.files import default_models_dir
 from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
+from .apex_clock import APEX_LEAD
 from .realtime import parse_cpus
 from .sim_loop import COMMAND_WINDOWS
 from .simulation import FALLBACKS, ON_FALL
@@ -153,7 +154,7 @@ SIM_PARAMETERS = (
                                "the core awake from just before an apex is due until it is out, and for its "
                                "command as command_window says)",
       choices=SPIN_MODES),
-    P("apex_lead", 0.002, "leave the executor this long before an apex and wait for it on the clock (a busy wait: "
+    P("apex_lead", APEX_LEAD, "leave the executor this long before an apex and wait for it on the clock (a busy wait: "
                           "the simulator knows the apex time exactly), s", 0.0, 0.05),
     P("command_window", "none", "busy_poll: when the wait for a command turns hot: 'none' (never: the wait "
                                 "blocks until DDS delivers the command, so the controller's solve and the "
