@@ -166,11 +166,12 @@ def test_a_real_scheduler_trace_sees_this_thread_run_or_is_refused_in_one_line(t
         return
     spans = {}
 
-    def busy():
-        t0 = time.time()
-        while time.time() - t0 < 0.020:
+    def busy():  # spins until it has had 20 ms of CPU (other threads or a VM may take the core meanwhile)
+        t0, c0 = time.time(), time.thread_time()
+        while time.thread_time() - c0 < 0.020 and time.time() - t0 < 5.0:
             pass
-        spans["busy"] = (t0, time.time(), threading.get_native_id())
+        c1 = time.thread_time()
+        spans["busy"] = (t0, time.time(), c1 - c0, threading.get_native_id())
 
     event = os.path.join(TRACEFS, "events/sched/sched_switch/enable")
     with open(event) as fh:
@@ -181,11 +182,13 @@ def test_a_real_scheduler_trace_sees_this_thread_run_or_is_refused_in_one_line(t
         th.start()
         th.join()
         time.sleep(0.01)
-    t0, t1, tid = spans["busy"]
+    t0, t1, cpu, tid = spans["busy"]
     with open(trace.out_path) as fh:
         runs = parse_switches(fh)
     ran = sum(s for (_, t), s in core_shares(runs, t0 - trace.offset, t1 - trace.offset).items() if t == tid)
-    # it ran for most of its 20 ms on some core (a VM may steal some of it; the clocks agree to well under 1 ms)
-    assert 0.010 < ran <= (t1 - t0) + 0.001, ran
+    # The trace has the thread on a core for at least the CPU time its own clock counted (more where the VM stole
+    # some: the guest sees no switch then), and never longer than it took; the clocks agree to well under 1 ms.
+    assert cpu > 0.019 or t1 - t0 >= 5.0, (cpu, t1 - t0)
+    assert cpu - 0.001 <= ran <= (t1 - t0) + 0.001, (ran, cpu, t1 - t0)
     with open(event) as fh:
         assert fh.read().strip() == before  # the event is put back as it was
