@@ -78,6 +78,17 @@ def test_each_run_is_judged_against_its_own_steal_share_as_well_as_the_floor():
     assert db["floor_during_run"].startswith("noisy (the hypervisor stole 7.6 % of CPU time)")
 
 
+
+def test_the_late_apexes_the_machine_stole_are_counted_apart_from_the_stacks():
+    from slip_core.reports.bench.ros import late_apex_shares
+    from slip_core.runtime.apex_clock import NO_CALLBACK, PREEMPTED, STOLEN
+
+    causes = {STOLEN: {"n": 24, "max": 5.1}, PREEMPTED: {"n": 6, "max": 2.0}, NO_CALLBACK: {"n": 2, "max": 1.0}}
+    assert late_apex_shares(causes, 1000) == {"late": 32, "stolen": 24, "not_stolen_share_of_steps": 0.008}
+    assert late_apex_shares({}, 1000) == {"late": 0, "stolen": 0, "not_stolen_share_of_steps": 0.0}
+    assert late_apex_shares({}, 0)["not_stolen_share_of_steps"] is None  # no steps: no share
+
+
 # ------------------------------------------------------------------------------------ scheduler trace
 def _switch(cpu: int, ts: float, prev: tuple[str, int], state: str, nxt: tuple[str, int]) -> str:
     """One sched_switch line as tracefs prints it."""

@@ -103,6 +103,10 @@ def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_
         d = node.summary()
         off, whole = d["callbacks_off_cpu_ms"]["apex"], d["callbacks_ms"]["apex"]
         assert off["n"] == whole["n"] == 1 and 0.0 <= off["max"] <= whole["max"] * 1.001  # HdrHistogram: 3 digits
+        # of the time off the CPU, the part queued behind another thread (its clocks are read inside the wall span,
+        # and the histograms round monotonically, so it can never show more)
+        queued = d["callbacks_preempted_ms"]["apex"]
+        assert queued["n"] == 1 and queued["max"] <= off["max"]
     finally:
         node.destroy_node()
 
@@ -157,8 +161,10 @@ def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_
         assert math.isfinite(node.apex_clock.due)  # lockstep: the next apex is due at once, on the apex clock
         # the outcome announces it, for the controller to be ready then
         assert time_to_seconds(out.next_apex_time) == pytest.approx(node.apex_clock.due, abs=1e-6)
-        node.fire_apex(time.time(), node.cb_log.cpu_clock())  # as the main loop does after its clock wait
+        node.fire_apex(node.cb_log.mark(time.time()))  # as the main loop does after its clock wait
         assert apexes[-1].step == 1
+        s = node.cb_log.summary()  # the apex's publish timed on the main thread's clocks, queued time included
+        assert s["callbacks_preempted_ms"]["apex"]["n"] == s["callbacks_ms"]["apex"]["n"] == 1
         node.on_command(TouchdownCommand(step=1, touchdown_angle=math.nan))  # refused: the fallback answers
         node.on_deadline()
         assert outcomes[-1].step == 1 and outcomes[-1].deadline_missed and outcomes[-1].controller == "fallback:lqr"

@@ -1,8 +1,10 @@
 """The run-time rules without ROS, on a fake clock: the simulator's step loop and the controller's solve runner."""
 
 import math
+import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -564,27 +566,54 @@ def test_a_late_apex_names_the_callback_it_waited_behind():
     assert spin_until(1.0, lambda: next(t)) == 1.2  # returns the first clock reading at or past the time
 
 
-def test_a_late_apex_whose_thread_was_off_the_cpu_is_the_machines_and_each_callback_counts_its_time_off_it():
-    from slip_core.runtime.apex_clock import NO_CALLBACK, OFF_CPU, ApexClock, CallbackLog
+def test_a_late_apex_is_named_for_where_its_threads_time_went_and_each_callback_counts_its_time_off_the_cpu():
+    from slip_core.runtime.apex_clock import (
+        EXECUTOR,
+        NO_CALLBACK,
+        OFF_CPU,
+        PREEMPTED,
+        STOLEN,
+        ApexClock,
+        CallbackLog,
+    )
+    from slip_core.runtime.thread_clock import ThreadMark, WaitSplit, split
 
-    cpu = [0.0]
-    log = CallbackLog(late_threshold=0.0005, cpu_clock=lambda: cpu[0])
+    cpu, queued = [0.0], [0.0]
+    log = CallbackLog(late_threshold=0.0005, cpu_clock=lambda: cpu[0], queue_clock=lambda: queued[0])
     log.ran("markers", 9.9995, 10.004)
-    # 4 ms late, 3 of them off the CPU while the thread waited on the clock: the machine's, not the callback's
-    assert log.attribute(10.0, 10.004, off_cpu=0.003) == OFF_CPU
-    assert log.attribute(10.0, 10.004, off_cpu=0.001) == "markers"  # mostly on the CPU: what overlapped
-    assert log.attribute(20.0, 20.004, off_cpu=0.0) == NO_CALLBACK
+    # a clock wait of 6 ms that ended 4 ms late (wall, CPU, queued, CPU in callbacks; s)
+    assert log.attribute(10.0, 10.004, WaitSplit(0.006, 0.003, 0.0025, 0.0)) == PREEMPTED  # another thread had it
+    assert log.attribute(10.0, 10.004, WaitSplit(0.006, 0.003, 0.0, 0.0)) == STOLEN  # off it, never queued: steal
+    assert log.attribute(10.0, 10.004, WaitSplit(0.006, 0.003, math.nan, 0.0)) == OFF_CPU  # no run queue: no split
+    assert log.attribute(10.0, 10.004, WaitSplit(0.006, 0.005, 0.0, 0.0)) == "markers"  # on the CPU: what overlapped
+    assert log.attribute(20.0, 20.004, WaitSplit(0.006, 0.006, 0.0, 0.0)) == NO_CALLBACK
+    # an executor wait of 50 ms that returned 4 ms late: asleep is not stolen; on the CPU outside callbacks is the
+    # executor's own work; on it inside them is the callback's (overlap), as is queued time first of all
+    assert log.attribute(20.0, 20.004, WaitSplit(0.050, 0.001, 0.0, 0.0), spun=False) == NO_CALLBACK
+    assert log.attribute(20.0, 20.004, WaitSplit(0.050, 0.004, 0.0, 0.0), spun=False) == EXECUTOR
+    assert log.attribute(20.0, 20.004, WaitSplit(0.050, 0.004, 0.0, 0.004), spun=False) == NO_CALLBACK
+    assert log.attribute(20.0, 20.004, WaitSplit(0.050, 0.001, 0.003, 0.0), spun=False) == PREEMPTED
+    assert log.attribute(10.0, 10.004, WaitSplit(0.050, 0.004, 0.0, 0.0), spun=False) == "markers"
     now = [1.0]
 
-    def work() -> None:  # 5 ms of wall time, 2 ms of it on the CPU
+    def work() -> None:  # 5 ms of wall time, 2 ms of it on the CPU, 1 ms queued behind another thread
         now[0] += 0.005
         cpu[0] += 0.002
+        queued[0] += 0.001
 
+    before = log.mark(now[0])
     log.timed("diagnostics", work, lambda: now[0])()
+    after = log.mark(now[0])
+    # its CPU time counts as a callback's; the wall times (1.005 - 1.0) are within half an ulp of 1.0 of 5 ms
+    w = split(before, after)
+    assert tuple(w) == pytest.approx((0.005, 0.002, 0.001, 0.002), abs=math.ulp(1.0))
+    assert w.not_queued == pytest.approx(0.002, abs=math.ulp(1.0))
+    assert isinstance(before, ThreadMark) and before.in_callbacks == 0.0
     s = log.summary()
     assert s["callbacks_off_cpu_ms"]["diagnostics"]["max"] == pytest.approx(3.0, rel=1e-3)
+    assert s["callbacks_preempted_ms"]["diagnostics"]["max"] == pytest.approx(1.0, rel=1e-3)
     assert "markers" not in s["callbacks_off_cpu_ms"]  # recorded without a CPU time: no claim about it
-    assert s["late_apex_causes"][OFF_CPU]["n"] == 1
+    assert s["late_apex_causes"][PREEMPTED]["n"] == 2 and s["late_apex_causes"][STOLEN]["n"] == 1
     c = ApexClock.leading(0.010)
     # others keep out 3 ms before it; 0.010 + 0.003 in float64: two rounded literals and one rounded sum, each
     # within half an ulp of 0.013, so within 2 ulps in all
@@ -833,3 +862,30 @@ def test_a_node_stuck_in_its_teardown_prints_where_and_exits_1_instead_of_waitin
     r = _in_a_child(code)
     assert r.returncode == 1, r.stderr
     assert "Timeout" in r.stderr and "destroy_node" in r.stderr, r.stderr  # the stuck call, named
+
+
+def test_the_run_queue_clock_counts_the_time_another_process_held_this_threads_core():
+    """Pinned to one core with a process that spins on it, a spinning thread spends a good part of its wall time
+    queued (CFS shares the core about evenly), and CPU time plus queued time never exceed the wall time."""
+    from slip_core.runtime.thread_clock import run_queue_time
+
+    if not os.path.exists("/proc/thread-self/schedstat"):
+        assert math.isnan(run_queue_time())  # not kept here: no claim
+        return
+    core = sorted(os.sched_getaffinity(0))[0]
+    spin = (f"import os, time\nos.sched_setaffinity(0, {{{core}}})\nprint('spinning', flush=True)\n"
+            "t0 = time.time()\nwhile time.time() - t0 < 1.5:\n    pass\n")
+    hog = subprocess.Popen([sys.executable, "-c", spin], stdout=subprocess.PIPE, text=True)
+    old = os.sched_getaffinity(0)
+    try:
+        assert hog.stdout.readline().strip() == "spinning"
+        os.sched_setaffinity(0, {core})
+        w0, c0, q0 = time.time(), time.thread_time(), run_queue_time()
+        while time.time() - w0 < 0.4:
+            pass
+        wall, cpu, queued = time.time() - w0, time.thread_time() - c0, run_queue_time() - q0
+    finally:
+        os.sched_setaffinity(0, old)
+        hog.wait(10)
+    assert queued >= 0.2 * wall, (wall, cpu, queued)  # the hog had the core for much of it
+    assert cpu + queued <= wall + 0.002, (wall, cpu, queued)  # the rest is steal or interrupts, never negative

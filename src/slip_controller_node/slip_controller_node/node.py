@@ -368,7 +368,7 @@ class SlipController(LifecycleNode):
                               message=message)
         d = self.summary()
         nested = {k: d.pop(k, {}) for k in ("late_apex_causes", "callbacks_ms", "callbacks_off_cpu_ms",
-                                            "deferred_ticks")}
+                                            "callbacks_preempted_ms", "deferred_ticks")}
         st.values = [KeyValue(key=k, value=str(v)) for k, v in d.items()]
         st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
                       for k, v in nested["late_apex_causes"].items()]
@@ -376,6 +376,8 @@ class SlipController(LifecycleNode):
                       for k, v in nested["callbacks_ms"].items()]
         st.values += [KeyValue(key=f"callback_{k}_off_cpu_p99_ms", value=str(v["p99"]))
                       for k, v in nested["callbacks_off_cpu_ms"].items()]
+        st.values += [KeyValue(key=f"callback_{k}_preempted_p99_ms", value=str(v["p99"]))
+                      for k, v in nested["callbacks_preempted_ms"].items()]
         st.values += [KeyValue(key=f"deferred_ticks_{k}", value=str(v)) for k, v in nested["deferred_ticks"].items()]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()

@@ -40,6 +40,7 @@ from slip_core.runtime.settings import LiveSettings, SimSettings
 from slip_core.runtime.sim_loop import SimLoop
 from slip_core.runtime.simulation import SimConfig
 from slip_core.runtime.spin import BusyPoll, spin_until
+from slip_core.runtime.thread_clock import ThreadMark, split
 from slip_core.runtime.visual import FrameQueue, leg_direction, step_frames
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 from slip_msgs.srv import Perturb
@@ -134,16 +135,18 @@ class SlipSim(Node):
         system clock (the simulator is the time source), so the loop's deadlines compare with time.time()."""
         return self.apex_clock.deferring(name, fn, self.cb_log, time.time, hold=self.loop.awaiting_command)
 
-    def fire_apex(self, waited_from: float, cpu_from: float) -> None:
-        """Publish the due apex now (the main loop has waited for it on the clock since ``waited_from``, its thread's
-        CPU time then ``cpu_from``, s) and name what made it late."""
+    def fire_apex(self, waited: ThreadMark, spun: bool = True) -> None:
+        """Publish the due apex now and name what made it late, from where the main thread's time went since
+        ``waited`` (its clocks when the wait that crossed the apex began: the clock wait if ``spun``, else the
+        executor's)."""
         due = self.apex_clock.due
         self.apex_clock.clear()
-        now, cpu = time.time(), self.cb_log.cpu_clock()
-        self.loop.timer_fired(now, due)
-        self.cb_log.attribute(due, now, off_cpu=(now - waited_from) - (cpu - cpu_from))
+        now = self.cb_log.mark(time.time())
+        self.loop.timer_fired(now.wall, due)
+        self.cb_log.attribute(due, now.wall, split(waited, now), spun=spun)
         self.publish_apex()
-        self.cb_log.ran("apex", now, time.time(), self.cb_log.cpu_clock() - cpu)
+        queued, cpu = self.cb_log.queue_clock(), self.cb_log.cpu_clock()  # before the wall clock: spans nest
+        self.cb_log.ran("apex", now.wall, time.time(), cpu - now.cpu, queued - now.queued)
 
     def _on_event(self) -> None:
         self._event.cancel()
@@ -356,7 +359,7 @@ class SlipSim(Node):
         st = DiagnosticStatus(name="slip_sim: steps", hardware_id=self.run_id, level=bytes([level]), message=message)
         st.values = [KeyValue(key=k, value=str(v)) for k, v in s.items()
                      if k not in ("final_state", "latency_ms_last", "stages", "late_apex_causes", "callbacks_ms",
-                                  "callbacks_off_cpu_ms", "deferred_ticks")]
+                                  "callbacks_off_cpu_ms", "callbacks_preempted_ms", "deferred_ticks")]
         st.values += [KeyValue(key=f"{stage}_{q}_ms", value=str(v[q]))
                       for stage, v in s["stages"].items() for q in ("p50", "p99", "p99.9", "max")]
         st.values += [KeyValue(key=f"late_apex_cause_{k}", value=f"{v['n']} (max {v['max']} ms)")
@@ -412,16 +415,20 @@ def main(args: list[str] | None = None) -> int:
     ex.add_node(node)
     busy = node.spin_mode == "busy_poll"
     clock = node.apex_clock
+    executor_wait = None  # the main thread's clocks when it last entered the executor's wait
     try:
         freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)
         while rclpy.ok() and not node.done:
             now = time.time()
             if clock.spin_now(now):  # the last stretch before an apex: on the clock, outside the executor
-                cpu = node.cb_log.cpu_clock()
+                woke_late = executor_wait is not None and now >= clock.due  # the executor's wait crossed the apex
+                waited = executor_wait if woke_late else node.cb_log.mark(now)
                 spin_until(clock.due, time.time)
-                node.fire_apex(now, cpu)
+                node.fire_apex(waited, spun=not woke_late)
+                executor_wait = None
                 continue
             t = clock.cap(now, node.poll.timeout(now) if busy else 0.1)
+            executor_wait = node.cb_log.mark(now)
             ex.spin_once(timeout_sec=t)
             if t == 0.0:
                 os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for

@@ -69,17 +69,20 @@ def cmd_demo(args: argparse.Namespace) -> None:
         + "".join(f"  apexes the controller took up late, behind {k}: {v['n']} (max {f(v['max'])})\n"
                   for k, v in s.get("controller_late_apex_causes", {}).items())
         + "".join(f"  the controller's apex callback: p99 {f(v['p99'])}; of it off the CPU (steal, preemption, "
-                  f"the GIL) p99 {f(off['p99'])}  max {f(off['max'])}\n" for v, off in _apex_callback(s)) +
+                  f"the GIL) p99 {f(off['p99'])}  max {f(off['max'])}; queued behind another thread "
+                  f"p99 {f(q.get('p99'))}  max {f(q.get('max'))}\n" for v, off, q in _apex_callback(s)) +
         f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
         f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))
 
 
-def _apex_callback(s: dict) -> list[tuple[dict, dict]]:
-    """Return [(the controller's apex callback's times, its time off the CPU)] (ms), or [] when not recorded."""
+def _apex_callback(s: dict) -> list[tuple[dict, dict, dict]]:
+    """Return [(the controller's apex callback's times, its time off the CPU, of that its time queued behind another
+    thread)] (ms), or [] when not recorded (the last is {} where the run queue is not kept)."""
     v = s.get("controller_callbacks_ms", {}).get("apex")
     off = s.get("controller_callbacks_off_cpu_ms", {}).get("apex")
-    return [(v, off)] if v and off else []
+    q = s.get("controller_callbacks_preempted_ms", {}).get("apex", {})
+    return [(v, off, q)] if v and off else []
 
 
 _SIM = {p.name: p for p in SIM_PARAMETERS}

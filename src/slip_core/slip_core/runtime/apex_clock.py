@@ -5,8 +5,10 @@ is waited on the clock (:class:`ApexClock`), outside the executor: no timer disp
 callback in the way. Its other callbacks (markers, diagnostics) do not start in the ``guard`` before
 an apex. :class:`CallbackLog` keeps what ran on the executor and when, so a late apex names the
 callback it waited behind (the simulator's apex, and the controller's apex callback after the apex
-was published), or says its thread was off the CPU (the hypervisor's steal shows there: a thread's CPU
-time leaves it out). The node passes times in, so both are tested with a fake clock.
+was published), or says where its thread's time went instead (:mod:`.thread_clock`): queued behind another
+thread of this machine, off the CPU and not queued while it spun (the hypervisor's steal: a thread's CPU
+time leaves it out), or inside the executor's own work. The node passes times in, so both are tested with
+fake clocks.
 """
 
 from __future__ import annotations
@@ -18,13 +20,23 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from .latency import LatencyHistogram
+from .thread_clock import ThreadMark, WaitSplit, run_queue_time
 
-#: The name of a late apex's cause when no callback overlapped it: the wait itself (the OS, the GIL).
+#: The name of a late apex's cause when nothing else explains it: the executor's wait returned late (its thread
+#: slept past the timeout: the OS's or the hypervisor's wake-up).
 NO_CALLBACK = "none (the wait itself)"
-#: The name of a late apex's cause when its thread was off the CPU for most of the lateness while it waited on the
-#: clock: the hypervisor took the core (steal), another thread had it, or the thread waited for the GIL.
+#: A late apex whose thread sat runnable on a run queue for most of the lateness: another thread of this machine
+#: had the core (a node's own, the recorder, any process).
+PREEMPTED = "preempted (another thread had the core)"
+#: A late apex whose thread, spinning on the clock, was off the CPU and not queued for most of the lateness: the
+#: hypervisor took the core (steal), an interrupt did, or the thread waited for the GIL.
+STOLEN = "off the CPU, not queued (steal, interrupts, the GIL)"
+#: A late apex whose thread was off the CPU for most of the lateness where the run queue is not kept (no split).
 OFF_CPU = "off the CPU (steal, preemption, the GIL)"
-#: The share of an apex's lateness spent off the CPU that makes it OFF_CPU's.
+#: A late apex whose executor wait returned late while its thread was on a CPU outside any timed callback: the
+#: executor's own work (rclpy's wait set and dispatch).
+EXECUTOR = "the executor's own work (rclpy)"
+#: The share of an apex's lateness that makes it one cause's.
 OFF_CPU_SHARE = 0.5
 #: How much earlier than the clock wait (s) deferrable callbacks stop starting: the guard's margin over the lead.
 GUARD_MARGIN = 0.003
@@ -90,48 +102,76 @@ class CallbackLog:
     window: int = 64
     late_threshold: float = 0.0005  # s: an event later than this is attributed
     cpu_clock: Callable[[], float] = time.thread_time  # s: the calling thread's CPU time (steal is not in it)
+    queue_clock: Callable[[], float] = run_queue_time  # s: the calling thread's time runnable, waiting for a CPU
     _recent: deque = field(default_factory=deque, init=False)
     causes: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # cause -> lateness (s)
     busy: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # callback -> its durations (s)
     deferred: dict[str, int] = field(default_factory=dict, init=False)  # callback -> ticks skipped near an apex
     off_cpu: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # callback -> s not on a CPU
+    preempted: dict[str, LatencyHistogram] = field(default_factory=dict, init=False)  # callback -> s queued
+    in_callbacks: float = field(default=0.0, init=False)  # s of CPU time inside the callbacks timed so far
 
-    def ran(self, name: str, start: float, end: float, cpu: float = math.nan) -> None:
-        """Record one callback's run (s on the node clock) and, given its thread's CPU time ``cpu`` (s), how long
-        it was off the CPU."""
+    def mark(self, wall: float) -> ThreadMark:
+        """Return the calling thread's clocks now (``wall``: the node clock's reading, s, taken just before)."""
+        return ThreadMark(wall, self.cpu_clock(), self.queue_clock(), self.in_callbacks)
+
+    def ran(self, name: str, start: float, end: float, cpu: float = math.nan, queued: float = math.nan) -> None:
+        """Record one callback's run (s on the node clock) and, given its thread's CPU time ``cpu`` and run-queue
+        time ``queued`` over it (s), how long it was off the CPU and how much of that another thread had its core."""
         self._recent.append((name, start, end))
         if len(self._recent) > self.window:
             self._recent.popleft()
         _histogram(self.busy, name).add(end - start)
         if math.isfinite(cpu):
+            self.in_callbacks += cpu
             _histogram(self.off_cpu, name).add(max(0.0, end - start - cpu))
+        if math.isfinite(queued):
+            _histogram(self.preempted, name).add(max(0.0, queued))
 
     def timed(self, name: str, fn: Callable, clock: Callable[[], float]) -> Callable:
-        """Return fn wrapped so that each run is recorded under ``name``, timed by ``clock`` (s) and ``cpu_clock``."""
+        """Return fn wrapped so that each run is recorded under ``name``, timed by ``clock`` (s), ``cpu_clock`` and
+        ``queue_clock``."""
         def run(*args):
-            t0, c0 = clock(), self.cpu_clock()
+            t0, c0, q0 = clock(), self.cpu_clock(), self.queue_clock()
             try:
                 return fn(*args)
-            finally:
-                self.ran(name, t0, clock(), self.cpu_clock() - c0)
+            finally:  # read in reverse: the CPU and run-queue spans lie inside the wall span, so they never exceed it
+                q1 = self.queue_clock()
+                c1 = self.cpu_clock()
+                self.ran(name, t0, clock(), c1 - c0, q1 - q0)
         return run
 
-    def attribute(self, due: float, happened: float, off_cpu: float = 0.0) -> str:
-        """Return (and count) what a late event waited behind: OFF_CPU when its thread was off the CPU (``off_cpu``
-        s, while it waited on the clock) for most of the lateness, else the callback that overlapped [due, happened]
-        most, else NO_CALLBACK (the executor's wait returned late)."""
+    def attribute(self, due: float, happened: float, wait: WaitSplit | None = None, *, spun: bool = True) -> str:
+        """Return (and count) what a late event waited behind, from where its thread's time went over the ``wait``
+        that crossed ``due`` (a clock wait if ``spun``, else the executor's): PREEMPTED when it sat queued for most
+        of the lateness; in a clock wait, STOLEN when it was off the CPU and not queued for most of it (OFF_CPU
+        where the run queue is not kept); else the callback that overlapped [due, happened] most; else, after an
+        executor wait, EXECUTOR when its thread was on a CPU outside the callbacks for most of it; else
+        NO_CALLBACK (the executor's wait returned late)."""
         late = happened - due
         if late <= self.late_threshold:
             return ""
-        if off_cpu >= OFF_CPU_SHARE * late:
-            _histogram(self.causes, OFF_CPU).add(late)
-            return OFF_CPU
+        cause = self._cause(due, happened, wait, spun, OFF_CPU_SHARE * late)
+        _histogram(self.causes, cause).add(late)
+        return cause
+
+    def _cause(self, due: float, happened: float, wait: WaitSplit | None, spun: bool, share: float) -> str:
+        """Return the cause ``attribute`` names (``share``: the part of the lateness, s, that makes a cause)."""
+        if wait is not None and wait.preempted >= share:
+            return PREEMPTED
+        if wait is not None and spun:
+            rest = wait.not_queued
+            if math.isfinite(rest) and rest >= share:
+                return STOLEN
+            if not math.isfinite(rest) and wait.off_cpu >= share:
+                return OFF_CPU
         best, overlap = NO_CALLBACK, 0.0
         for name, start, end in self._recent:
             o = min(end, happened) - max(start, due)
             if o > overlap:
                 best, overlap = name, o
-        _histogram(self.causes, best).add(late)
+        if best == NO_CALLBACK and wait is not None and not spun and wait.cpu - wait.in_callbacks >= share:
+            return EXECUTOR
         return best
 
     def expected(self, name: str) -> float:
@@ -141,10 +181,12 @@ class CallbackLog:
 
     def summary(self) -> dict:
         """Return {'late_apex_causes': {cause: {n, p99, max ms}}, 'callbacks_ms': {name: {p50, p99, p99.9, max, n}},
-        'callbacks_off_cpu_ms': the same of each callback's time off the CPU, 'deferred_ticks': {name: count}}."""
+        'callbacks_off_cpu_ms': the same of each callback's time off the CPU, 'callbacks_preempted_ms': of its time
+        queued behind another thread, 'deferred_ticks': {name: count}}."""
         return {"late_apex_causes": {k: v.summary_ms() for k, v in sorted(self.causes.items())},
                 "callbacks_ms": {k: v.summary_ms() for k, v in sorted(self.busy.items())},
                 "callbacks_off_cpu_ms": {k: v.summary_ms() for k, v in sorted(self.off_cpu.items())},
+                "callbacks_preempted_ms": {k: v.summary_ms() for k, v in sorted(self.preempted.items())},
                 "deferred_ticks": dict(sorted(self.deferred.items()))}
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from ...artifacts.files import default_models_dir
 from ...physics.params import PAPER_2D
+from ...runtime.apex_clock import STOLEN
 from ..freeze_probe import FREEZE_THRESHOLD
 from .controller import bench_controller
 from .machine import STEAL_NOISY, bench_machine, steal_share
@@ -185,12 +186,16 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (),
         row["stages_ms"] = s.get("stages", {})
         row["sim_callbacks_ms"] = s.get("sim_callbacks_ms", {})  # 'deadline' holds the step: the plant's cost per hop
         row["late_apex_causes"] = s.get("late_apex_causes", {})
+        row["late_apexes"] = late_apex_shares(row["late_apex_causes"], s.get("steps") or 0)
         row["controller_callbacks_ms"] = s.get("controller_callbacks_ms", {})
         row["controller_late_apex_causes"] = s.get("controller_late_apex_causes", {})
         # each callback's wall time less its thread's CPU time: what the machine (steal), another thread or the GIL
-        # took from it; the rest of a callback's time is the stack's own
+        # took from it; the rest of a callback's time is the stack's own. Of it, the time queued behind another
+        # thread of this machine (preempted); the remainder is steal, interrupts or the GIL
         row["sim_callbacks_off_cpu_ms"] = s.get("sim_callbacks_off_cpu_ms", {})
         row["controller_callbacks_off_cpu_ms"] = s.get("controller_callbacks_off_cpu_ms", {})
+        row["sim_callbacks_preempted_ms"] = s.get("sim_callbacks_preempted_ms", {})
+        row["controller_callbacks_preempted_ms"] = s.get("controller_callbacks_preempted_ms", {})
         # how well the controller expected each apex: caught inside its poll window, and the polling it cost
         row["controller_poll_window"] = {"apexes_caught": s.get("controller_apexes_in_poll_window"),
                                          "poll_ms_per_apex": s.get("controller_poll_ms_per_apex"),
@@ -240,6 +245,15 @@ FAST_2D = ("nlqr-p2", "nlqr-nn", "deadbeat")
 TARGETS = {"latency_p99_over_idle_round_trip_p99": 2.0, "latency_max_over_idle_round_trip_p99": 4.0,
            "sim_timer_p99_ms": 1.0, "in_controller_p99_ms": 1.5, "in_controller_p99_ms_3d": 5.0,
            "nlqr_exact_latency_p99_ms": 15.0, "stack_misses": 0}
+
+
+def late_apex_shares(causes: dict, steps: int) -> dict:
+    """Return the simulator's late apexes (later than the cause log's threshold): how many, how many of them the
+    machine took from the spinning thread (STOLEN), and the rest's share of the steps: the stack's and the guest
+    OS's. With that share at most 1 %, the stack's own part of ``sim_timer``'s p99 is within the threshold."""
+    late = sum(int(v.get("n", 0)) for v in causes.values())
+    stolen = int(causes.get(STOLEN, {}).get("n", 0))
+    return {"late": late, "stolen": stolen, "not_stolen_share_of_steps": (late - stolen) / steps if steps else None}
 
 
 def judge_targets(out: dict) -> dict:
