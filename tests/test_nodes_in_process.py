@@ -99,7 +99,9 @@ def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_
         # through the subscription's own callback: the apex is timed, and so is its time off the CPU (wall time less
         # the thread's CPU time), never negative and never more than the callback's whole time
         apex_sub = next(s for s in node.subscriptions if s.topic_name.endswith("apex_state"))
+        node.wait.entering(time.time(), 0.0)  # as the main loop does before it polls
         apex_sub.callback(_apex(2, 2.3, 1.06))
+        assert node.wait.take() is None  # the apex ended that wait: the next starts anew
         d = node.summary()
         off, whole = d["callbacks_off_cpu_ms"]["apex"], d["callbacks_ms"]["apex"]
         assert off["n"] == whole["n"] == 1 and 0.0 <= off["max"] <= whole["max"] * 1.001  # HdrHistogram: 3 digits

@@ -889,3 +889,31 @@ def test_the_run_queue_clock_counts_the_time_another_process_held_this_threads_c
         hog.wait(10)
     assert queued >= 0.2 * wall, (wall, cpu, queued)  # the hog had the core for much of it
     assert cpu + queued <= wall + 0.002, (wall, cpu, queued)  # the rest is steal or interrupts, never negative
+
+
+def test_polls_in_a_row_are_one_executor_wait_and_a_late_apex_after_it_is_named_from_its_start():
+    from slip_core.runtime.apex_clock import NO_CALLBACK, PREEMPTED, STOLEN, CallbackLog, ExecutorWait
+    from slip_core.runtime.thread_clock import split
+
+    cpu, queued = [0.0], [0.0]
+    log = CallbackLog(late_threshold=0.0005, cpu_clock=lambda: cpu[0], queue_clock=lambda: queued[0])
+    wait = ExecutorWait(log)
+    assert wait.take() is None  # no wait under way (a blocking spin): nothing to split
+    wait.entering(10.0, 0.05)  # a wait that may sleep
+    wait.entering(10.05, 0.0)  # then polls: a new wait, that spins
+    cpu[0] += 0.001
+    wait.entering(10.051, 0.0)  # the same wait goes on
+    cpu[0] += 0.001
+    queued[0] += 0.004  # another thread had the core for 4 ms
+    began, spun = wait.take()
+    assert began.wall == 10.05 and spun and wait.take() is None
+    w = split(began, log.mark(10.058))
+    assert log.attribute(10.053, 10.058, w, spun=spun) == PREEMPTED
+    wait.entering(20.0, 0.0)
+    began, spun = wait.take()
+    cpu[0] += 0.001  # 1 of 6 ms on the CPU, never queued, never asleep (it polled): the machine took the rest
+    assert log.attribute(20.0, 20.006, split(began, log.mark(20.006)), spun=spun) == STOLEN
+    wait.entering(30.0, 0.1)
+    began, spun = wait.take()
+    cpu[0] += 0.001  # asleep most of it: the wait returned late
+    assert log.attribute(30.1, 30.106, split(began, log.mark(30.106)), spun=spun) == NO_CALLBACK

@@ -37,7 +37,7 @@ from slip_core.control.exploration import Exploration
 from slip_core.control.factory import fallback_for, make_controller, warm_up
 from slip_core.physics.params import PAPER_2D, SPRINTER_3D
 from slip_core.runtime import topics
-from slip_core.runtime.apex_clock import ApexClock, CallbackLog
+from slip_core.runtime.apex_clock import ApexClock, CallbackLog, ExecutorWait
 from slip_core.runtime.latency import set_time, time_to_seconds
 from slip_core.runtime.monitoring import (
     DeadlineMonitor,
@@ -53,6 +53,7 @@ from slip_core.runtime.settings import ControllerSettings, LiveSettings
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin, Tuning
 from slip_core.runtime.spin import BusyPoll, PeriodEstimate, WarmKeeping, announced_apex
 from slip_core.runtime.switching import ControllerSwitch
+from slip_core.runtime.thread_clock import split
 from slip_msgs.msg import ApexState, StepOutcome, TouchdownCommand
 
 #: Python's GIL switch interval (s) in the node: 5 ms by default, so a thread that holds the GIL (a solve on
@@ -112,6 +113,8 @@ class SlipController(LifecycleNode):
         self._summary_written = False
         # every callback timed; an apex that reaches on_apex late names what ran since it was published
         self.cb_log = CallbackLog(late_threshold=APEX_DELIVERY_LATE)
+        self.wait = ExecutorWait(self.cb_log)  # the main loop's executor wait, for what a late apex waited behind
+        self._warm_probe = self.cb_log.timed("keep_warm", probe, time.time)
         self.next_apex = ApexClock()  # when the next apex is expected: diagnostics keep out of the time before it
         self.add_on_set_parameters_callback(self.cb_log.timed("parameters", self._on_set_parameters, time.time))
 
@@ -234,6 +237,16 @@ class SlipController(LifecycleNode):
     def _now(self) -> float:
         return time.time()  # the node clock: system time, as the ROS clock without use_sim_time
 
+    def _attribute(self, stamp: float, received: float) -> None:
+        """Name what an apex published at ``stamp`` and taken up at ``received`` (s) waited behind, from where the
+        main thread's time went over the executor wait it came in (none known under a blocking spin)."""
+        began = self.wait.take()
+        if began is None:
+            self.cb_log.attribute(stamp, received)
+            return
+        mark, spun = began
+        self.cb_log.attribute(stamp, received, split(mark, self.cb_log.mark(received)), spun=spun)
+
     # ------------------------------------------------------------------ per apex
     def on_apex(self, msg: ApexState) -> None:
         """Hand the apex to the solve runner (a malformed message is counted and dropped)."""
@@ -254,7 +267,7 @@ class SlipController(LifecycleNode):
             else:
                 state = [float(msg.vx), float(msg.z)]
             step_k = int(msg.step)
-            self.cb_log.attribute(stamp, received)  # what the apex waited behind, if it came late
+            self._attribute(stamp, received)  # what the apex waited behind, if it came late
         except Exception as e:  # noqa: BLE001 - a malformed message must not kill the node
             self.get_logger().error(f"bad apex message ignored: {e}")
             self.monitor.counts["bad_inputs"] += 1
@@ -291,9 +304,8 @@ class SlipController(LifecycleNode):
         ready = self.warm_up and self.active and self.last_state is not None
         now = time.time()
         if self.warming.due(timeout, ready, now):
-            t0 = now
-            probe(self.ctl, self.last_state, self.warming.budget)  # warm the caches, change no state
-            self.cb_log.ran("keep_warm", t0, time.time())
+            # warm the caches, change no state; timed as a callback (its CPU and queued time too)
+            self._warm_probe(self.ctl, self.last_state, self.warming.budget)
 
     def _arm_watchdog(self, budget: float) -> None:
         self._watchdog.cancel()
@@ -429,6 +441,7 @@ def main(args: list[str] | None = None) -> int:
             while rclpy.ok():
                 t = node.poll.timeout(time.time())
                 node.keep_solver_warm(t)
+                node.wait.entering(time.time(), t)
                 ex.spin_once(timeout_sec=t)
                 if t == 0.0:
                     os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for

@@ -30,7 +30,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from slip_core.physics.maps import step
 from slip_core.runtime import topics
-from slip_core.runtime.apex_clock import ApexClock, CallbackLog
+from slip_core.runtime.apex_clock import ApexClock, CallbackLog, ExecutorWait
 from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, limit_teardown, stopped_by_shutdown
 from slip_core.runtime.parameters import SIM_PARAMETERS, ros_descriptor, startup_values
@@ -137,8 +137,8 @@ class SlipSim(Node):
 
     def fire_apex(self, waited: ThreadMark, spun: bool = True) -> None:
         """Publish the due apex now and name what made it late, from where the main thread's time went since
-        ``waited`` (its clocks when the wait that crossed the apex began: the clock wait if ``spun``, else the
-        executor's)."""
+        ``waited`` (its clocks when the wait that crossed the apex began: the clock wait, or the executor's, which
+        ``spun`` if it only polled)."""
         due = self.apex_clock.due
         self.apex_clock.clear()
         now = self.cb_log.mark(time.time())
@@ -415,20 +415,22 @@ def main(args: list[str] | None = None) -> int:
     ex.add_node(node)
     busy = node.spin_mode == "busy_poll"
     clock = node.apex_clock
-    executor_wait = None  # the main thread's clocks when it last entered the executor's wait
+    wait = ExecutorWait(node.cb_log)  # the main thread's clocks when its executor wait began
     try:
         freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)
         while rclpy.ok() and not node.done:
             now = time.time()
             if clock.spin_now(now):  # the last stretch before an apex: on the clock, outside the executor
-                woke_late = executor_wait is not None and now >= clock.due  # the executor's wait crossed the apex
-                waited = executor_wait if woke_late else node.cb_log.mark(now)
+                executor = wait.take()
+                if executor is not None and now >= clock.due:  # the executor's wait crossed the apex: it woke late
+                    node.fire_apex(*executor)
+                    continue
+                waited = node.cb_log.mark(now)
                 spin_until(clock.due, time.time)
-                node.fire_apex(waited, spun=not woke_late)
-                executor_wait = None
+                node.fire_apex(waited)
                 continue
             t = clock.cap(now, node.poll.timeout(now) if busy else 0.1)
-            executor_wait = node.cb_log.mark(now)
+            wait.entering(now, t)
             ex.spin_once(timeout_sec=t)
             if t == 0.0:
                 os.sched_yield()  # let DDS's own threads in: they deliver what the poll is waiting for

@@ -23,7 +23,8 @@ from .latency import LatencyHistogram
 from .thread_clock import ThreadMark, WaitSplit, run_queue_time
 
 #: The name of a late apex's cause when nothing else explains it: the executor's wait returned late (its thread
-#: slept past the timeout: the OS's or the hypervisor's wake-up).
+#: slept past the timeout: the OS's or the hypervisor's wake-up), or, while the thread polled on a CPU, the message
+#: itself came late (the transport).
 NO_CALLBACK = "none (the wait itself)"
 #: A late apex whose thread sat runnable on a run queue for most of the lateness: another thread of this machine
 #: had the core (a node's own, the recorder, any process).
@@ -143,11 +144,11 @@ class CallbackLog:
 
     def attribute(self, due: float, happened: float, wait: WaitSplit | None = None, *, spun: bool = True) -> str:
         """Return (and count) what a late event waited behind, from where its thread's time went over the ``wait``
-        that crossed ``due`` (a clock wait if ``spun``, else the executor's): PREEMPTED when it sat queued for most
-        of the lateness; in a clock wait, STOLEN when it was off the CPU and not queued for most of it (OFF_CPU
-        where the run queue is not kept); else the callback that overlapped [due, happened] most; else, after an
-        executor wait, EXECUTOR when its thread was on a CPU outside the callbacks for most of it; else
-        NO_CALLBACK (the executor's wait returned late)."""
+        that crossed ``due`` (``spun``: the thread never slept in it, a clock wait or polls): PREEMPTED when it sat
+        queued for most of the lateness; in a wait that spun, STOLEN when it was off the CPU and not queued for
+        most of it (OFF_CPU where the run queue is not kept); else the callback that overlapped [due, happened]
+        most; else, after a wait that may have slept, EXECUTOR when its thread was on a CPU outside the callbacks
+        for most of it; else NO_CALLBACK."""
         late = happened - due
         if late <= self.late_threshold:
             return ""
@@ -188,6 +189,28 @@ class CallbackLog:
                 "callbacks_off_cpu_ms": {k: v.summary_ms() for k, v in sorted(self.off_cpu.items())},
                 "callbacks_preempted_ms": {k: v.summary_ms() for k, v in sorted(self.preempted.items())},
                 "deferred_ticks": dict(sorted(self.deferred.items()))}
+
+
+@dataclass
+class ExecutorWait:
+    """The executor wait a node's main loop is in: its thread's clocks when the wait began, and whether it spins
+    (a poll, timeout 0, never sleeps) or may sleep. Polls in a row are one wait; any other entry starts a new one."""
+
+    log: CallbackLog
+    began: ThreadMark | None = field(default=None, init=False)
+    spun: bool = field(default=False, init=False)
+
+    def entering(self, wall: float, timeout: float) -> None:
+        """Note that the loop enters an executor wait of ``timeout`` s at ``wall`` (node clock, s)."""
+        polling = timeout <= 0.0
+        if self.began is None or not (polling and self.spun):
+            self.began, self.spun = self.log.mark(wall), polling
+
+    def take(self) -> tuple[ThreadMark, bool] | None:
+        """Return (the clocks when the current wait began, whether it spun) and forget it; None if none is under way."""
+        out = (self.began, self.spun) if self.began is not None else None
+        self.began = None
+        return out
 
 
 def _histogram(hists: dict[str, LatencyHistogram], name: str) -> LatencyHistogram:
