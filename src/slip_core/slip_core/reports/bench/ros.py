@@ -250,7 +250,8 @@ TARGETS = {"latency_p99_over_idle_round_trip_p99": 2.0, "latency_max_over_idle_r
 def late_apex_shares(causes: dict, steps: int) -> dict:
     """Return the simulator's late apexes (later than the cause log's threshold): how many, how many of them the
     machine took from the spinning thread (STOLEN), and the rest's share of the steps: the stack's and the guest
-    OS's. With that share at most 1 %, the stack's own part of ``sim_timer``'s p99 is within the threshold."""
+    OS's. With that share at most 1 %, 99 % of the apexes were on time (within the threshold) except those whose
+    lateness was mostly the hypervisor's."""
     late = sum(int(v.get("n", 0)) for v in causes.values())
     stolen = int(causes.get(STOLEN, {}).get("n", 0))
     return {"late": late, "stolen": stolen, "not_stolen_share_of_steps": (late - stolen) / steps if steps else None}
