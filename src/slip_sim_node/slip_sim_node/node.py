@@ -145,8 +145,7 @@ class SlipSim(Node):
         self.loop.timer_fired(now.wall, due)
         self.cb_log.attribute(due, now.wall, split(waited, now), spun=spun)
         self.publish_apex()
-        queued, cpu = self.cb_log.queue_clock(), self.cb_log.cpu_clock()  # before the wall clock: spans nest
-        self.cb_log.ran("apex", now.wall, time.time(), cpu - now.cpu, queued - now.queued)
+        self.cb_log.finish("apex", now, time.time)
 
     def _on_event(self) -> None:
         self._event.cancel()

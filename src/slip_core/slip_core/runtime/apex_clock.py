@@ -38,7 +38,7 @@ OFF_CPU = "off the CPU (steal, preemption, the GIL)"
 #: executor's own work (rclpy's wait set and dispatch).
 EXECUTOR = "the executor's own work (rclpy)"
 #: The share of an apex's lateness that makes it one cause's.
-OFF_CPU_SHARE = 0.5
+CAUSE_SHARE = 0.5
 #: How much earlier than the clock wait (s) deferrable callbacks stop starting: the guard's margin over the lead.
 GUARD_MARGIN = 0.003
 #: The default clock wait before an apex (s): the simulator's ``apex_lead``.
@@ -133,14 +133,18 @@ class CallbackLog:
         """Return fn wrapped so that each run is recorded under ``name``, timed by ``clock`` (s), ``cpu_clock`` and
         ``queue_clock``."""
         def run(*args):
-            t0, c0, q0 = clock(), self.cpu_clock(), self.queue_clock()
+            start = self.mark(clock())
             try:
                 return fn(*args)
-            finally:  # read in reverse: the CPU and run-queue spans lie inside the wall span, so they never exceed it
-                q1 = self.queue_clock()
-                c1 = self.cpu_clock()
-                self.ran(name, t0, clock(), c1 - c0, q1 - q0)
+            finally:
+                self.finish(name, start, clock)
         return run
+
+    def finish(self, name: str, start: ThreadMark, clock: Callable[[], float]) -> None:
+        """Record a callback that began at ``start`` (its thread's clocks then) and ends now on ``clock`` (s)."""
+        queued = self.queue_clock()  # read in reverse: the CPU and run-queue spans lie inside the wall span
+        cpu = self.cpu_clock()
+        self.ran(name, start.wall, clock(), cpu - start.cpu, queued - start.queued)
 
     def attribute(self, due: float, happened: float, wait: WaitSplit | None = None, *, spun: bool = True) -> str:
         """Return (and count) what a late event waited behind, from where its thread's time went over the ``wait``
@@ -152,7 +156,7 @@ class CallbackLog:
         late = happened - due
         if late <= self.late_threshold:
             return ""
-        cause = self._cause(due, happened, wait, spun, OFF_CPU_SHARE * late)
+        cause = self._cause(due, happened, wait, spun, CAUSE_SHARE * late)
         _histogram(self.causes, cause).add(late)
         return cause
 
