@@ -105,6 +105,20 @@ TRACE = ["# tracer: nop",
          _switch(1, 100.0007, REC, "S", ("swapper/1", 0)), _switch(0, 100.003, CTL, "S", ("swapper/0", 0))]
 
 
+def test_a_span_after_a_lost_switch_is_attributed_to_no_thread():
+    from slip_core.reports.sched_trace import LOST, parse_switches, stage_shares
+
+    # core 1: REC in, then SIM switched out, so the switch from REC to SIM was lost (as this VM's tracer did once
+    # under load): who ran between 100.0002 and 100.0007 is unknown
+    trace = [_switch(1, 100.0, ("swapper/1", 0), "R", REC), _switch(1, 100.0002, REC, "R", CTL),
+             _switch(1, 100.0007, SIM, "S", ("swapper/1", 0))]
+    runs = parse_switches(trace)
+    assert [(r.tid, r.start, r.end) for r in runs[1]][1:] == [(33, 100.0, 100.0002), (LOST, 100.0002, 100.0007),
+                                                             (0, 100.0007, 100.0007)]
+    out = stage_shares([(100.0, 100.001)], runs, {}, offset=0.0, slow=1.0)
+    assert out["rest"]["unattributed (a lost switch)"] == pytest.approx(0.5, abs=1e-3)
+
+
 def test_the_scheduler_trace_says_what_ran_on_each_core_in_a_stage_window():
     from slip_core.reports.sched_trace import IDLE, comm_names, core_shares, parse_switches, stage_shares
 
@@ -158,6 +172,7 @@ def test_a_real_scheduler_trace_sees_this_thread_run_or_is_refused_in_one_line(t
     import time
 
     from slip_core.reports.sched_trace import (
+        LOST,
         TRACEFS,
         SchedTrace,
         TraceRefused,
@@ -196,10 +211,13 @@ def test_a_real_scheduler_trace_sees_this_thread_run_or_is_refused_in_one_line(t
     t0, t1, cpu, tid = spans["busy"]
     with open(trace.out_path) as fh:
         runs = parse_switches(fh)
-    ran = sum(s for (_, t), s in core_shares(runs, t0 - trace.offset, t1 - trace.offset).items() if t == tid)
+    shares = core_shares(runs, t0 - trace.offset, t1 - trace.offset)
+    ran = sum(s for (_, t), s in shares.items() if t == tid)
+    lost = sum(s for (_, t), s in shares.items() if t == LOST)  # spans after a switch the tracer lost
     # The trace has the thread on a core for at least the CPU time its own clock counted (more where the VM stole
-    # some: the guest sees no switch then), and never longer than it took; the clocks agree to well under 1 ms.
+    # some: the guest sees no switch then), less any span it cannot attribute, and never longer than it took; the
+    # clocks agree to well under 1 ms.
     assert cpu > 0.019 or t1 - t0 >= 5.0, (cpu, t1 - t0)
-    assert cpu - 0.001 <= ran <= (t1 - t0) + 0.001, (ran, cpu, t1 - t0)
+    assert cpu - 0.001 <= ran + lost and ran <= (t1 - t0) + 0.001, (ran, lost, cpu, t1 - t0)
     with open(event) as fh:
         assert fh.read().strip() == before  # the event is put back as it was

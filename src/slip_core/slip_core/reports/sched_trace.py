@@ -27,6 +27,9 @@ TRACEFS = "/sys/kernel/tracing"
 SWITCH_EVENT = "events/sched/sched_switch/enable"
 #: The name of an idle core's task (pid 0) in the shares.
 IDLE = "idle"
+#: The thread id of a span the trace cannot attribute: a switch out of a thread that the core's last switch did not
+#: switch in, so a switch between them was lost (seen on this VM under load), and who ran when is unknown.
+LOST = -1
 
 _LINE = re.compile(r"^\s*.+?-\d+\s+\[(?P<cpu>\d+)\]\s+\S+\s+(?P<ts>\d+\.\d+):\s+sched_switch:\s+(?P<rest>.*)$")
 _SWITCH = re.compile(r"prev_comm=(?P<prev_comm>.*?) prev_pid=(?P<prev>\d+) prev_prio=\d+ prev_state=\S+ ==> "
@@ -118,7 +121,8 @@ def clock_offset(samples: int = 21) -> float:
 
 def parse_switches(lines: Iterable[str]) -> dict[int, list[Run]]:
     """Return each core's runs (sorted by start) from the text of a sched_switch trace; a core's first run starts
-    at -inf, its last ends at the trace's last event."""
+    at -inf, its last ends at the trace's last event. Where a switch was lost (the thread switched out is not the one
+    the core last switched in), the span since the core's last switch is the LOST thread's."""
     runs: dict[int, list[Run]] = defaultdict(list)
     current: dict[int, tuple[float, int, str]] = {}
     last = -math.inf
@@ -130,7 +134,8 @@ def parse_switches(lines: Iterable[str]) -> dict[int, list[Run]]:
         last = max(last, ts)
         if cpu in current:
             start, tid, comm = current[cpu]
-            runs[cpu].append(Run(start, ts, tid, comm))
+            lost = tid != int(s["prev"])
+            runs[cpu].append(Run(start, ts, LOST, "lost switch") if lost else Run(start, ts, tid, comm))
         else:  # the first switch on a core: what ran before it started with the trace
             runs[cpu].append(Run(-math.inf, ts, int(s["prev"]), s["prev_comm"]))
         current[cpu] = (ts, int(s["next"]), s["next_comm"])
@@ -197,6 +202,8 @@ def _name(tid: int, roles: dict[int, str], names: dict[int, str]) -> str:
     """A thread's name in the shares: its role, 'idle' for a core's idle task, else its comm and id."""
     if tid == 0:
         return IDLE
+    if tid == LOST:
+        return "unattributed (a lost switch)"
     return roles.get(tid) or f"{names.get(tid, '?')}[{tid}]"
 
 
