@@ -240,8 +240,9 @@ def test_a_probe_warms_without_changing_the_controllers_state(ctls, name):
     assert not np.array_equal(ctl._warm, before)
 
 
-def _search_problem(a):
-    """The paper's regulator with a synthetic map: x_next = x0 + (a(theta), 0), every control feasible; counts rows."""
+def _search_problem(a, feasible=lambda th: np.ones(th.shape, dtype=bool)):
+    """The paper's regulator with a synthetic map: x_next = x0 + (a(theta), 0), feasible where ``feasible(theta)``
+    (everywhere by default); counts rows."""
     reg = paper_regulator(PAPER_2D)
     rows = []
 
@@ -249,7 +250,7 @@ def _search_problem(a):
         rows.append(len(grid))
         x = np.tile(reg.x0, (len(grid), 1))
         x[:, 0] += a(grid[:, 0])
-        return x, np.ones(len(grid), dtype=bool)
+        return x, feasible(grid[:, 0])
 
     return reg, evaluate, rows
 
@@ -276,7 +277,7 @@ def test_local_first_search_answers_a_single_basin_locally_as_the_global_search_
 def test_a_scan_point_inside_the_local_box_is_one_more_local_candidate_not_a_rival_basin():
     """The minimiser sits on a scan point, half a cell from the local grid's points on either side: the scan
     beats the local grid there, yet says nothing of another basin, so the answer is certified locally, and
-    Brent refines it to the zoom stages' resolution in few map rows."""
+    Brent (no local grid row is its middle: no parabola) refines it to the zoom stages' resolution in few map rows."""
     from slip_core.control.nlqr import BRENT_MAX_EVALUATIONS, EXACT_SEARCH
 
     reg, _, _ = _search_problem(lambda th: 0.0 * th)
@@ -293,8 +294,73 @@ def test_a_scan_point_inside_the_local_box_is_one_more_local_candidate_not_a_riv
     assert sum(rows) <= 2 * EXACT_SEARCH.cells + 1 + EXACT_SEARCH.scan + BRENT_MAX_EVALUATIONS
 
 
+def _true_minimiser(reg, a, lo, hi):
+    """Return the minimiser (rad) of the synthetic problem's cost over [lo, hi], to 1e-12 (scipy's bounded Brent)."""
+    from scipy.optimize import minimize_scalar
+
+    def j(th):
+        x = np.tile(reg.x0, (1, 1))
+        x[:, 0] += a(np.array([th]))
+        return float(reg.cost(x, np.array([[th]]))[0])
+
+    return minimize_scalar(j, bounds=(lo, hi), method="bounded", options={"xatol": 1e-12}).x
+
+
+@pytest.mark.parametrize("shape", ["quadratic", "skewed"])
+def test_parabolic_stencils_refine_a_certified_answer_to_the_resolution_in_few_calls(shape):
+    """From the local grid's best three points, three-row stencils reach the zoom stages' resolution: for a
+    quadratic cost the grid's vertex is exact, so two stencils (one to check, one at the resolution) suffice;
+    for a skewed one the answer is still within the resolution of the true minimiser (bounded by scipy to 1e-12),
+    in fewer rows than the zoom stages' 3 x 16."""
+    from slip_core.control.nlqr import EXACT_SEARCH, PARABOLA_MAX_STENCILS
+
+    th_m, slope = math.radians(25.0), 3.0
+    a = ((lambda th: slope * (th - th_m)) if shape == "quadratic"
+         else (lambda th: slope * (th - th_m) + 40.0 * (th - th_m) ** 2 + 300.0 * (th - th_m) ** 3))
+    reg, evaluate, rows = _search_problem(a)
+    out = EXACT_SEARCH.run(evaluate, reg, 0.0, math.inf, np.array([math.radians(24.0)]))
+    h = EXACT_SEARCH.global_search.first_spacing(reg.bounds)[0]
+    assert out.local and (out.stages, out.planned) == (2, 2)
+    true = _true_minimiser(reg, a, th_m - 2 * h, th_m + 2 * h)
+    assert abs(out.u[0] - true) <= EXACT_SEARCH.resolution(np.array([h]))[0]
+    first = 2 * EXACT_SEARCH.cells + 1 + EXACT_SEARCH.scan
+    if shape == "quadratic":
+        assert rows == [first, 3, 3]
+    else:
+        assert rows[0] == first and all(r == 3 for r in rows[1:]) and len(rows) <= 1 + PARABOLA_MAX_STENCILS
+        assert sum(rows[1:]) < 3 * 16
+
+
+def test_parabolic_stencils_hand_over_to_brent_at_the_edge_of_the_feasible_window():
+    """The step fails a twentieth of a grid cell past the minimiser: the stencils meet an infeasible row (or the
+    grid's neighbour is one), so bounded Brent refines instead; the answer is feasible and within the resolution."""
+    from slip_core.control.nlqr import EXACT_SEARCH
+
+    th_m, slope = math.radians(25.0), 3.0
+    reg, _, _ = _search_problem(lambda th: 0.0 * th)
+    h = EXACT_SEARCH.global_search.first_spacing(reg.bounds)[0]
+    edge = th_m + 0.05 * h
+    a = (lambda th: slope * (th - th_m))
+    reg, evaluate, rows = _search_problem(a, feasible=lambda th: th <= edge)
+    out = EXACT_SEARCH.run(evaluate, reg, 0.0, math.inf, np.array([math.radians(24.0)]))
+    assert out.local and math.isfinite(out.cost) and out.u[0] <= edge
+    true = _true_minimiser(reg, a, th_m - 2 * h, edge)
+    assert abs(out.u[0] - true) <= EXACT_SEARCH.resolution(np.array([h]))[0]
+    assert any(r == 1 for r in rows[1:])  # Brent's one-row evaluations took over
+
+
+def test_a_parabola_vertex_is_none_where_the_three_points_are_not_convex():
+    from slip_core.control.nlqr import parabola_vertex
+
+    assert parabola_vertex(np.array([0.0, 1.0, 2.0]), np.array([1.0, 0.0, 1.0])) == pytest.approx(1.0)
+    assert parabola_vertex(np.array([0.0, 1.0, 3.0]), np.array([4.0, 1.0, 1.0])) == pytest.approx(2.0)  # (u - 2)^2
+    assert parabola_vertex(np.array([0.0, 1.0, 2.0]), np.array([0.0, 1.0, 0.0])) is None  # concave
+    assert parabola_vertex(np.array([0.0, 1.0, 2.0]), np.array([0.0, 1.0, 2.0])) is None  # a line
+    assert parabola_vertex(np.array([0.0, 1.0, 2.0]), np.array([1.0, 0.0, math.inf])) is None
+
+
 def test_a_spent_budget_stops_the_refinement_and_keeps_the_local_grids_best():
-    """With no time left after the local grid, Brent takes no step: the answer is the grid's best, and the
+    """With no time left after the local grid, the refinement takes no step: the answer is the grid's best, and the
     search says it ran 1 of its 2 stages (the NLQR's reason then names the cut)."""
     import time
 

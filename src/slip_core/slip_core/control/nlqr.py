@@ -146,6 +146,72 @@ BRENT_FAILED_COST = 1e6
 BRENT_MAX_EVALUATIONS = 30
 
 
+def parabola_vertex(u: np.ndarray, j: np.ndarray) -> float | None:
+    """Return the minimiser (the control's units) of the parabola through three points (u ascending), or None
+    where it is not convex or not finite."""
+    (a, b, c), (ja, jb, jc) = (float(v) for v in u), (float(v) for v in j)
+    p, q = (b - a) * (jb - jc), (b - c) * (jb - ja)
+    curvature = ((jc - jb) / (c - b) - (jb - ja) / (b - a)) / (c - a)
+    if not (math.isfinite(curvature) and curvature > 0.0):
+        return None
+    return b - 0.5 * ((b - a) * p - (b - c) * q) / (p - q)
+
+
+#: The first parabolic stencil's half-width, as a fraction of the grid spacing its vertex came from: the grid's
+#: vertex is within ~7 final resolutions (1/60 of a cell) of the minimiser on the exact map (session 22), so a
+#: stencil 1/32 of a cell wide brackets it.
+PARABOLA_FIRST_WIDTH = 1.0 / 32.0
+#: Safety factor on a stencil's predicted vertex error (the last vertex move scaled by the spacing ratio squared).
+PARABOLA_SAFETY = 4.0
+#: At most this many stencils in a parabolic refinement (it takes 2 on the exact map; then Brent takes over).
+PARABOLA_MAX_STENCILS = 6
+
+
+def _parabolic(evaluate, reg: Regulator, around: np.ndarray, j_around: np.ndarray, bracket: np.ndarray,
+               xatol: float, start: SearchResult, t0: float, budget: float) -> tuple[SearchResult, str]:
+    """Return (the best of ``start`` and the minimum bracketed to ``xatol`` by parabolic stencils, how it ended:
+    "done", "budget" or "no bracket", where Brent must take over) for one control, from the grid's best point
+    and its neighbours ``around`` (ascending) with costs ``j_around``, inside ``bracket`` (the controls' units).
+
+    Each stencil is one model call of three rows (v - d, v, v + d) about the last vertex v. Its middle costing
+    least brackets the minimiser within d (for a cost unimodal there); that is the answer once d <= xatol.
+    Otherwise the next vertex comes from the stencil, and the next d from how far the last vertex moved, scaled
+    by the ratio of the spacings squared (a parabola's vertex error shrinks as its spacing squared). A stencil
+    whose middle is not least walks to its lower side at twice the width; one that would leave ``bracket`` or
+    meets an infeasible row ends it ("no bracket"). On the exact map two stencils (six rows, two calls) reach
+    the resolution that Brent reaches in 6-8 one-row calls.
+    """
+    best, evaluation = start, StepCost()
+    v = parabola_vertex(around, j_around)
+    if v is None:
+        return best, "no bracket"
+    spacing = float(around[2] - around[1])
+    d = spacing * PARABOLA_FIRST_WIDTH
+    for _ in range(PARABOLA_MAX_STENCILS):
+        stencil = np.array([v - d, v, v + d])
+        if stencil[0] < bracket[0] or stencil[2] > bracket[1]:
+            return best, "no bracket"
+        if not evaluation.fits(t0, budget):
+            return best, "budget"
+        x_next, j = evaluation.run(_costs, evaluate, reg, stencil[:, None])
+        m = int(np.argmin(j))
+        if j[m] < best.cost:
+            best = SearchResult(stencil[m:m + 1].copy(), x_next[m].copy(), float(j[m]), 0, 0)
+        if not np.all(np.isfinite(j)):
+            return best, "no bracket"
+        if m != 1:
+            v, d = float(stencil[m]), 2.0 * d
+            continue
+        if d <= xatol:
+            return best, "done"
+        vn = parabola_vertex(stencil, j)
+        if vn is None:
+            return best, "no bracket"
+        d_next = max(xatol, PARABOLA_SAFETY * abs(vn - v) * (d / spacing) ** 2)
+        v, spacing, d = vn, d, min(d, d_next)
+    return best, "no bracket"
+
+
 @dataclass(frozen=True)
 class LocalFirstSearch:
     """A warm-started local stage first; the global zoom search only where the local answer is not certified.
@@ -163,7 +229,9 @@ class LocalFirstSearch:
     global_search: ZoomSearch
     cells: int = 8
     scan: int | tuple[int, ...] = 16
-    brent: bool = True  # one control: refine the certified answer by bounded Brent instead of the zoom stages
+    #: One control: refine the certified answer by parabolic stencils, Brent where they find no bracket
+    #: ("parabola"), by bounded Brent alone ("brent"), or by the global search's zoom stages ("zoom").
+    refine: str = "parabola"
 
     def resolution(self, cell: np.ndarray) -> np.ndarray:
         """Return the spacing the global search's later stages reach from a first-stage cell (controls' units)."""
@@ -204,13 +272,26 @@ class LocalFirstSearch:
         # certified: refine within one cell either side, as finely as the global search's later stages would
         cell = (hi - lo) / (np.asarray(n_local) - 1)
         zoom_box = np.column_stack([np.maximum(box[:, 0], first.u - cell), np.minimum(box[:, 1], first.u + cell)])
-        if self.brent and lo.size == 1:  # two stages: the local grid, then Brent
-            fine, done = _brent(evaluate, reg, zoom_box[0], self.resolution(cell)[0], first, t0, budget)
+        if self.refine != "zoom" and lo.size == 1:  # two stages: the local grid, then parabolas or Brent
+            fine, done = self._refine_1d(evaluate, reg, local, j, k, zoom_box[0], self.resolution(cell)[0], first,
+                                         t0, budget)
             return SearchResult(fine.u, fine.x, fine.cost, 2 if done else 1, 2, True)
         rest = ZoomSearch(points=self.global_search.points[1:])
         fine = rest.run(evaluate, reg, t0, budget, first.u, zoom_box) if rest.points else first
         best = fine if fine.cost <= first.cost else first
         return SearchResult(best.u, best.x, best.cost, 1 + fine.stages if rest.points else 1, len(self.points), True)
+
+    def _refine_1d(self, evaluate, reg: Regulator, local: np.ndarray, j: np.ndarray, k: int, bracket: np.ndarray,
+                   xatol: float, first: SearchResult, t0: float, budget: float) -> tuple[SearchResult, bool]:
+        """Return (the certified answer refined to ``xatol`` in bracket, False if the budget cut it short): parabolic
+        stencils from the local grid's best row k and its neighbours, Brent where they find no bracket."""
+        if self.refine == "parabola" and 0 < k < len(local) - 1:
+            fine, how = _parabolic(evaluate, reg, local[k - 1:k + 2, 0], j[k - 1:k + 2], bracket, xatol, first,
+                                   t0, budget)
+            if how != "no bracket":
+                return fine, how == "done"
+            first = fine
+        return _brent(evaluate, reg, bracket, xatol, first, t0, budget)
 
     @staticmethod
     def _inside(u: np.ndarray, local_box: np.ndarray, box: np.ndarray, h: np.ndarray) -> bool:

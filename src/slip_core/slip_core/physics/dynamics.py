@@ -37,6 +37,7 @@ MAX_STANCE_PERIODS = 2.0
 # Indices into the output row of step_kernel.
 OUT_X, OUT_VX, OUT_Y, OUT_VY, OUT_Z = 0, 1, 2, 3, 4
 OUT_T_TOUCHDOWN, OUT_T_BOTTOM, OUT_T_LIFTOFF, OUT_T_APEX = 5, 6, 7, 8
+OUT_TIMES = slice(OUT_T_TOUCHDOWN, OUT_T_APEX + 1)  # the four event times, in that order (a view, not a copy)
 OUT_FOOT_X, OUT_FOOT_Y, OUT_MIN_LEG = 9, 10, 11
 OUT_LIFTOFF = 12  # 12..17: lift-off position (x, y, z) and velocity (vx, vy, vz)
 N_OUT = 18

@@ -129,6 +129,7 @@ def _result(code: int, out: np.ndarray) -> StepResult:
 
 
 _NO_REC = np.empty((0, 7))
+_NON_FINITE = int(Failure.NON_FINITE)  # a plain int: numpy compares an IntEnum as a Python object, 4x slower
 
 
 def _kernel_args(params: SlipParams) -> tuple[float, float, float, float, float, float]:
@@ -251,10 +252,9 @@ def step_batch(states, controls, params: SlipParams, parallel: bool | None = Non
         if parallel is None:
             parallel = n >= 256
         (dyn.step_batch if parallel else dyn.step_serial)(s, c, *args, out, codes)
-    bad = ~((np.abs(c[:, 0]) < math.pi / 2) & (c[:, 2] > 0) & (c[:, 3] > 0)) & (codes != Failure.NON_FINITE)
-    codes[bad] = Failure.NON_FINITE
-    times = out[:, [dyn.OUT_T_TOUCHDOWN, dyn.OUT_T_BOTTOM, dyn.OUT_T_LIFTOFF, dyn.OUT_T_APEX]]
-    return BatchResult(codes=codes, apex=out[:, 0:5], times=times)
+    bad = ~((np.abs(c[:, 0]) < math.pi / 2) & (c[:, 2] > 0) & (c[:, 3] > 0)) & (codes != _NON_FINITE)
+    codes[bad] = _NON_FINITE
+    return BatchResult(codes=codes, apex=out[:, 0:5], times=out[:, dyn.OUT_TIMES])
 
 
 def rollout(x0, schedules, params: SlipParams) -> tuple[np.ndarray, np.ndarray]:

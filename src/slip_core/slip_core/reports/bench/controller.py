@@ -77,8 +77,9 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
 
 def exact_search_ab(models: str, steps: int = 5) -> dict:
     """Return nlqr-exact's solve times (ms) along its own rollouts from the paper's conditions, as the node sees
-    apexes: the local-first search (the default) against the global grid alone and against the local-first
-    search refined by zoom stages instead of Brent, alternated state by state."""
+    apexes: the local-first search refined by parabolic stencils (the default) against the same refined by Brent
+    (session 21's default) and by zoom stages, and against the global grid alone, alternated state by state; with
+    the cost each gives up against the default (positive: the default is better)."""
     import dataclasses
     import math
 
@@ -87,26 +88,27 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
     from ...physics.maps import step_batch
     from ..evaluation import initial_conditions
 
-    local = make_controller("nlqr-exact", models, PAPER_2D)
-    glob = make_controller("nlqr-exact", models, PAPER_2D)
-    glob.search = EXACT_GLOBAL_SEARCH
-    zoom = make_controller("nlqr-exact", models, PAPER_2D)
-    zoom.search = dataclasses.replace(EXACT_SEARCH, brent=False)
-    times: dict[str, list[float]] = {"local_first": [], "global": [], "local_first_zoom": []}
-    cost_gap, zoom_gap = [], []
-    for c in (local, glob, zoom):
-        c.solve(np.array([2.5, 1.075]))
-    for ic in initial_conditions():
-        for c in (local, glob, zoom):
+    searches = {"local_first": EXACT_SEARCH, "local_first_brent": dataclasses.replace(EXACT_SEARCH, refine="brent"),
+                "local_first_zoom": dataclasses.replace(EXACT_SEARCH, refine="zoom"), "global": EXACT_GLOBAL_SEARCH}
+    ctls = {}
+    for label, search in searches.items():
+        ctls[label] = make_controller("nlqr-exact", models, PAPER_2D)
+        ctls[label].search = search
+        ctls[label].solve(np.array([2.5, 1.075]))
+    times: dict[str, list[float]] = {k: [] for k in ctls}
+    gaps: dict[str, list[float]] = {k: [] for k in ctls if k != "local_first"}
+    for n, ic in enumerate(initial_conditions()):
+        for c in ctls.values():
             c.reset()
         x = np.array(ic, dtype=float)
         for _ in range(steps):
-            a, b, z = local.solve(x, math.inf), glob.solve(x, math.inf), zoom.solve(x, math.inf)
-            times["local_first"].append(a.solve_time)
-            times["global"].append(b.solve_time)
-            times["local_first_zoom"].append(z.solve_time)
-            cost_gap.append(a.predicted_cost - b.predicted_cost)
-            zoom_gap.append(a.predicted_cost - z.predicted_cost)
+            order = list(ctls)[n % len(ctls):] + list(ctls)[:n % len(ctls)]  # each goes first as often
+            answers = {k: ctls[k].solve(x, math.inf) for k in order}
+            for k, a in answers.items():
+                times[k].append(a.solve_time)
+            a = answers["local_first"]
+            for k in gaps:
+                gaps[k].append(answers[k].predicted_cost - a.predicted_cost)
             if a.fallback:
                 break
             res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
@@ -114,13 +116,13 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
                 break
             x = res.apex_2d[0]
     out = {k: summary(np.array(v), 1e3, "ms") for k, v in times.items()}
-    out["ratio_p50"] = out["global"]["p50"] / out["local_first"]["p50"]
-    out["ratio_p99"] = out["global"]["p99"] / out["local_first"]["p99"]
-    out["ratio_zoom_over_brent_p50"] = out["local_first_zoom"]["p50"] / out["local_first"]["p50"]
-    out["searches"] = local.stats()
-    for key, g in (("cost_local_minus_global", cost_gap), ("cost_brent_minus_zoom", zoom_gap)):
-        gap = np.array(g)
-        out[key] = {"max": float(gap.max()), "min": float(gap.min()), "worse_by_over_1e-9": int(np.sum(gap > 1e-9))}
+    for k in gaps:
+        out[f"ratio_{k}_over_local_first_p50"] = out[k]["p50"] / out["local_first"]["p50"]
+        out[f"ratio_{k}_over_local_first_p99"] = out[k]["p99"] / out["local_first"]["p99"]
+        gap = np.array(gaps[k])
+        out[f"cost_{k}_minus_local_first"] = {"max": float(gap.max()), "min": float(gap.min()),
+                                              "default_worse_by_over_1e-9": int(np.sum(gap < -1e-9))}
+    out["searches"] = ctls["local_first"].stats()
     return out
 
 
