@@ -113,6 +113,26 @@ def test_the_controller_node_names_what_a_late_apex_waited_behind_and_times_its_
         node.destroy_node()
 
 
+def test_the_controller_node_holds_its_diagnostics_while_the_worker_solves_an_apex(ros):
+    """A diagnostics tick while a handed-off solve runs is deferred (counted), not run beside it; once the apex is
+    answered the next tick publishes."""
+    from slip_core.runtime.solve_runner import Job
+
+    node = _active_controller()
+    try:
+        diag = _caught(node.pub_diag)
+        node.next_apex.clear()  # no apex expected: only the solve can hold the tick
+        tick = node.diagnostics_tick
+        node.runner.pending = Job(0, [2.5, 1.075], time.time(), time.time() + 0.1, 0.09, time.perf_counter())
+        tick()
+        assert diag == [] and node.cb_log.deferred.get("diagnostics") == 1
+        node.runner.pending.answered = True
+        tick()
+        assert len(diag) == 1 and node.cb_log.deferred.get("diagnostics") == 1
+    finally:
+        node.destroy_node()
+
+
 def test_the_controller_node_expects_the_apex_the_simulator_announces_and_warms_only_before_it(ros):
     node = _active_controller()
     try:

@@ -260,6 +260,26 @@ def test_solve_in_time_is_published_with_the_watchdog_armed_at_the_budget():
     assert len(pub) == 1 and r.monitor.counts["commands"] == 1
 
 
+def test_the_runner_is_answering_from_the_hand_off_until_the_answer_or_the_watchdog():
+    """What the controller node holds its diagnostics for: a solve on the worker, from the apex to its answer."""
+    clock = Clock()
+    r, pub, _, sub = make_runner(clock, Ctl(clock, "nlqr-exact", cost=0.002))
+    assert not r.answering()
+    r.on_apex(0, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    assert r.answering() and pub == []
+    sub.run()
+    assert not r.answering() and len(pub) == 1
+    r.on_apex(1, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    assert r.answering()
+    clock.t += 0.095
+    r.on_watchdog()  # the fallback answers: the solve still running on the worker holds nothing up
+    assert not r.answering() and pub[-1].fallback
+    inline = SolveRunner(Ctl(clock, "nlqr-p2"), Ctl(clock, "fallback"), pub.append, lambda s: None,
+                         TransportMargin(0.005), now=clock, perf=clock, inline=True)
+    inline.on_apex(0, [2.5, 1.075], stamp=clock.t, deadline=clock.t + 0.1)
+    assert not inline.answering()  # answered in the callback
+
+
 def test_watchdog_firing_publishes_the_fallback_and_drops_the_late_solve():
     clock = Clock()
     r, pub, _, sub = make_runner(clock, Ctl(clock, "nlqr-exact", cost=0.2))

@@ -106,6 +106,7 @@ class SlipController(LifecycleNode):
         self.active = False
         self.ctl = self.runner = self.switch = self.fallback = self.monitor = None
         self.pub_cmd = self.pub_diag = self._watchdog = None
+        self.diagnostics_tick = None  # the diagnostics timer's callback (deferring), once configured
         self.warm_up = False  # configured for warming solves (inline answers of a controller that does not presolve)
         self.inactive_apexes = 0
         self._endpoints: list = []
@@ -157,7 +158,9 @@ class SlipController(LifecycleNode):
             self.create_subscription(Float64, topics.LANE_CHANGE,
                                      self.cb_log.timed("lane_change", self.on_lane_change, time.time), QOS),
             self.create_timer(s.diagnostics_period, self.next_apex.deferring(
-                "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE))]
+                "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE,
+                hold=self._solving))]
+        self.diagnostics_tick = self._endpoints[-1].callback
         if s.announced_apex:  # the simulator's outcomes say when the next apex comes
             self._endpoints.append(self.create_subscription(
                 StepOutcome, topics.STEP_OUTCOME, self.cb_log.timed("outcome", self.on_outcome, time.time), QOS))
@@ -233,6 +236,10 @@ class SlipController(LifecycleNode):
             self.live.swap()
             self.tuning = Tuning.from_settings(self.live.current)
             self.runner.retune(self.tuning)
+
+    def _solving(self, now: float) -> bool:
+        """Return True while the worker solves an apex: a diagnostics publish then would take the GIL from it."""
+        return self.runner is not None and self.runner.answering()
 
     def _now(self) -> float:
         return time.time()  # the node clock: system time, as the ROS clock without use_sim_time

@@ -186,6 +186,11 @@ class SolveRunner:
         self.submit(lambda: self._solve(job), lambda cmd, err: self._on_solved(job, cmd, err))
         return job
 
+    def answering(self) -> bool:
+        """Return True while an apex handed to the worker is not yet answered (a solve or its fallback to come)."""
+        job = self.pending
+        return job is not None and not job.answered
+
     def on_watchdog(self) -> None:
         """The budget of the pending apex ran out: answer it with the fallback unless it is answered."""
         job = self.pending
