@@ -467,3 +467,106 @@ def test_gauss_newton_search_without_time_keeps_the_first_grids_best():
     rows.clear()
     out = FALLBACK_SEARCH_4U.run(evaluate, reg, time.perf_counter(), 1e-9, None, reg.bounds)
     assert rows == [5**4] and np.array_equal(out.u, first.u) and out.cost == first.cost
+
+
+def _dense_minimum(reg, evaluate, lo, hi, n=20001):
+    """Return the least cost (and its control, rad) of the synthetic problem on a dense grid, polished by bounded
+    Brent around the grid's best to 1e-13 (the reference an exact search must match)."""
+    from scipy.optimize import minimize_scalar
+
+    def j(th):
+        x, _ = evaluate(np.array([[th]]))
+        return float(reg.cost(x, np.array([[th]]))[0])
+
+    grid = np.linspace(lo, hi, n)
+    x, _ = evaluate(grid[:, None])
+    costs = reg.cost(x, grid[:, None])
+    k = int(np.argmin(costs))
+    step = (hi - lo) / (n - 1)
+    r = minimize_scalar(j, bounds=(max(lo, grid[k] - step), min(hi, grid[k] + step)), method="bounded",
+                        options={"xatol": 1e-13})
+    return min((float(costs[k]), grid[k]), (float(r.fun), float(r.x)))
+
+
+@pytest.mark.parametrize("case", ["one basin", "two basins", "at a bound"])
+def test_the_quartic_search_finds_the_exact_minimum_of_a_model_quadratic_in_the_control(case):
+    """A map quadratic in theta makes the cost a quartic: two model calls (four probe rows, then the bounds and the
+    cubic's real roots) give its minimum over the box to rounding, where the dense grid's polished best is the
+    reference; with two basins the better one, and a minimum past the box's edge lands on that edge."""
+    from slip_core.control.nlqr import P2_SEARCH
+
+    t1, t2 = math.radians(25.0), math.radians(45.0)
+    a = {"one basin": lambda th: 3.0 * (th - t1) + 2.0 * (th - t1) ** 2,
+         "two basins": lambda th: 3.0 * (th - t1) * (th - t2),
+         "at a bound": lambda th: 3.0 * (th - math.radians(-10.0))}[case]
+    reg, evaluate, rows = _search_problem(a)
+    out = P2_SEARCH.run(evaluate, reg, 0.0, math.inf, None)
+    assert rows[0] == 4 and len(rows) == 2 and rows[1] <= 5
+    best_cost, best_u = _dense_minimum(reg, evaluate, *reg.bounds[0])
+    assert out.cost <= best_cost + 1e-12
+    assert abs(out.u[0] - best_u) < 1e-6
+    if case == "at a bound":
+        assert out.u[0] == reg.bounds[0, 0]
+
+
+def test_the_quartic_search_hands_a_model_that_is_not_quadratic_to_the_zoom_search():
+    """A cubic term fails the check point: the zoom search answers instead (its first grid follows the probe)."""
+    from slip_core.control.nlqr import P2_SEARCH, SURROGATE_SEARCH
+
+    t1 = math.radians(25.0)
+    reg, evaluate, rows = _search_problem(lambda th: 3.0 * (th - t1) + 50.0 * (th - t1) ** 3)
+    out = P2_SEARCH.run(evaluate, reg, 0.0, math.inf, None)
+    assert rows[0] == 4 and rows[1:] == [SURROGATE_SEARCH.points[0], *SURROGATE_SEARCH.points[1:]]
+    assert (out.stages, out.planned) == (3, 3) and math.isfinite(out.cost)
+
+
+def test_nlqr_p2_solves_its_quartic_exactly_never_worse_than_the_zoom_grid(models_dir):
+    """The real p2 surrogate passes the check at every apex here, and its answer costs no more (on the same model)
+    than the zoom search's best candidate, along a pushed trajectory of the exact map."""
+    from slip_core.control.nlqr import SURROGATE_SEARCH, QuarticSearch
+
+    quartic = make_controller("nlqr-p2", models_dir, PAPER_2D)
+    zoom = make_controller("nlqr-p2", models_dir, PAPER_2D)
+    assert isinstance(quartic.search, QuarticSearch)
+    zoom.search = SURROGATE_SEARCH
+    rng = np.random.default_rng(3)
+    x = np.array([2.5, 1.075])
+    for i in range(60):
+        if i % 5 == 4:
+            x = x + rng.normal(0.0, (0.05, 0.005))
+        a, b = quartic.solve(x), zoom.solve(x)
+        assert not a.fallback and not b.fallback
+        assert a.predicted_cost <= b.predicted_cost + 1e-12
+        assert a.reason == "" and a.solve_time > 0
+        res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
+        assert res.codes[0] == 0
+        x = res.apex_2d[0]
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_real_cubic_roots_are_the_polynomials_real_roots(seed):
+    """Three separated real roots, or one real root and a complex pair, or a quadratic or a line: every real root
+    is found (to 1e-9, after the Newton polish) and no other."""
+    from slip_core.control.nlqr import real_cubic_roots
+
+    rng = np.random.default_rng(seed)
+    kind = seed % 4
+    if kind == 0:  # three real roots at least 0.1 apart
+        roots = np.sort(rng.uniform(-2, 2, 3))
+        while np.min(np.diff(roots)) < 0.1:
+            roots = np.sort(rng.uniform(-2, 2, 3))
+        coef = rng.uniform(0.5, 3) * np.poly(roots)
+    elif kind == 1:  # one real root and a complex pair
+        r, re, im = rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(0.1, 2)
+        roots = np.array([r])
+        coef = rng.uniform(-3, -0.5) * np.real(np.poly([r, re + 1j * im, re - 1j * im]))
+    elif kind == 2:  # a quadratic with two real roots
+        roots = np.sort(rng.uniform(-2, 2, 2))
+        coef = np.concatenate([[0.0], rng.uniform(0.5, 3) * np.poly(roots)])
+    else:  # a line
+        roots = np.array([rng.uniform(-2, 2)])
+        coef = np.concatenate([[0.0, 0.0], rng.uniform(0.5, 3) * np.poly(roots)])
+    found = np.sort(real_cubic_roots(*coef))
+    assert found.shape == roots.shape
+    assert np.allclose(found, roots, atol=1e-9)
+    assert real_cubic_roots(0.0, 0.0, 0.0, 1.0) == [] and real_cubic_roots(0.0, 1.0, 0.0, 1.0) == []

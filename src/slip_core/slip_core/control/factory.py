@@ -34,6 +34,7 @@ from .nlqr import (
     EXACT_SEARCH_2U,
     FALLBACK_SEARCH_4U,
     NLQR,
+    P2_SEARCH,
     SURROGATE_SEARCH,
     SURROGATE_SEARCH_2U,
     SURROGATE_SEARCH_4U,
@@ -116,7 +117,10 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
         if model.state_names != ("vx", "z"):
             raise ValueError(f"model {model_name} is not a 2D (vx, z) model")
         reg = reg_for(model.control_names)
-        search = SURROGATE_SEARCH if len(model.control_names) == 1 else SURROGATE_SEARCH_2U
+        if len(model.control_names) > 1:
+            search = SURROGATE_SEARCH_2U
+        else:  # a polynomial of degree 2 has its cost's exact minimum
+            search = P2_SEARCH if model.kind == "p2" else SURROGATE_SEARCH
         return NLQR(reg, name, surrogate_predictor(model), lambda s: model.in_domain(s, margin=0.1), search,
                     fallback=OneStepLQR(reg_for()), model=model)
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLER_NAMES)}")

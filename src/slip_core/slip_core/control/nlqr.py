@@ -378,13 +378,118 @@ class GaussNewtonSearch:
 GN_STEP_LENGTHS = np.array([1.0, 0.5, 0.25, 0.125])
 
 
+def _dot(a: list[float], b: list[float]) -> float:
+    """Return the dot product of two short lists of floats."""
+    return sum(x * y for x, y in zip(a, b))
+
+
+def real_cubic_roots(a: float, b: float, c: float, d: float) -> list[float]:
+    """Return the real roots of a t^3 + b t^2 + c t + d (a quadratic or a line where the leading terms vanish;
+    none for a constant), each polished by two Newton steps on the polynomial."""
+    big = max(abs(a), abs(b), abs(c), abs(d))
+    if big == 0.0:
+        return []
+    tiny = 1e-14 * big
+    if abs(a) > tiny:
+        bb, cc, dd = b / a, c / a, d / a
+        p, q = cc - bb * bb / 3.0, 2.0 * bb**3 / 27.0 - bb * cc / 3.0 + dd  # t = y - bb / 3: y^3 + p y + q
+        disc = 0.25 * q * q + p**3 / 27.0
+        if disc > 0.0:
+            s = math.sqrt(disc)
+            ys = [math.copysign(abs(-0.5 * q + s) ** (1 / 3), -0.5 * q + s)
+                  + math.copysign(abs(-0.5 * q - s) ** (1 / 3), -0.5 * q - s)]
+        elif p == 0.0:
+            ys = [0.0]
+        else:
+            m = 2.0 * math.sqrt(-p / 3.0)
+            phi = math.acos(max(-1.0, min(1.0, 3.0 * q / (p * m))))
+            ys = [m * math.cos((phi - 2.0 * math.pi * k) / 3.0) for k in range(3)]
+        roots = [y - bb / 3.0 for y in ys]
+    elif abs(b) > tiny:
+        disc = c * c - 4.0 * b * d
+        if disc < 0.0:
+            return []
+        s = math.sqrt(disc)
+        roots = [(-c - s) / (2.0 * b), (-c + s) / (2.0 * b)]
+    elif abs(c) > tiny:
+        roots = [-d / c]
+    else:
+        return []
+    out = []
+    for t in roots:
+        for _ in range(2):
+            f, df = ((a * t + b) * t + c) * t + d, (3.0 * a * t + 2.0 * b) * t + c
+            if df == 0.0:
+                break
+            t -= f / df
+        out.append(t)
+    return out
+
+
+@dataclass(frozen=True)
+class QuarticSearch:
+    """The exact minimum for a model quadratic in its one control (the p2 surrogate); ``otherwise`` where it is not.
+
+    With each predicted next state quadratic in the control, each weighted residual of the cost is too
+    (:meth:`Regulator.residuals`), so the cost is a quartic: its minimum over the box lies at a bound or at a real
+    root of its cubic derivative. One model call of four rows (the box's ends and middle, which fix each
+    residual's quadratic, and a check point that must agree with it to ``check_rtol``), then one call on those
+    candidates, whose model costs pick the answer: 9 rows at most, against the zoom grid's 192. A model that fails
+    the check (not quadratic in the control, or a failed row) gets the ``otherwise`` search instead.
+    """
+
+    otherwise: ZoomSearch
+    check_at: float = 0.4  # the check point, in units of the box's half-width from its middle
+    check_rtol: float = 1e-9  # of the residuals' largest magnitude (an exact quadratic agrees to ~1e-15)
+
+    @property
+    def points(self) -> tuple[int | tuple[int, ...], ...]:
+        """Return the fallback search's stages (what a budget-cut message counts)."""
+        return self.otherwise.points
+
+    def run(self, evaluate, reg: Regulator, t0: float, budget: float, warm: np.ndarray | None,
+            bounds: np.ndarray | None = None) -> SearchResult:
+        """Return the SearchResult at the cost's exact minimum over the box (default reg.bounds), or the
+        ``otherwise`` search's where the model is not quadratic in the control."""
+        box = reg.bounds if bounds is None else bounds
+        if box.shape[0] != 1:
+            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+        lo, hi = float(box[0, 0]), float(box[0, 1])
+        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        probe = np.array([[lo], [mid], [hi], [mid + half * self.check_at]])
+        x, ok = evaluate(probe)
+        if half <= 0.0 or not ok.all():
+            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+        r = reg.residuals(x, probe)
+        if not np.isfinite(r).all():
+            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+        # each residual is c0 + c1 t + c2 t^2 in t = (u - mid) / half: fixed by t = -1, 0, 1, checked at check_at
+        # (plain floats from here on: a handful of numbers, where numpy's per-call cost would be most of the solve)
+        rm, r0, rp, rc = (row.tolist() for row in r)
+        c0, c1 = r0, [0.5 * (b - a) for a, b in zip(rm, rp)]
+        c2 = [0.5 * (b + a) - m for a, b, m in zip(rm, rp, r0)]
+        tc = self.check_at
+        scale = max(max(abs(v) for v in row) for row in (rm, r0, rp, rc)) or 1.0
+        if max(abs(a + b * tc + c * tc * tc - d) for a, b, c, d in zip(c0, c1, c2, rc)) > self.check_rtol * scale:
+            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+        # dJ/dt / 2 = sum_i residual_i residual_i': a cubic in t, whose real roots inside (-1, 1) are the candidates
+        cubic = (2.0 * _dot(c2, c2), 3.0 * _dot(c1, c2), _dot(c1, c1) + 2.0 * _dot(c0, c2), _dot(c0, c1))
+        inside = [v for v in real_cubic_roots(*cubic) if -1.0 < v < 1.0]
+        grid = np.array([[lo], [hi]] + [[min(hi, max(lo, mid + half * v))] for v in inside])
+        x_next, j = _costs(evaluate, reg, grid)
+        k = int(np.argmin(j))
+        if not math.isfinite(j[k]):
+            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+        return SearchResult(grid[k].copy(), x_next[k].copy(), float(j[k]), 1, 1)
+
+
 class NLQR(Controller):
     """One-step NLQR on a model of the step map, with a declared fallback for states it cannot answer."""
 
     state_fields = ("_warm", "searches")
 
     def __init__(self, reg: Regulator, name: str, predict, domain_check,
-                 search: ZoomSearch | LocalFirstSearch | GaussNewtonSearch, *,
+                 search: ZoomSearch | LocalFirstSearch | GaussNewtonSearch | QuarticSearch, *,
                  fallback: Controller, state_size: int = 2, bounded: bool = True, model=None) -> None:
         self.reg, self.name, self.search = reg, name, search
         self.model = model  # the surrogate it solves on (None: the exact map)
@@ -471,6 +576,8 @@ def surrogate_predictor_3d(model, lane: list[float]):
 
 #: Surrogate NLQR: 128 candidates (0.43 deg apart), then 2 x 32: resolution ~0.002 deg.
 SURROGATE_SEARCH = ZoomSearch(points=(128, 32, 32))
+#: The p2 surrogate's NLQR on one control: the quartic cost's exact minimum (the zoom search if the check fails).
+P2_SEARCH = QuarticSearch(SURROGATE_SEARCH)
 #: Two controls (theta, k_d): 16 x 16, then 4 x (8 x 8): ~0.03 deg and ~7 N/m.
 SURROGATE_SEARCH_2U = ZoomSearch(points=(16, 8, 8, 8, 8))
 #: Exact NLQR's global search: 160 candidates first (0.35 deg apart, finer than the narrowest feasible
