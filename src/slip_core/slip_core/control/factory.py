@@ -109,8 +109,11 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
         kd = name.endswith("-kd")
         reg = reg_for(("touchdown_angle", "stiffness_decompression") if kd else ("touchdown_angle",))
         search = EXACT_SEARCH_2U if kd else EXACT_SEARCH
+        # one control: the certified local path takes 3-5 ms and the global grid ~10, budget-checked between calls,
+        # so it is answered inline; in two invocations of session 22 that beat the worker at p99 and max end to end
+        # (docs/reproduction.md). On (theta, k_d) the global grid alone is 1440 angles: worker and watchdog.
         return NLQR(reg, name, exact_predictor(reg, rows), lambda s: True, search, fallback=OneStepLQR(reg_for()),
-                    bounded=False)
+                    bounded=not kd)
     if name in CONTROLLER_NAMES and name.startswith("nlqr-"):
         model_name = name[len("nlqr-"):]
         model = load_model(model_name, models_dir, params)

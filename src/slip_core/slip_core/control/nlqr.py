@@ -493,8 +493,9 @@ class NLQR(Controller):
                  fallback: Controller, state_size: int = 2, bounded: bool = True, model=None) -> None:
         self.reg, self.name, self.search = reg, name, search
         self.model = model  # the surrogate it solves on (None: the exact map)
-        #: True when one solve costs a fixed, small time (a surrogate: one batched call per stage);
-        #: False for the exact map, whose tail the runtime guards with a worker and a watchdog.
+        #: True when one solve costs a small time well inside any budget (a surrogate: one batched call per stage;
+        #: the exact map on one control, budget-checked between its calls); False where the runtime must guard
+        #: the tail with a worker and a watchdog (the exact map on two controls).
         self.bounded = bounded
         self.state_size = state_size
         self._predict = predict  # (state, controls (N, n_u)) -> (x_next (N, n_x), feasible (N,))

@@ -3,7 +3,8 @@
 The node hands each apex to :meth:`SolveRunner.on_apex` and calls :meth:`SolveRunner.on_watchdog`
 when the timer it armed fires; the runner decides what is published and when.  A controller whose
 solve is bounded well inside any budget (``controller.bounded``: the LQRs, the surrogate NLQRs, the
-tabulated deadbeat law) is answered inline, in the apex callback, with no hand-off and no watchdog.
+tabulated deadbeat law, the exact NLQR on one control) is answered inline, in the apex callback, with no
+hand-off and no watchdog.
 Any other solve runs through ``submit`` (by default a one-thread pool, so the executor is never
 blocked); whichever of the solve and the watchdog comes first answers the apex, and a newer apex
 supersedes an older one.

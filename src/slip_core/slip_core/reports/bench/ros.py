@@ -57,8 +57,8 @@ ENGINE = {"plant.engine": "mujoco"}
 #: nice 10 (default: SCHED_IDLE), and both (session 17's defaults). Then nlqr-nn expecting the apex one period
 #: after the last instead of when the simulator announces it; the 2D deadbeat with the recorder at nice 10;
 #: nlqr-exact's command window (never hot, the default, vs at the apex and at the earliest answer) and its
-#: search on two threads (the default) vs one, and answered in the apex callback (inline) against its worker and
-#: watchdog (the default); the 3D deadbeat answering in the apex callback (inline) against
+#: search on two threads (the default) vs one, and answered in the apex callback (inline, the default since
+#: session 22) against a worker and watchdog; the 3D deadbeat answering in the apex callback (inline) against
 #: its worker and watchdog (the default for a controller whose solve is not ``bounded``), and both its nodes
 #: under SCHED_FIFO. The last two step the MuJoCo plant in the simulator (its cost per hop; with $SLIP_MODELS
 #: at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
@@ -97,7 +97,7 @@ ROS_RUNS = (
     RosRun("nlqr-exact/window-earliest/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}),
     RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
-    RosRun("nlqr-exact/inline/record", "nlqr-exact", "2d", {"spin": "busy_poll", "answer": "inline"}),
+    RosRun("nlqr-exact/worker/record", "nlqr-exact", "2d", {"spin": "busy_poll", "answer": "worker"}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
     RosRun("deadbeat-3d/inline/record", "deadbeat", "3d", {"spin": "busy_poll", "answer": "inline"}),
     RosRun("deadbeat-3d/fifo/record", "deadbeat", "3d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
