@@ -570,3 +570,23 @@ def test_real_cubic_roots_are_the_polynomials_real_roots(seed):
     assert found.shape == roots.shape
     assert np.allclose(found, roots, atol=1e-9)
     assert real_cubic_roots(0.0, 0.0, 0.0, 1.0) == [] and real_cubic_roots(0.0, 1.0, 0.0, 1.0) == []
+
+
+def test_the_exact_nlqr_on_one_control_is_answered_inline_and_on_two_by_the_worker(models_dir):
+    """The runtime answers a ``bounded`` controller in the apex callback: the one-control exact search (3-5 ms,
+    budget-checked between its model calls) is; the two-control one (1440 pairs in its first grid) keeps the
+    worker and its watchdog, and so does a stalled controller."""
+    from slip_core.runtime.solve_runner import SolveRunner, TransportMargin
+
+    def runner(name, **kw):
+        ctl = make_controller(name, models_dir, PAPER_2D, **kw)
+        return SolveRunner(ctl, OneStepLQR(paper_regulator(PAPER_2D)), lambda a: None, lambda s: None,
+                           TransportMargin(0.005))
+
+    assert runner("nlqr-exact").inline
+    kd = runner("nlqr-exact-kd")
+    assert not kd.inline and kd.submit is not None
+    kd.close()
+    stalled = runner("nlqr-exact", stall=0.01)
+    assert not stalled.inline
+    stalled.close()
