@@ -349,6 +349,15 @@ def test_parabolic_stencils_hand_over_to_brent_at_the_edge_of_the_feasible_windo
     assert any(r == 1 for r in rows[1:])  # Brent's one-row evaluations took over
 
 
+def test_a_local_first_search_refuses_an_unknown_refinement_in_one_line():
+    import dataclasses
+
+    from slip_core.control.nlqr import EXACT_SEARCH
+
+    with pytest.raises(ValueError, match="refine='newton': expected one of parabola, brent, zoom"):
+        dataclasses.replace(EXACT_SEARCH, refine="newton")
+
+
 def test_a_parabola_vertex_is_none_where_the_three_points_are_not_convex():
     from slip_core.control.nlqr import parabola_vertex
 
@@ -546,7 +555,8 @@ def test_nlqr_p2_solves_its_quartic_exactly_never_worse_than_the_zoom_grid(model
 @pytest.mark.parametrize("seed", range(40))
 def test_real_cubic_roots_are_the_polynomials_real_roots(seed):
     """Three separated real roots, or one real root and a complex pair, or a quadratic or a line: every real root
-    is found (to 1e-9, after the Newton polish) and no other."""
+    is found and no other, each to the first-order error bound of a simple root, eps * sum_i |c_i| |r|^i / |p'(r)|
+    (the rounding of evaluating p at r, and of the test's own coefficients), times a safety factor of 1000."""
     from slip_core.control.nlqr import real_cubic_roots
 
     rng = np.random.default_rng(seed)
@@ -560,15 +570,20 @@ def test_real_cubic_roots_are_the_polynomials_real_roots(seed):
         r, re, im = rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(0.1, 2)
         roots = np.array([r])
         coef = rng.uniform(-3, -0.5) * np.real(np.poly([r, re + 1j * im, re - 1j * im]))
-    elif kind == 2:  # a quadratic with two real roots
+    elif kind == 2:  # a quadratic with two real roots at least 0.1 apart
         roots = np.sort(rng.uniform(-2, 2, 2))
+        while np.diff(roots)[0] < 0.1:
+            roots = np.sort(rng.uniform(-2, 2, 2))
         coef = np.concatenate([[0.0], rng.uniform(0.5, 3) * np.poly(roots)])
     else:  # a line
         roots = np.array([rng.uniform(-2, 2)])
         coef = np.concatenate([[0.0, 0.0], rng.uniform(0.5, 3) * np.poly(roots)])
     found = np.sort(real_cubic_roots(*coef))
     assert found.shape == roots.shape
-    assert np.allclose(found, roots, atol=1e-9)
+    powers = np.abs(roots[:, None]) ** np.arange(3, -1, -1)  # |r|^3 .. |r|^0, in coef's order
+    slope = np.abs(np.polyval(np.polyder(coef), roots))  # |p'(r)|: at least a * 0.1^2 for these roots
+    bound = 1000 * np.finfo(float).eps * (powers @ np.abs(coef)) / slope
+    assert np.all(np.abs(found - roots) <= bound), (found - roots, bound)
     assert real_cubic_roots(0.0, 0.0, 0.0, 1.0) == [] and real_cubic_roots(0.0, 1.0, 0.0, 1.0) == []
 
 

@@ -151,16 +151,16 @@ class SlipController(LifecycleNode):
         self.monitor = self.runner.monitor
         self.warm_up = ((s.warm_up or self.warming.every_poll) and self.runner.inline and not self.ctl.presolves)
         self.switch = ControllerSwitch(self._build, model=self.model)
+        self.diagnostics_tick = self.next_apex.deferring(
+            "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE,
+            hold=self._solving)
         self._endpoints = [
             self.pub_cmd, self.pub_diag, self._watchdog,
             self.create_subscription(ApexState, topics.APEX_STATE, self.cb_log.timed("apex", self.on_apex, time.time),
                                      QOS),
             self.create_subscription(Float64, topics.LANE_CHANGE,
                                      self.cb_log.timed("lane_change", self.on_lane_change, time.time), QOS),
-            self.create_timer(s.diagnostics_period, self.next_apex.deferring(
-                "diagnostics", self.publish_diagnostics, self.cb_log, time.time, overdue=DIAGNOSTICS_OVERDUE,
-                hold=self._solving))]
-        self.diagnostics_tick = self._endpoints[-1].callback
+            self.create_timer(s.diagnostics_period, self.diagnostics_tick)]
         if s.announced_apex:  # the simulator's outcomes say when the next apex comes
             self._endpoints.append(self.create_subscription(
                 StepOutcome, topics.STEP_OUTCOME, self.cb_log.timed("outcome", self.on_outcome, time.time), QOS))

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -212,6 +212,10 @@ def _parabolic(evaluate, reg: Regulator, around: np.ndarray, j_around: np.ndarra
     return best, "no bracket"
 
 
+#: How a LocalFirstSearch refines a certified answer on one control.
+REFINEMENTS = ("parabola", "brent", "zoom")
+
+
 @dataclass(frozen=True)
 class LocalFirstSearch:
     """A warm-started local stage first; the global zoom search only where the local answer is not certified.
@@ -231,7 +235,11 @@ class LocalFirstSearch:
     scan: int | tuple[int, ...] = 16
     #: One control: refine the certified answer by parabolic stencils, Brent where they find no bracket
     #: ("parabola"), by bounded Brent alone ("brent"), or by the global search's zoom stages ("zoom").
-    refine: str = "parabola"
+    refine: Literal["parabola", "brent", "zoom"] = "parabola"
+
+    def __post_init__(self) -> None:
+        if self.refine not in REFINEMENTS:
+            raise ValueError(f"refine={self.refine!r}: expected one of {', '.join(REFINEMENTS)}")
 
     def resolution(self, cell: np.ndarray) -> np.ndarray:
         """Return the spacing the global search's later stages reach from a first-stage cell (controls' units)."""
@@ -452,17 +460,21 @@ class QuarticSearch:
         """Return the SearchResult at the cost's exact minimum over the box (default reg.bounds), or the
         ``otherwise`` search's where the model is not quadratic in the control."""
         box = reg.bounds if bounds is None else bounds
-        if box.shape[0] != 1:
-            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+        exact = self._exact(evaluate, reg, box) if box.shape[0] == 1 else None
+        return exact if exact is not None else self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+
+    def _exact(self, evaluate, reg: Regulator, box: np.ndarray) -> SearchResult | None:
+        """Return the SearchResult at the quartic's minimum over the one-control box, None where the model fails
+        the check (or a row fails)."""
         lo, hi = float(box[0, 0]), float(box[0, 1])
         mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         probe = np.array([[lo], [mid], [hi], [mid + half * self.check_at]])
         x, ok = evaluate(probe)
         if half <= 0.0 or not ok.all():
-            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+            return None
         r = reg.residuals(x, probe)
         if not np.isfinite(r).all():
-            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+            return None
         # each residual is c0 + c1 t + c2 t^2 in t = (u - mid) / half: fixed by t = -1, 0, 1, checked at check_at
         # (plain floats from here on: a handful of numbers, where numpy's per-call cost would be most of the solve)
         rm, r0, rp, rc = (row.tolist() for row in r)
@@ -471,16 +483,14 @@ class QuarticSearch:
         tc = self.check_at
         scale = max(max(abs(v) for v in row) for row in (rm, r0, rp, rc)) or 1.0
         if max(abs(a + b * tc + c * tc * tc - d) for a, b, c, d in zip(c0, c1, c2, rc)) > self.check_rtol * scale:
-            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
+            return None
         # dJ/dt / 2 = sum_i residual_i residual_i': a cubic in t, whose real roots inside (-1, 1) are the candidates
         cubic = (2.0 * _dot(c2, c2), 3.0 * _dot(c1, c2), _dot(c1, c1) + 2.0 * _dot(c0, c2), _dot(c0, c1))
         inside = [v for v in real_cubic_roots(*cubic) if -1.0 < v < 1.0]
         grid = np.array([[lo], [hi]] + [[min(hi, max(lo, mid + half * v))] for v in inside])
         x_next, j = _costs(evaluate, reg, grid)
         k = int(np.argmin(j))
-        if not math.isfinite(j[k]):
-            return self.otherwise.run(evaluate, reg, t0, budget, warm, box)
-        return SearchResult(grid[k].copy(), x_next[k].copy(), float(j[k]), 1, 1)
+        return SearchResult(grid[k].copy(), x_next[k].copy(), float(j[k]), 1, 1) if math.isfinite(j[k]) else None
 
 
 class NLQR(Controller):

@@ -75,6 +75,12 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
     return out
 
 
+def rotated(keys: list[str], i: int) -> list[str]:
+    """Return the keys rotated by i places: alternating the variants of an A/B so that each goes first as often."""
+    k = i % len(keys)
+    return keys[k:] + keys[:k]
+
+
 def exact_search_ab(models: str, steps: int = 5) -> dict:
     """Return nlqr-exact's solve times (ms) along its own rollouts from the paper's conditions, as the node sees
     apexes: the local-first search refined by parabolic stencils (the default) against the same refined by Brent
@@ -102,7 +108,7 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
             c.reset()
         x = np.array(ic, dtype=float)
         for _ in range(steps):
-            order = list(ctls)[n % len(ctls):] + list(ctls)[:n % len(ctls)]  # each goes first as often
+            order = rotated(list(ctls), n)
             answers = {k: ctls[k].solve(x, math.inf) for k in order}
             for k, a in answers.items():
                 times[k].append(a.solve_time)
@@ -153,7 +159,7 @@ def exact_rows_ab(models: str, steps: int = 300) -> dict:
     for i in range(steps):
         if i % 5 == 4:  # the ros bench's pushes: perturb_every 5, std 0.05 m/s and 5 mm
             x = x + rng.normal(0.0, (0.05, 0.005))
-        order = list(ctls)[i % len(ctls):] + list(ctls)[:i % len(ctls)]  # each goes first as often
+        order = rotated(list(ctls), i)
         answers = {k: ctls[k].solve(x, math.inf) for k in order}
         for k, a in answers.items():
             times[k].append(a.solve_time)
