@@ -472,7 +472,12 @@ def test_freeze_probe_sees_a_stopped_machine_and_misses_are_attributed_by_it(tmp
 
     out = tmp_path / "freezes.json"
     p = subprocess.Popen([sys.executable, "-m", "slip_core.reports.freeze_probe", str(out), "--priority", "99"])
-    time.sleep(1.0)  # imported and probing
+    # imported and probing: as root the probe takes SCHED_FIFO just before its loop, so wait for that (a fixed 1 s
+    # sleep lost the race once under load: the stop came before the loop, and no freeze was seen); else wait 1 s
+    deadline = time.monotonic() + (30.0 if os.geteuid() == 0 else 1.0)
+    while os.sched_getscheduler(p.pid) != os.SCHED_FIFO and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.05)  # into the loop
     fifo = os.sched_getscheduler(p.pid) == os.SCHED_FIFO
     t_stop = time.time()
     p.send_signal(signal.SIGSTOP)
