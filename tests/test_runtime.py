@@ -507,13 +507,14 @@ def test_the_apex_is_waited_for_on_the_clock_and_other_callbacks_keep_out_of_its
     c = ApexClock(spin=0.002, guard=0.005)
     assert not c.spin_now(0.0) and not c.quiet(0.0) and c.cap(0.0, 0.1) == 0.1  # nothing due
     c.arm(10.0)
-    assert c.cap(9.9, 0.1) == pytest.approx(0.098)  # the executor's wait ends where the clock wait starts
+    assert c.cap(9.9, 0.1) == pytest.approx(0.095) and not c.guarding(9.9)  # the wait ends where the guard starts
+    assert c.cap(9.995, 0.1) == pytest.approx(0.003) and c.guarding(9.995)  # then where the clock wait starts
     assert c.cap(9.0, 0.1) == 0.1
     assert not c.quiet(9.99) and c.quiet(9.996) and not c.spin_now(9.997) and c.spin_now(9.9985)
     assert c.quiet(9.99, expected=0.006)  # a callback that takes 6 ms would still run at the guard
     assert c.cap(9.999, 0.1) == 0.0
     c.clear()
-    assert not c.spin_now(10.0)
+    assert not c.spin_now(10.0) and not c.guarding(10.0)
 
 
 def test_a_deferring_callback_skips_the_time_before_an_expected_apex_but_not_an_apex_that_never_comes():
@@ -701,6 +702,111 @@ def test_sched_idle_reaches_every_thread_and_one_started_later():
     r = _in_a_child(code)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["True", "True"]
+
+
+def test_a_priority_boost_raises_the_thread_over_its_section_only_and_is_off_where_refused():
+    import errno
+
+    from slip_core.runtime.realtime import PriorityBoost
+
+    state = {"policy": (os.SCHED_OTHER, 0)}
+    calls = []
+
+    def set_policy(policy: int, priority: int) -> None:
+        calls.append((policy, priority))
+        state["policy"] = (policy, priority)
+
+    off = PriorityBoost(0, get_policy=lambda: state["policy"], set_policy=set_policy)
+    with off.section():
+        pass
+    assert calls == [] and off.check() == "" and off.describe() == "off"
+    b = PriorityBoost(50, get_policy=lambda: state["policy"], set_policy=set_policy)
+    assert b.check() == "" and calls == [(os.SCHED_FIFO, 50), (os.SCHED_OTHER, 0)] and b.sections == 0
+    calls.clear()
+    with b.section():
+        assert state["policy"] == (os.SCHED_FIFO, 50)
+        b.enter()  # nested: the outer section holds it
+        b.leave()  # an inner leave puts the policy back: the section ends here
+        assert state["policy"] == (os.SCHED_OTHER, 0)
+    assert calls == [(os.SCHED_FIFO, 50), (os.SCHED_OTHER, 0)] and b.sections == 1
+    calls.clear()
+    with pytest.raises(KeyError), b.section():  # a section that raises still puts the policy back
+        {}["missing"]
+    assert state["policy"] == (os.SCHED_OTHER, 0) and b.sections == 2
+    even = PriorityBoost(50, "even", get_policy=lambda: state["policy"], set_policy=set_policy)
+    calls.clear()
+    for k in range(4):  # the same-run A/B: even steps boosted, odd ones their control
+        with even.section(k):
+            assert state["policy"] == ((os.SCHED_FIFO, 50) if k % 2 == 0 else (os.SCHED_OTHER, 0))
+    assert even.sections == 2 and even.describe() == "SCHED_FIFO 50, even steps" and len(calls) == 4
+    with pytest.raises(ValueError, match="boost_steps='odd': expected one of all, even"):
+        PriorityBoost(50, "odd")
+    state["policy"] = (os.SCHED_FIFO, 60)  # sched_priority above the boost: left as it is
+    calls.clear()
+    with b.section():
+        assert state["policy"] == (os.SCHED_FIFO, 60)
+    assert calls == [] and b.sections == 2
+
+    def refuse(*_):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    state["policy"] = (os.SCHED_OTHER, 0)
+    r = PriorityBoost(50, get_policy=lambda: state["policy"], set_policy=refuse)
+    why = r.check()
+    assert why.startswith("boost_priority=50: the OS refuses SCHED_FIFO") and "\n" not in why
+    assert not r.on and r.describe() == "refused by the OS"
+    ran = []
+    with r.section():  # off now: the body runs at the normal scheduler, no call is tried again
+        ran.append(1)
+    assert ran == [1] and r.sections == 0
+
+
+def test_the_boost_reaches_the_real_threads_that_solve_and_answer_and_leaves_them_after():
+    """The real calls, in a child (as root here; where the OS refuses, the refusal is one line and nothing moved):
+    the runner's solve and its answer run boosted, in the callback (inline) and on the worker alike."""
+    code = """
+import math, os, threading
+from slip_core.control.command import Command
+from slip_core.runtime.realtime import PriorityBoost
+from slip_core.runtime.solve_runner import SolveRunner, TransportMargin
+def policy(): return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+class C:
+    name, bounded, presolves = "c", False, False
+    def __init__(self, seen): self.seen = seen
+    def solve(self, state, budget=math.inf):
+        self.seen.append(("solve", threading.get_ident(), policy()))
+        return Command.from_control((0.1, 0, 1, 1), controller="c", predicted_state=[0, 0], predicted_cost=0,
+                                    solve_time=0)
+b = PriorityBoost(50)
+why, out = b.check(), {}
+for inline in (True, False):
+    seen, done = [], threading.Event()
+    def publish(a, seen=seen, done=done):
+        seen.append(("answer", threading.get_ident(), policy()))
+        done.set()
+    r = SolveRunner(C(seen), C([]), publish, lambda s: None, TransportMargin(0.005), inline=inline,
+                    section=b.section)
+    r.on_apex(0, [2.5, 1.075], stamp=r.now(), deadline=r.now() + 1.0)
+    done.wait(10)
+    if not inline:
+        seen.append(("worker after", None, r.submit.pool.submit(policy).result(10)))
+    r.close()
+    seen.append(("caller after", threading.get_ident(), policy()))
+    out[inline] = [(what, tid == threading.get_ident(), p) for what, tid, p in seen]
+print(repr((why, out)))
+"""
+    r = _in_a_child(code)
+    assert r.returncode == 0, r.stderr
+    why, out = eval(r.stdout.strip())  # noqa: S307 - the child's own repr of plain tuples
+    normal, fifo = (os.SCHED_OTHER, 0), (os.SCHED_FIFO, 50)
+    if why:  # no privilege: one line, and every section at the normal scheduler
+        assert why.startswith("boost_priority=50: the OS refuses SCHED_FIFO") and "\n" not in why
+        boosted = normal
+    else:
+        boosted = fifo
+    assert out[True] == [("solve", True, boosted), ("answer", True, boosted), ("caller after", True, normal)]
+    assert out[False] == [("solve", False, boosted), ("answer", False, boosted), ("worker after", False, normal),
+                          ("caller after", True, normal)]
 
 
 def test_histogram_percentiles_are_hdrhistograms_own_from_one_pass():

@@ -47,7 +47,7 @@ from slip_core.runtime.monitoring import (
     stopped_by_shutdown,
 )
 from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, StartupRefused, ros_descriptor, startup_values
-from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
+from slip_core.runtime.realtime import PriorityBoost, RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.schedules import parse_lane_schedule
 from slip_core.runtime.settings import ControllerSettings, LiveSettings
 from slip_core.runtime.solve_runner import Answer, SolveRunner, TransportMargin, Tuning
@@ -99,6 +99,7 @@ class SlipController(LifecycleNode):
         self.warming = WarmKeeping(every_poll=keep_warm)
         self.poll_lead = 0.004 if (s.warm_up or keep_warm) else 0.002  # s of polling before an expected apex
         self.poll = BusyPoll(lead=self.poll_lead)
+        self.boost = PriorityBoost(s.boost_priority, s.boost_steps)  # SCHED_FIFO over each apex's solve and command
         self.period = PeriodEstimate()  # the next apex until the simulator announces it (its StepOutcome)
         self.announced_apexes = 0  # apexes expected at the time the simulator announced
         self.last_state: list[float] | None = None  # the last apex answered: what a warming solve solves again
@@ -147,7 +148,8 @@ class SlipController(LifecycleNode):
         self.runner = SolveRunner(self.ctl, self.fallback, self._publish, self._arm_watchdog,
                                   TransportMargin(self.tuning.transport_margin), monitor, now=self._now,
                                   inline=None if self.answer_mode == "auto" else self.answer_mode == "inline",
-                                  explore=Exploration(s.explore_sigma, s.explore_sigma_k, s.explore_seed))
+                                  explore=Exploration(s.explore_sigma, s.explore_sigma_k, s.explore_seed),
+                                  section=self.boost.section)
         self.monitor = self.runner.monitor
         self.warm_up = ((s.warm_up or self.warming.every_poll) and self.runner.inline and not self.ctl.presolves)
         self.switch = ControllerSwitch(self._build, model=self.model)
@@ -372,6 +374,7 @@ class SlipController(LifecycleNode):
         d["apex_delivery_p99_ms"] = f"{tm.delivery.percentile(99) * 1e3:.3f}"
         d["answer"] = "inline" if self.runner.inline else "worker"
         d["spin"] = self.spin_mode
+        d["boost"], d["boosted_sections"] = self.boost.describe(), str(self.boost.sections)
         d["inactive_apexes"] = str(self.inactive_apexes)
         d["announced_apexes"] = str(self.announced_apexes)
         w = self.poll.summary()  # how well the next apex was expected: caught in the window, and its cost
@@ -441,6 +444,8 @@ def main(args: list[str] | None = None) -> int:
         return 1
     if rt:
         node.get_logger().info(f"real-time: {', '.join(rt)}")
+    if node.boost.check():  # the OS refuses it: one line, and every apex is answered at the normal scheduler
+        node.get_logger().warning(node.boost.refused)
     sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     try:
         freeze_heap()  # no 30 ms full-GC pauses at run time (inside the try: a Ctrl-C here is no traceback)

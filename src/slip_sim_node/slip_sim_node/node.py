@@ -35,7 +35,7 @@ from slip_core.runtime.latency import STAMPS, set_time, time_to_seconds
 from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, limit_teardown, stopped_by_shutdown
 from slip_core.runtime.parameters import SIM_PARAMETERS, ros_descriptor, startup_values
 from slip_core.runtime.progress_file import ProgressFile
-from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime
+from slip_core.runtime.realtime import PriorityBoost, RealtimeRefused, RealtimeSettings, apply_realtime
 from slip_core.runtime.settings import LiveSettings, SimSettings
 from slip_core.runtime.sim_loop import SimLoop
 from slip_core.runtime.simulation import SimConfig
@@ -106,6 +106,7 @@ class SlipSim(Node):
         self._start_timer = self.create_timer(0.05, self._timed("start", self._wait_then_start))
         self.spin_mode = s.spin
         self.poll = BusyPoll()
+        self.boost = PriorityBoost(s.boost_priority, s.boost_steps)  # SCHED_FIFO from an apex's guard to its publish
         self.add_on_set_parameters_callback(self._on_set_parameters)
         c = self.loop.cfg
         self.get_logger().info(f"slip_sim ready: model {s.model}, run {self.run_id}, real_time_factor "
@@ -349,7 +350,8 @@ class SlipSim(Node):
     # ------------------------------------------------------------------ health / exit
     def summary(self) -> dict:
         """Return the run's counts and command-latency / timer-lateness percentiles (ms)."""
-        return {"run_id": self.run_id, **self.loop.summary(), **self.cb_log.summary()}
+        return {"run_id": self.run_id, **self.loop.summary(), **self.cb_log.summary(),
+                "boost": self.boost.describe(), "boosted_sections": self.boost.sections}
 
     def publish_diagnostics(self) -> None:
         """Publish the simulator's counters on /diagnostics."""
@@ -409,6 +411,9 @@ def main(args: list[str] | None = None) -> int:
         return 2
     if rt:
         node.get_logger().info(f"real-time: {', '.join(rt)}")
+    boost = node.boost
+    if boost.check():  # the OS refuses it: one line, and the apex goes out at the normal scheduler
+        node.get_logger().warning(boost.refused)
     sys.setswitchinterval(SWITCH_INTERVAL)  # another thread hands the GIL to the executor within 0.5 ms
     ex = SingleThreadedExecutor()
     ex.add_node(node)
@@ -420,15 +425,21 @@ def main(args: list[str] | None = None) -> int:
         while rclpy.ok() and not node.done:
             now = time.time()
             if clock.spin_now(now):  # the last stretch before an apex: on the clock, outside the executor
+                boost.enter(node.sim.step_index)  # (already, from the guard, unless the executor's wait crossed it)
                 executor = wait.take()
                 if executor is not None and now >= clock.due:  # the executor's wait crossed the apex: it woke late
                     node.fire_apex(*executor)
-                    continue
-                waited = node.cb_log.mark(now)
-                spin_until(clock.due, time.time)
-                node.fire_apex(waited)
+                else:
+                    waited = node.cb_log.mark(now)
+                    spin_until(clock.due, time.time)
+                    node.fire_apex(waited)
+                boost.leave()
                 continue
             t = clock.cap(now, node.poll.timeout(now) if busy else 0.1)
+            if clock.guarding(now):  # the apex's critical section: its last wait, wake-up and publish are boosted
+                boost.enter(node.sim.step_index)
+            else:  # (an apex re-armed later, or none due: the section has not begun)
+                boost.leave()
             wait.entering(now, t)
             ex.spin_once(timeout_sec=t)
             if t == 0.0:

@@ -71,8 +71,14 @@ class ApexClock:
         return self.due - now <= self.spin
 
     def cap(self, now: float, timeout: float) -> float:
-        """Return the executor's wait timeout (s), cut so that the wait ends when the clock wait starts."""
-        return max(0.0, min(timeout, self.due - self.spin - now))
+        """Return the executor's wait timeout (s), cut so that the wait ends when the guard starts (the apex's
+        critical section: the node boosts its thread there) and, inside the guard, when the clock wait starts."""
+        edge = self.due - self.guard if now < self.due - self.guard else self.due - self.spin
+        return max(0.0, min(timeout, edge - now))
+
+    def guarding(self, now: float) -> bool:
+        """Return True inside the guard before a due apex: the apex's critical section (nothing deferrable starts)."""
+        return now >= self.due - self.guard  # (as cap compares: the two agree at the guard's edge)
 
     def quiet(self, now: float, expected: float = 0.0, overdue: float = math.inf) -> bool:
         """Return True when a deferrable callback that takes ``expected`` s would still run at the apex's guard

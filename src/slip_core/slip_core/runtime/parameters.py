@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from ..artifacts.files import default_models_dir
 from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
 from .apex_clock import APEX_LEAD
-from .realtime import parse_cpus
+from .realtime import BOOST_PRIORITY, BOOST_STEPS, parse_cpus
 from .sim_loop import COMMAND_WINDOWS
 from .simulation import FALLBACKS, ON_FALL
 from .spin import SPIN_MODES
@@ -167,6 +167,12 @@ SIM_PARAMETERS = (
       0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
+    P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the main thread over the apex's critical "
+                                        "section only: the last wait before an apex and its publish, 1-98 (0 = "
+                                        "off; where the OS refuses it, one warning and the normal scheduler)",
+      0, 98),
+    P("boost_steps", "all", "the steps boost_priority covers: 'all', or 'even' (a same-run A/B: the odd steps are its "
+                            "control; set it on both nodes)", choices=BOOST_STEPS),
     # a plant that is not the model (slip_core.physics.plant); every one off by default
     P("plant.c", 0.0, "viscous leg damping in stance, N s/m", 0.0, 1000.0),
     P("plant.mass", 1.0, "true mass / the model's", 0.5, 2.0),
@@ -244,6 +250,11 @@ CONTROLLER_PARAMETERS = (
       0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
+    P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the thread that answers an apex, over its "
+                                        "solve and command only, 1-98 (0 = off; where the OS refuses it, one "
+                                        "warning and the normal scheduler)", 0, 98),
+    P("boost_steps", "all", "the steps boost_priority covers: 'all', or 'even' (a same-run A/B: the odd steps are its "
+                            "control; set it on both nodes)", choices=BOOST_STEPS),
     P("test_stall", 0.0, "TEST ONLY: sleep this long in the apex callback (blocks the node), s", 0.0, 60.0),
     P("test_solve_delay", 0.0, "TEST ONLY: sleep this long inside every solve, s", 0.0, 60.0),
 )

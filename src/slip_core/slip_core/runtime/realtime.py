@@ -6,6 +6,12 @@ affinity. ``apply_realtime`` applies them at start-up and raises :class:`Realtim
 line where the OS does not allow one (no CAP_SYS_NICE and no rtprio limit, an affinity outside the
 machine, a memlock limit too low). The OS calls are passed in, so the refusals are tested without
 changing the test process.
+
+A fourth, :class:`PriorityBoost`, is narrower: SCHED_FIFO for one thread over one critical section
+(the simulator's last wait before an apex and its publish; the controller's solve and command), its
+own policy back after it. Nothing of the node waits on another thread inside such a section, so a
+boosted thread cannot starve the DDS threads it depends on, as a whole process at SCHED_FIFO that
+busy-polls for a message can.
 """
 
 from __future__ import annotations
@@ -13,7 +19,9 @@ from __future__ import annotations
 import ctypes
 import errno
 import os
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -119,3 +127,103 @@ def run_in_background(calls: OsCalls | None = None) -> str:
     for tid in calls.threads():
         _each_thread(calls.set_idle, tid)
     return "SCHED_IDLE"
+
+
+def _thread_policy() -> tuple[int, int]:
+    """Return the calling thread's (scheduling policy, priority)."""
+    return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+
+def _set_thread_policy(policy: int, priority: int) -> None:
+    """Set the calling thread's scheduling policy and priority."""
+    os.sched_setscheduler(0, policy, os.sched_param(priority))
+
+
+#: The default ``boost_priority``: 0 (off) until the bench shows the boost better end to end.
+BOOST_PRIORITY = 0
+#: Which steps a boost covers: every one, or the even ones only (a same-run A/B whose control is the odd steps:
+#: both halves see the same machine, as two runs on a VM whose steal changes by the minute do not).
+BOOST_STEPS = ("all", "even")
+#: The policies a boost leaves as they are when their priority is at least the boost's.
+_REAL_TIME = (os.SCHED_FIFO, os.SCHED_RR)
+
+
+@dataclass
+class PriorityBoost:
+    """SCHED_FIFO ``priority`` for the calling thread inside :meth:`section`, its own policy back after (0: off).
+
+    A thread already at a real-time priority of at least ``priority`` (``sched_priority``) is left as it is.
+    Where the OS refuses, :meth:`check` says why in one line and the boost stays off: the node runs as before.
+    """
+
+    priority: int = 0
+    steps: str = "all"  # one of BOOST_STEPS
+    get_policy: Callable[[], tuple[int, int]] = _thread_policy
+    set_policy: Callable[[int, int], None] = _set_thread_policy
+    refused: str = ""  # why the OS refused the boost ('' when it did not)
+    sections: int = 0  # sections run boosted
+    _local: threading.local = field(default_factory=threading.local, init=False, repr=False)
+
+    @property
+    def on(self) -> bool:
+        """Return True when sections are boosted (a priority is set and the OS has not refused it)."""
+        return self.priority > 0 and not self.refused
+
+    def describe(self) -> str:
+        """Return the boost as a summary says it: 'off', 'SCHED_FIFO <priority>' or 'refused by the OS'."""
+        if self.refused or not self.priority:
+            return "refused by the OS" if self.refused else "off"
+        return f"SCHED_FIFO {self.priority}" + (", even steps" if self.steps == "even" else "")
+
+    def check(self) -> str:
+        """Boost the calling thread once and put it back; return why the OS refuses ('' when it allows, or off)."""
+        if self.on and (saved := self._raise()):
+            self.set_policy(*saved)
+        return self.refused
+
+    def __post_init__(self) -> None:
+        if self.steps not in BOOST_STEPS:
+            raise ValueError(f"boost_steps={self.steps!r}: expected one of {', '.join(BOOST_STEPS)}")
+
+    def covers(self, step: int) -> bool:
+        """Return True when the critical section of apex ``step`` is boosted."""
+        return self.on and (self.steps == "all" or step % 2 == 0)
+
+    def enter(self, step: int = 0) -> None:
+        """Raise the calling thread to SCHED_FIFO ``priority`` until :meth:`leave` when the boost covers ``step``
+        (nested calls: the first one holds it)."""
+        if not self.covers(step) or getattr(self._local, "saved", None) is not None:
+            return
+        saved = self._raise()
+        if saved is not None:
+            self._local.saved = saved
+            self.sections += bool(saved)
+
+    def _raise(self) -> tuple[int, int] | tuple[()] | None:
+        """Raise the calling thread; return its policy to put back (() when it was already as high), None if refused."""
+        saved = self.get_policy()
+        if saved[0] in _REAL_TIME and saved[1] >= self.priority:
+            return ()
+        try:
+            self.set_policy(os.SCHED_FIFO, self.priority)
+        except PermissionError:
+            self.refused = (f"boost_priority={self.priority}: the OS refuses SCHED_FIFO (needs CAP_SYS_NICE or an "
+                            "rtprio limit: ulimit -r); the critical sections run at the normal scheduler")
+            return None
+        return saved
+
+    def leave(self) -> None:
+        """Put the calling thread's own policy back (nothing when it was not raised)."""
+        saved, self._local.saved = getattr(self._local, "saved", None), None
+        if saved:
+            self.set_policy(*saved)
+
+    @contextmanager
+    def section(self, step: int = 0) -> Iterator[None]:
+        """Run the body boosted (when it covers ``step``), and the thread's own policy back after it, however it
+        ends."""
+        self.enter(step)
+        try:
+            yield
+        finally:
+            self.leave()

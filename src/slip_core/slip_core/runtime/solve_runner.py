@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 
 from ..control.command import Command, Controller
@@ -134,6 +135,7 @@ class SolveRunner:
     inline: bool | None = None  # answer in the callback; default: the controller's ``bounded``
     pending: Job | None = None
     explore: Exploration = field(default_factory=Exploration)  # dither on every published command (default none)
+    section: Callable[[int], AbstractContextManager] = lambda step: nullcontext()  # around a step's solve + answer
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
@@ -177,14 +179,10 @@ class SolveRunner:
             self._answer_fallback(job, "no time left when the apex arrived")
             return job
         if self.inline:
-            try:
-                cmd, err = self._solve(job), None
-            except Exception as e:  # noqa: BLE001 - a solver bug must not kill the node
-                cmd, err = None, e
-            self._on_solved(job, cmd, err)
+            self._answer(job)
             return job
         self.arm_watchdog(job.budget)
-        self.submit(lambda: self._solve(job), lambda cmd, err: self._on_solved(job, cmd, err))
+        self.submit(lambda: self._answer(job), lambda _, err: err is None or self._on_solved(job, None, err))
         return job
 
     def answering(self) -> bool:
@@ -199,6 +197,15 @@ class SolveRunner:
             self._answer_fallback(job, "solve overran its budget")
 
     # ------------------------------------------------------------------ internals
+    def _answer(self, job: Job) -> None:
+        """Solve the job and answer it (in the callback, or on the worker), inside its step's ``section``."""
+        with self.section(job.step):
+            try:
+                cmd, err = self._solve(job), None
+            except Exception as e:  # noqa: BLE001 - a solver bug must not kill the node
+                cmd, err = None, e
+            self._on_solved(job, cmd, err)
+
     def _solve(self, job: Job) -> Command:
         job.t_started = self.perf()
         job.solve_started = self.now()
