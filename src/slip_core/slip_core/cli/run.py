@@ -70,7 +70,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
                   for k, v in s.get("controller_late_apex_causes", {}).items())
         + "".join(f"  the controller's apex callback: p99 {f(v['p99'])}; of it off the CPU (steal, preemption, "
                   f"the GIL) p99 {f(off['p99'])}  max {f(off['max'])}; queued behind another thread "
-                  f"p99 {f(q.get('p99'))}  max {f(q.get('max'))}\n" for v, off, q in _apex_callback(s)) +
+                  f"p99 {f(q.get('p99'))}  max {f(q.get('max'))}\n" for v, off, q in _apex_callback(s))
+        + "".join(f"  critical sections boosted: simulator {b['sim']} ({b['sim_sections']}), controller "
+                  f"{b['controller']} ({b['controller_sections']})\n" for b in [s.get("boost", {})] if b.get("sim")) +
         f"  machine floor: simulator timer lateness p99 {f(s['timer_lateness_p99_ms'])}  "
         f"max {f(s['timer_lateness_max_ms'])}; misses during a machine stall {s['machine_stall_misses']}\n"
         f"  bag: {s['bag'] or '(not recorded)'}   logs: {s['logs']}"))

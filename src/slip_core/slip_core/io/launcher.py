@@ -226,6 +226,8 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
         "controller_apexes_in_poll_window": c.get("apexes_in_poll_window"),
         "controller_poll_ms_per_apex": fl(c.get("poll_ms_per_apex")),
         "announced_apexes": int(c.get("announced_apexes", 0) or 0),
+        "boost": {"sim": s.get("boost"), "controller": c.get("boost"), "sim_sections": s.get("boosted_sections"),
+                  "controller_sections": int(c.get("boosted_sections", 0) or 0)},
         "final_state": s.get("final_state"), "bag": bag, "logs": run_dir,
     }
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from functools import partial
 from typing import NamedTuple
@@ -45,6 +46,11 @@ RT_PRIORITY = 50
 #: SCHED_FIFO priority of the freeze probe beside each run: above both nodes (and the recorder), so a freeze
 #: it sees is the kernel's or the hypervisor's, not a node's.
 PROBE_PRIORITY = 99
+#: Round trips in the idle-gap transport floor (0.3 s apart: two minutes). Its p99 is the targets' yardstick; of 100
+#: it was the second-worst sample and moved 3.4-6.8 ms between invocations (session 22), of 400 it is the fifth.
+IDLE_RTT_SAMPLES = 400
+#: Both nodes' parameters of a same-run A/B of the priority boost: the even steps boosted, the odd ones its control.
+BOOST_EVEN = {"boost_priority": RT_PRIORITY, "boost_steps": "even"}
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
@@ -60,8 +66,11 @@ ENGINE = {"plant.engine": "mujoco"}
 #: search on two threads (the default) vs one, and answered in the apex callback (inline, the default since
 #: session 22) against a worker and watchdog; the 3D deadbeat answering in the apex callback (inline) against
 #: its worker and watchdog (the default for a controller whose solve is not ``bounded``), and both its nodes
-#: under SCHED_FIFO. The last two step the MuJoCo plant in the simulator (its cost per hop; with $SLIP_MODELS
-#: at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
+#: under SCHED_FIFO. The ``boost`` and ``no-boost`` pairs (nlqr-p2, the 3D deadbeat, nlqr-exact) run both nodes
+#: with the apex's critical sections at SCHED_FIFO (``boost_priority``) and without; ``boost-even`` boosts the
+#: even steps only, a same-run A/B against the odd ones (``boosted_against_control``). The last two step the MuJoCo
+#: plant in the simulator (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd
+#: is the learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
@@ -86,6 +95,11 @@ ROS_RUNS = (
            sim_params={"sched_priority": RT_PRIORITY, "apex_lead": 0.010}),
     RosRun("nlqr-p2/both-undone/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}, recorder_params={"sched_idle": False}),
+    RosRun("nlqr-p2/boost/record", "nlqr-p2", "2d", {"spin": "busy_poll", "boost_priority": RT_PRIORITY},
+           sim_params={"boost_priority": RT_PRIORITY}),
+    RosRun("nlqr-p2/no-boost/record", "nlqr-p2", "2d", {"spin": "busy_poll", "boost_priority": 0},
+           sim_params={"boost_priority": 0}),
+    RosRun("nlqr-p2/boost-even/record", "nlqr-p2", "2d", {"spin": "busy_poll", **BOOST_EVEN}, sim_params=BOOST_EVEN),
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-nn/period-estimate/record", "nlqr-nn", "2d", {"spin": "busy_poll", "announced_apex": False}),
     RosRun("deadbeat/busy_poll/record", "deadbeat", "2d", {"spin": "busy_poll"}),
@@ -97,9 +111,21 @@ ROS_RUNS = (
     RosRun("nlqr-exact/window-earliest/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}),
     RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
+    RosRun("nlqr-exact/boost/record", "nlqr-exact", "2d", {"spin": "busy_poll", "boost_priority": RT_PRIORITY},
+           sim_params={"boost_priority": RT_PRIORITY}),
+    RosRun("nlqr-exact/no-boost/record", "nlqr-exact", "2d", {"spin": "busy_poll", "boost_priority": 0},
+           sim_params={"boost_priority": 0}),
+    RosRun("nlqr-exact/boost-even/record", "nlqr-exact", "2d", {"spin": "busy_poll", **BOOST_EVEN},
+           sim_params=BOOST_EVEN),
     RosRun("nlqr-exact/worker/record", "nlqr-exact", "2d", {"spin": "busy_poll", "answer": "worker"}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
     RosRun("deadbeat-3d/inline/record", "deadbeat", "3d", {"spin": "busy_poll", "answer": "inline"}),
+    RosRun("deadbeat-3d/no-boost/record", "deadbeat", "3d", {"spin": "busy_poll", "boost_priority": 0},
+           sim_params={"boost_priority": 0}),
+    RosRun("deadbeat-3d/boost/record", "deadbeat", "3d", {"spin": "busy_poll", "boost_priority": RT_PRIORITY},
+           sim_params={"boost_priority": RT_PRIORITY}),
+    RosRun("deadbeat-3d/boost-even/record", "deadbeat", "3d", {"spin": "busy_poll", **BOOST_EVEN},
+           sim_params=BOOST_EVEN),
     RosRun("deadbeat-3d/fifo/record", "deadbeat", "3d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
            sim_params={"sched_priority": RT_PRIORITY}),
     RosRun("nlqr-p2/engine/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params=ENGINE),
@@ -128,7 +154,7 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (),
     # transport floor: ping-pong between two processes, back to back and with the idle gaps of a gait,
     # with the pong spun by the SingleThreadedExecutor and by rclpy's EventsExecutor
     for ex, busy, configs in (("single", False, (("transport_round_trip", 1000, 0.0),
-                                                 ("transport_round_trip_after_idle_0.3s", 100, 0.3))),
+                                                 ("transport_round_trip_after_idle_0.3s", IDLE_RTT_SAMPLES, 0.3))),
                               ("single", True, (("transport_round_trip_after_idle_0.3s_busy_poll", 100, 0.3),)),
                               ("events", False, (("transport_round_trip_events_executor", 200, 0.0),))):
         pong = subprocess.Popen([find_executable("slip_bringup", "slip_ping"),
@@ -214,6 +240,8 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (),
         row["during_the_run"] = misses_against_freezes(s.get("bag"), freezes_file)
         if sched_trace:
             row["sched_trace"] = _trace_shares(trace, s.get("bag"), roles)
+        if sim_params.get("boost_steps") == "even":  # a same-run A/B: the boosted even steps against the odd ones
+            row["boosted_against_control"] = stages_by_parity(s.get("bag"))
         out[key] = row
     # the same solves outside ROS, in this invocation: the in-node solve against the bench's (back to back),
     # and against the same solve after the gait's idle gap (what the machine alone does to it)
@@ -247,6 +275,33 @@ FAST_2D = ("nlqr-p2", "nlqr-nn", "deadbeat")
 TARGETS = {"latency_p99_over_idle_round_trip_p99": 2.0, "latency_max_over_idle_round_trip_p99": 4.0,
            "sim_timer_p99_ms": 1.0, "in_controller_p99_ms": 1.5, "in_controller_p99_ms_3d": 5.0,
            "nlqr_exact_latency_p99_ms": 15.0, "stack_misses": 0}
+
+
+#: The stages a same-run A/B compares, even steps against odd ones.
+PAIRED_STAGES = ("apex_to_command", "sim_timer", "in_controller", "dds_in", "dds_out", "solve")
+
+
+def stages_by_parity(bag: str | None) -> dict | str:
+    """Return {'even': {stage: ms summary}, 'odd': ...} of a recorded run's steps (StepOutcome stamps), or why not.
+
+    For a run whose nodes boost only the even steps (``boost_steps:=even``): both halves ran on the same machine in
+    the same minutes, interleaved step by step, so the machine's noise (steal above all) falls on both alike.
+    """
+    from ...io.bags import read_bag
+    from ...runtime.latency import STAMPS, Stamps, time_to_seconds
+    from ...runtime.topics import STEP_OUTCOME, absolute
+
+    if not bag:
+        return "not compared: the run was not recorded"
+    outcomes = read_bag(bag).messages.get(absolute(STEP_OUTCOME), [])
+    per: dict[str, dict[str, list[float]]] = {"even": {}, "odd": {}}
+    for o in outcomes:
+        st = Stamps(**{k: time_to_seconds(getattr(o, k)) for k in STAMPS}).stages()
+        half = per["odd" if int(o.step) % 2 else "even"]
+        for k in PAIRED_STAGES:
+            if math.isfinite(st[k]):
+                half.setdefault(k, []).append(st[k])
+    return {half: {k: summary(np.array(v), 1e3, "ms") for k, v in stages.items()} for half, stages in per.items()}
 
 
 def late_apex_shares(causes: dict, steps: int) -> dict:

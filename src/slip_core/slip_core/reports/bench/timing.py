@@ -22,10 +22,11 @@ def timings(fn: Callable[[], object], repeat: int, warmup: int = 3) -> np.ndarra
 
 
 def summary(t: np.ndarray, scale: float = 1e6, unit: str = "us") -> dict:
-    """Return {p50, p90, p99, max, mean, n, unit} of durations t scaled to the unit."""
+    """Return {p50, p90, p99, p99.9, max, mean, n, unit} of durations t scaled to the unit."""
     s = np.asarray(t) * scale
     return {"p50": float(np.percentile(s, 50)), "p90": float(np.percentile(s, 90)),
-            "p99": float(np.percentile(s, 99)), "max": float(s.max()), "mean": float(s.mean()),
+            "p99": float(np.percentile(s, 99)), "p99.9": float(np.percentile(s, 99.9)), "max": float(s.max()),
+            "mean": float(s.mean()),
             "n": int(s.size), "unit": unit}
 
 
