@@ -221,3 +221,37 @@ def test_a_real_scheduler_trace_sees_this_thread_run_or_is_refused_in_one_line(t
     assert cpu - 0.001 <= ran + lost and ran <= (t1 - t0) + 0.001, (ran, lost, cpu, t1 - t0)
     with open(event) as fh:
         assert fh.read().strip() == before  # the event is put back as it was
+
+
+def test_a_same_run_ab_splits_a_bags_steps_into_the_boosted_even_and_the_odd_ones(tmp_path):
+    """The bench's boost-even runs compare the even steps (boosted) with the odd ones from the bag's own stamps."""
+    from rclpy.serialization import serialize_message
+
+    from slip_core.io.bags import BagWriter
+    from slip_core.reports.bench.ros import stages_by_parity
+    from slip_core.runtime.latency import set_time
+    from slip_core.runtime.topics import STEP_OUTCOME, absolute
+    from slip_msgs.msg import StepOutcome
+
+    topic = absolute(STEP_OUTCOME)
+    w = BagWriter(str(tmp_path / "ab"))
+    w.add_topic(topic, "slip_msgs/msg/StepOutcome")
+    for k in range(10):
+        o, t0 = StepOutcome(step=k), 1000.0 + k
+        sim_timer = 0.0001 if k % 2 == 0 else 0.002  # the odd steps' apexes leave 2 ms late
+        stamps = [t0, t0 + sim_timer]
+        for dt in (0.001, 0.0001, 0.0005, 0.0001, 0.001, 0.01):  # dds_in, queue, solve, publish, dds_out, apply
+            stamps.append(stamps[-1] + dt)
+        for name, t in zip(("apex_time", "apex_published", "apex_received", "solve_started", "solve_done",
+                            "command_published", "command_received", "applied"), stamps, strict=True):
+            set_time(getattr(o, name), t)
+        w.write(topic, serialize_message(o), log_time=int(t0 * 1e9))
+    w.close()
+    r = stages_by_parity(w.dir)
+    assert r["even"]["sim_timer"]["n"] == r["odd"]["sim_timer"]["n"] == 5
+    # set_time rounds to whole ns, so each stamp is within 0.5 ns: a stage within 1 ns = 1e-6 ms
+    assert r["even"]["sim_timer"]["max"] == pytest.approx(0.1, abs=1e-6)
+    assert r["odd"]["sim_timer"]["p50"] == pytest.approx(2.0, abs=1e-6)
+    assert r["odd"]["apex_to_command"]["p50"] - r["even"]["apex_to_command"]["p50"] == pytest.approx(1.9, abs=2e-6)
+    assert r["even"]["in_controller"]["p50"] == pytest.approx(0.7, abs=1e-6)  # queue + solve + publish
+    assert stages_by_parity(None) == "not compared: the run was not recorded"
