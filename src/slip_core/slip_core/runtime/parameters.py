@@ -168,9 +168,9 @@ SIM_PARAMETERS = (
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
     P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the main thread over the apex's critical "
-                                        "section only: the last wait before an apex and its publish, 1-98 (0 = "
-                                        "off; where the OS refuses it, one warning and the normal scheduler)",
-      0, 98),
+                                        "section only: from the guard before an apex (apex_lead + 3 ms) to its "
+                                        "publish, 1-98 (0 = off; where the OS refuses it, one warning and the "
+                                        "normal scheduler)", 0, 98),
     P("boost_steps", "all", "the steps boost_priority covers: 'all', or 'even' (a same-run A/B: the odd steps are its "
                             "control; set it on both nodes)", choices=BOOST_STEPS),
     # a plant that is not the model (slip_core.physics.plant); every one off by default

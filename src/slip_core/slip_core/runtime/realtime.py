@@ -8,7 +8,7 @@ machine, a memlock limit too low). The OS calls are passed in, so the refusals a
 changing the test process.
 
 A fourth, :class:`PriorityBoost`, is narrower: SCHED_FIFO for one thread over one critical section
-(the simulator's last wait before an apex and its publish; the controller's solve and command), its
+(the simulator's, from the guard before an apex to its publish; the controller's solve and command), its
 own policy back after it. Nothing of the node waits on another thread inside such a section, so a
 boosted thread cannot starve the DDS threads it depends on, as a whole process at SCHED_FIFO that
 busy-polls for a message can.
