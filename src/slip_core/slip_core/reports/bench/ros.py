@@ -49,8 +49,10 @@ PROBE_PRIORITY = 99
 #: Round trips in the idle-gap transport floor (0.3 s apart: two minutes). Its p99 is the targets' yardstick; of 100
 #: it was the second-worst sample and moved 3.4-6.8 ms between invocations (session 22), of 400 it is the fifth.
 IDLE_RTT_SAMPLES = 400
-#: Both nodes' parameters of a same-run A/B of the priority boost: the even steps boosted, the odd ones its control.
-BOOST_EVEN = {"boost_priority": RT_PRIORITY, "boost_steps": "even"}
+#: Both nodes' parameters with the priority boost, without it, and in a same-run A/B (the even steps boosted, the
+#: odd ones its control).
+BOOST, NO_BOOST = {"boost_priority": RT_PRIORITY}, {"boost_priority": 0}
+BOOST_EVEN = {**BOOST, "boost_steps": "even"}
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
@@ -95,10 +97,8 @@ ROS_RUNS = (
            sim_params={"sched_priority": RT_PRIORITY, "apex_lead": 0.010}),
     RosRun("nlqr-p2/both-undone/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}, recorder_params={"sched_idle": False}),
-    RosRun("nlqr-p2/boost/record", "nlqr-p2", "2d", {"spin": "busy_poll", "boost_priority": RT_PRIORITY},
-           sim_params={"boost_priority": RT_PRIORITY}),
-    RosRun("nlqr-p2/no-boost/record", "nlqr-p2", "2d", {"spin": "busy_poll", "boost_priority": 0},
-           sim_params={"boost_priority": 0}),
+    RosRun("nlqr-p2/boost/record", "nlqr-p2", "2d", {"spin": "busy_poll", **BOOST}, sim_params=BOOST),
+    RosRun("nlqr-p2/no-boost/record", "nlqr-p2", "2d", {"spin": "busy_poll", **NO_BOOST}, sim_params=NO_BOOST),
     RosRun("nlqr-p2/boost-even/record", "nlqr-p2", "2d", {"spin": "busy_poll", **BOOST_EVEN}, sim_params=BOOST_EVEN),
     RosRun("nlqr-nn/busy_poll/record", "nlqr-nn", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-nn/period-estimate/record", "nlqr-nn", "2d", {"spin": "busy_poll", "announced_apex": False}),
@@ -111,19 +111,15 @@ ROS_RUNS = (
     RosRun("nlqr-exact/window-earliest/record", "nlqr-exact", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}),
     RosRun("nlqr-exact/one-thread/record", "nlqr-exact", "2d", {"spin": "busy_poll", "solver_threads": 1}),
-    RosRun("nlqr-exact/boost/record", "nlqr-exact", "2d", {"spin": "busy_poll", "boost_priority": RT_PRIORITY},
-           sim_params={"boost_priority": RT_PRIORITY}),
-    RosRun("nlqr-exact/no-boost/record", "nlqr-exact", "2d", {"spin": "busy_poll", "boost_priority": 0},
-           sim_params={"boost_priority": 0}),
+    RosRun("nlqr-exact/boost/record", "nlqr-exact", "2d", {"spin": "busy_poll", **BOOST}, sim_params=BOOST),
+    RosRun("nlqr-exact/no-boost/record", "nlqr-exact", "2d", {"spin": "busy_poll", **NO_BOOST}, sim_params=NO_BOOST),
     RosRun("nlqr-exact/boost-even/record", "nlqr-exact", "2d", {"spin": "busy_poll", **BOOST_EVEN},
            sim_params=BOOST_EVEN),
     RosRun("nlqr-exact/worker/record", "nlqr-exact", "2d", {"spin": "busy_poll", "answer": "worker"}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
     RosRun("deadbeat-3d/inline/record", "deadbeat", "3d", {"spin": "busy_poll", "answer": "inline"}),
-    RosRun("deadbeat-3d/no-boost/record", "deadbeat", "3d", {"spin": "busy_poll", "boost_priority": 0},
-           sim_params={"boost_priority": 0}),
-    RosRun("deadbeat-3d/boost/record", "deadbeat", "3d", {"spin": "busy_poll", "boost_priority": RT_PRIORITY},
-           sim_params={"boost_priority": RT_PRIORITY}),
+    RosRun("deadbeat-3d/no-boost/record", "deadbeat", "3d", {"spin": "busy_poll", **NO_BOOST}, sim_params=NO_BOOST),
+    RosRun("deadbeat-3d/boost/record", "deadbeat", "3d", {"spin": "busy_poll", **BOOST}, sim_params=BOOST),
     RosRun("deadbeat-3d/boost-even/record", "deadbeat", "3d", {"spin": "busy_poll", **BOOST_EVEN},
            sim_params=BOOST_EVEN),
     RosRun("deadbeat-3d/fifo/record", "deadbeat", "3d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
