@@ -161,6 +161,41 @@ def test_the_controller_node_expects_the_apex_the_simulator_announces_and_warms_
         node.destroy_node()
 
 
+def test_a_settled_recorder_wakes_as_its_backoff_says_and_comes_back_for_a_new_topic(ros, tmp_path):
+    """The look's timer itself backs off (each executor wake-up is ~1.4 ms of Python), not only the look."""
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64
+
+    from slip_bringup.recorder import Recorder
+
+    _start({"bag_dir": str(tmp_path / "bag"), "topic_regex": "^/slip_test_late$", "models_dir": MODELS,
+            "discovery_period": 0.05, "discovery_max_period": 0.4})
+    rec = Recorder()
+    looks = []
+    discover = rec._discover
+    rec._discover = lambda: looks.append(time.monotonic()) or discover()
+    ex = SingleThreadedExecutor()
+    ex.add_node(rec)
+    try:
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        # a 50 ms timer would have looked 40 times; doubling from 0.05 to 0.4 s: at 0.1, 0.3, 0.7, 1.1, ...
+        assert 3 <= len(looks) <= 8, looks
+        assert rec._discovery_timer.timer_period_ns == 400_000_000
+        other = rclpy.create_node("slip_test_publisher")
+        other.create_publisher(Float64, "/slip_test_late", 10)
+        ex.add_node(other)
+        end = time.monotonic() + 10.0
+        while "/slip_test_late" not in rec.subs and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.05)
+        assert "/slip_test_late" in rec.subs  # recorded once it appears, at most one longest period late
+        assert rec._discovery_timer.timer_period_ns == 50_000_000  # and looking fast again
+    finally:
+        rec.bag.close()
+        ex.shutdown()
+
+
 def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_a_miss(ros, tmp_path):
     from slip_sim_node.node import SlipSim
 

@@ -52,19 +52,21 @@ PARAMETERS = [
     ("discovery_period", 0.05, ParameterDescriptor(
         description="look for new topics on the graph this often while topics appear, s",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=10.0, step=0.0)])),
-    ("discovery_max_period", 0.05, ParameterDescriptor(
+    ("discovery_max_period", 1.0, ParameterDescriptor(
         description="after looks that found nothing new, back off (doubling) to one look per this many s; "
-                    "a new topic is recorded at most this late (default: no backoff; it saved no measurable "
-                    "CPU in `slip bench --only ros`)",
+                    "a new topic is recorded at most this late. The look's timer follows the backoff: each "
+                    "wake-up of the executor costs ~1.4 ms of Python here, whatever the look finds "
+                    "(0.05: twenty wake-ups a second, the default until session 24)",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
     ("nice", 10, ParameterDescriptor(
         description="lower this process's CPU priority by this much (os.nice): the control loop "
                     "comes first when the cores are busy",
         integer_range=[IntegerRange(from_value=0, to_value=19, step=1)])),
     ("sched_idle", True, ParameterDescriptor(
-        description="run every thread of the recorder under SCHED_IDLE: only on a core the nodes leave free, and "
-                    "never time-slicing with a solve on its core (nice alone does not promise that); false: "
-                    "the normal scheduler at `nice`")),
+        description="run every thread of the recorder under SCHED_IDLE: it never preempts a node when it wakes "
+                    "(nice alone does not promise that), and it ranks below the nodes of its own session (one "
+                    "scheduling group under the kernel's autogroup; `slip demo` and `ros2 launch` start them in "
+                    "one); false: the normal scheduler at `nice`")),
     ("flush_period", 0.5, ParameterDescriptor(
         description="flush the open chunk this often, s (bounds what a crash loses)",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
@@ -124,8 +126,8 @@ class Recorder(Node):
         self.subs = {}
         self.skipped: dict[str, str] = {}
         self.discovery = PollBackoff(g("discovery_period"), max(g("discovery_period"), g("discovery_max_period")))
+        self._discovery_timer = self.create_timer(self.discovery.interval, self._look)
         self._look()
-        self.create_timer(g("discovery_period"), self._look)
         self.create_timer(g("flush_period"), self.bag.flush)
         self.ready_path = g("ready_path")
         if self.ready_path:
@@ -142,10 +144,17 @@ class Recorder(Node):
         return self.include is None or bool(self.include.search(topic))
 
     def _look(self) -> None:
-        """Look for new topics when the backoff says so (the graph queries are what a settled recorder spends)."""
-        now = time.monotonic()
-        if self.discovery.due(now):
-            self.discovery.looked(now, self._discover())
+        """Look for new topics, then wake for the next look only when the backoff says so.
+
+        The wake-up, not the graph query, is what a settled recorder spends: a timer left at 50 ms woke the
+        executor twenty times a second (~1.4 ms of Python each, 3 % of a core), and each one that fell on an
+        apex took the core from the controller's solve for that long (session 24's scheduler trace).
+        """
+        self.discovery.looked(time.monotonic(), self._discover())
+        period = round(self.discovery.interval * 1e9)
+        if self._discovery_timer.timer_period_ns != period:
+            self._discovery_timer.timer_period_ns = period
+            self._discovery_timer.reset()
 
     def _discover(self) -> bool:
         """Subscribe to every new wanted topic that has a publisher; return True if there was one.
