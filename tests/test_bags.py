@@ -87,6 +87,9 @@ def test_mcap_file_layout(bag):
 def test_kill_9_recorder_keeps_everything_but_the_last_flush(tmp_path):
     launch, p = start_stack(tmp_path, steps=200, sim_params={"real_time_factor": 10.0})
     try:
+        for proc in launch.procs:  # the launcher's session (one scheduling group), a process group each (kill_at)
+            assert os.getsid(proc.popen.pid) == os.getsid(0), proc.name
+            assert os.getpgid(proc.popen.pid) == proc.popen.pid, proc.name
         at_kill = kill_at(launch, p["progress"], "recorder", 25)
     finally:
         launch.stop()

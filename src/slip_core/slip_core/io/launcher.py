@@ -56,6 +56,10 @@ class Proc:
     log: str
 
 
+#: How a launch places its nodes in sessions (``Launch.sessions``).
+NODE_SESSIONS = ("shared", "own")
+
+
 @dataclass
 class Launch:
     """A set of node processes started together and stopped together."""
@@ -63,6 +67,16 @@ class Launch:
     run_dir: str
     procs: list[Proc] = field(default_factory=list)
     namespace: str = ""  # every node of the launch runs in it ('' = the root)
+    #: "shared": each node in its own process group inside the launcher's session, as ``ros2 launch`` starts
+    #: them. With the kernel's autogroup on (``/proc/sys/kernel/sched_autogroup_enabled``), a session is one
+    #: scheduling group: the recorder's SCHED_IDLE then ranks it below the nodes. "own": a session per node
+    #: (the default until session 24), where each node's group competes as an equal and SCHED_IDLE inside it
+    #: does not reach past it.
+    sessions: str = "shared"
+
+    def __post_init__(self) -> None:
+        if self.sessions not in NODE_SESSIONS:
+            raise ValueError(f"node sessions: expected one of {', '.join(NODE_SESSIONS)}, got {self.sessions!r}")
 
     def start(self, name: str, package: str, executable: str, params: dict, env: dict | None = None) -> Proc:
         """Start one node executable with parameters; its output goes to <run_dir>/<name>.log."""
@@ -71,7 +85,7 @@ class Launch:
         fh = open(log, "w", encoding="utf-8")  # noqa: SIM115 - closed with the process
         p = subprocess.Popen([find_executable(package, executable), *ros_args(params, self.namespace)], stdout=fh,
                              stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env or os.environ.copy(),
-                             start_new_session=True)
+                             **({"start_new_session": True} if self.sessions == "own" else {"process_group": 0}))
         proc = Proc(name, p, log)
         self.procs.append(proc)
         return proc
@@ -137,7 +151,7 @@ def run_demo(opts: dict, progress: bool = True, monitor: Callable[[int, Launch],
     run_id = opts["run_id"]
     run_dir = opts["run_dir"]
     ns = normalize_namespace(opts.get("namespace", ""))
-    launch = Launch(run_dir, namespace=ns)
+    launch = Launch(run_dir, namespace=ns, sessions=opts.get("node_sessions", "shared"))
     sim_summary = os.path.join(run_dir, "sim_summary.json")
     ctl_summary = os.path.join(run_dir, "controller_summary.json")
     progress_path = os.path.join(run_dir, "progress")

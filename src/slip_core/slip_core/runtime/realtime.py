@@ -119,9 +119,13 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
 def run_in_background(calls: OsCalls | None = None) -> str:
     """Put every thread of this process under SCHED_IDLE (threads started later inherit it); return the phrase.
 
-    A SCHED_IDLE thread runs only on a core that no normal or real-time thread wants, and never preempts one
-    when it wakes, which ``nice`` alone does not promise (a niced thread that slept still preempts on waking).
-    Lowering a policy needs no privilege.
+    A SCHED_IDLE thread never preempts a normal one when it wakes, which ``nice`` alone does not promise (a
+    niced thread that slept still preempts on waking). It ranks below the normal threads of its own scheduling
+    group only: with the kernel's autogroup on, a group is a session, so a recorder in a session of its own
+    competes with the nodes as an equal (``io.launcher`` starts every node in its session for that reason). And
+    even inside the group, the EEVDF scheduler (Linux 6.6 on) lets a burst that has become eligible run to the
+    next tick, 4 ms at HZ=250, on the core of a normal thread that is running (``slip bench --only machine``:
+    ``sched_idle_bursts``). Lowering a policy needs no privilege.
     """
     calls = calls or OsCalls()
     for tid in calls.threads():
