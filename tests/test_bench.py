@@ -255,3 +255,33 @@ def test_a_same_run_ab_splits_a_bags_steps_into_the_boosted_even_and_the_odd_one
     assert r["odd"]["apex_to_command"]["p50"] - r["even"]["apex_to_command"]["p50"] == pytest.approx(1.9, abs=2e-6)
     assert r["even"]["in_controller"]["p50"] == pytest.approx(0.7, abs=1e-6)  # queue + solve + publish
     assert stages_by_parity(None) == "not compared: the run was not recorded"
+
+
+def test_the_sched_idle_burst_floor_puts_the_process_back_as_it_was():
+    """The floor pins itself to one core beside a bursty SCHED_IDLE child: after it, the affinity is restored,
+    the child is gone, and each case reports a loss that is a share of the bursts' time."""
+    import multiprocessing
+    import os
+
+    from slip_core.reports.bench.machine import IDLE_BURST_CASES, idle_burst_delay
+
+    before = os.sched_getaffinity(0)
+    for case in IDLE_BURST_CASES:
+        r = idle_burst_delay(case, seconds=0.5)
+        assert set(r) == {"lost_ms_per_burst", "lost_share_of_burst", "longest_gap_ms"}
+        assert r["lost_ms_per_burst"] >= 0 and r["longest_gap_ms"] >= 0
+        assert os.sched_getaffinity(0) == before
+        assert not multiprocessing.active_children()
+
+
+def test_the_ros_runs_go_in_the_order_named_each_once():
+    from slip_core.reports.bench.ros import ROS_RUNS, runs_in_order
+
+    keys = [r.key for r in runs_in_order(("nlqr-p2/own-sessions/record", "nlqr-p2/busy_poll/record",
+                                          "nlqr-p2/own-sessions/record"))]
+    assert keys == ["nlqr-p2/own-sessions/record", "nlqr-p2/busy_poll/record"]  # a crossover: B before A
+    every_exact = [r.key for r in ROS_RUNS if r.controller == "nlqr-exact"]  # a controller names all its runs
+    assert len(every_exact) > 2
+    keys = [r.key for r in runs_in_order((every_exact[-1], "nlqr-exact"))]
+    assert keys == [every_exact[-1], *every_exact[:-1]]
+    assert runs_in_order(()) == ROS_RUNS

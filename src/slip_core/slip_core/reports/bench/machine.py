@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -37,11 +38,64 @@ def steal_share(before, after) -> float:
     return float((after.steal - before.steal) / total) if total > 0 else 0.0
 
 
+#: The bursty background process of ``idle_burst_delay``: this long a burst, this often (a recorder's wake-up).
+IDLE_BURST_S, IDLE_BURST_EVERY_S = 0.002, 0.1
+#: Where it runs: alone (the floor), SCHED_IDLE in the measuring process's session, SCHED_IDLE in its own.
+IDLE_BURST_CASES = ("alone", "idle, same session", "idle, own session")
+
+
+def _idle_bursts(cpu: int, own_session: bool, stop) -> None:
+    os.sched_setaffinity(0, {cpu})
+    if own_session:
+        os.setsid()  # a new session: its own scheduling group when the kernel's autogroup is on
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    while not stop.is_set():
+        time.sleep(IDLE_BURST_EVERY_S)
+        t = time.perf_counter()
+        while time.perf_counter() - t < IDLE_BURST_S:
+            pass
+
+
+def idle_burst_delay(case: str, seconds: float = 5.0) -> dict:
+    """Return how long a spinning SCHED_OTHER thread pinned to one core lost to a SCHED_IDLE process's bursts
+    (``IDLE_BURST_S`` every ``IDLE_BURST_EVERY_S``) on the same core: ms lost per burst, as a share of the burst,
+    and the longest gap (ms). "alone" runs no bursts: the floor (steal, interrupts)."""
+    import multiprocessing
+
+    cpu = min(os.sched_getaffinity(0))
+    before = os.sched_getaffinity(0)
+    ctx = multiprocessing.get_context("fork")
+    stop = ctx.Event()
+    worker = None
+    if case != "alone":
+        worker = ctx.Process(target=_idle_bursts, args=(cpu, case.endswith("own session"), stop), daemon=True)
+        worker.start()
+    os.sched_setaffinity(0, {cpu})
+    gaps = []
+    try:
+        t0 = last = time.perf_counter()
+        while last - t0 < seconds:
+            t = time.perf_counter()
+            if t - last > 2e-4:
+                gaps.append(t - last)
+            last = t
+    finally:
+        os.sched_setaffinity(0, before)
+        stop.set()
+        if worker is not None:
+            worker.join(2.0)
+    bursts = seconds / (IDLE_BURST_EVERY_S + IDLE_BURST_S)
+    lost = float(np.sum(gaps)) / bursts
+    return {"lost_ms_per_burst": round(1e3 * lost, 3), "lost_share_of_burst": round(lost / IDLE_BURST_S, 3),
+            "longest_gap_ms": round(1e3 * max(gaps, default=0.0), 3)}
+
+
 def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> dict:
     """Return this machine's real-time floor without ROS: scheduler freezes seen by a busy loop
     (count per minute above 5/20/50/100 ms), a fixed piece of work back to back and after a gait-like
     idle gap (and the slowdown), a raw UDP loopback round trip after the same gap (all ms), and the
-    hypervisor's steal share of CPU time over all of it."""
+    hypervisor's steal share of CPU time over all of it; and what a SCHED_IDLE process's bursts take from a
+    normal thread on its core, in the same session and in its own (``idle_burst_delay``)."""
     import multiprocessing
     import socket
 
@@ -91,6 +145,9 @@ def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> 
         srv.close()
         cli.close()
     out[f"udp_round_trip_after_idle_{gap}s"] = summary(rtt, 1e3, "ms")
+    # SCHED_IDLE is only below the normal threads of its own scheduling group (autogroup: its session), and under
+    # EEVDF a burst that became eligible runs to the next tick even there
+    out["sched_idle_bursts"] = {case: idle_burst_delay(case) for case in IDLE_BURST_CASES}
     out["steal_share"] = round(steal_share(cpu0, psutil.cpu_times()), 4)
     return out
 

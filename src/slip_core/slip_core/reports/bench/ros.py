@@ -38,6 +38,7 @@ class RosRun(NamedTuple):
     record: bool = True
     sim_params: dict = {}  # the simulator's, where a run A/Bs a simulator setting against its default
     recorder_params: dict = {}  # the recorder's, where a run A/Bs a recorder setting against its default
+    node_sessions: str = "shared"  # the launcher's (io.launcher.Launch.sessions): "own" is a session per node
 
 
 #: SCHED_FIFO priority of both nodes in the fifo run (ros2_control's controller manager uses 50; the recorder
@@ -56,9 +57,10 @@ BOOST_EVEN = {**BOOST, "boost_steps": "even"}
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
-#: The first fifteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
+#: The first sixteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
 #: (inline vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording,
-#: the recorder's graph polling backed off to 1 s (default: every 50 ms); the real-time scheduling of both
+#: the recorder's graph polling every 50 ms (default since session 24: backed off to 1 s), a session per node
+#: (default since session 24: one shared session, one scheduling group); the real-time scheduling of both
 #: nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command
 #: hot from the earliest recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex
 #: (default: 2 ms), alone and with both nodes under SCHED_FIFO, the recorder on the normal scheduler at
@@ -80,8 +82,9 @@ ROS_RUNS = (
     RosRun("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True}),
     RosRun("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}),
     RosRun("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, record=False),
-    RosRun("nlqr-p2/recorder-backoff/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
-           recorder_params={"discovery_max_period": 1.0}),
+    RosRun("nlqr-p2/recorder-poll-50ms/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           recorder_params={"discovery_max_period": 0.05}),
+    RosRun("nlqr-p2/own-sessions/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, node_sessions="own"),
     RosRun("nlqr-p2/fifo/record", "nlqr-p2", "2d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
            sim_params={"sched_priority": RT_PRIORITY}),
     RosRun("nlqr-p2/mlock/record", "nlqr-p2", "2d", {"spin": "busy_poll", "lock_memory": True},
@@ -127,6 +130,15 @@ ROS_RUNS = (
     RosRun("nlqr-p2/engine/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, sim_params=ENGINE),
     RosRun("nlqr-p2-kd/engine/record", "nlqr-p2-kd", "2d", {"spin": "busy_poll"}, sim_params=ENGINE),
 )
+
+
+def runs_in_order(wanted: tuple[str, ...] = ()) -> tuple[RosRun, ...]:
+    """Return the runs named (a run's key, or a controller for all of its runs) in the order named, each once; all
+    of them with none named. Named in the order B, A, a crossover of an earlier A, B cancels a drifting floor."""
+    if not wanted:
+        return ROS_RUNS
+    named = {r.key: r for w in wanted for r in ROS_RUNS if w in (r.key, r.controller)}  # dicts keep the order
+    return tuple(named.values())
 
 
 def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (), sched_trace: bool = False) -> dict:
@@ -175,13 +187,13 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (),
             pong.kill()  # the EventsExecutor pong does not react to SIGTERM
             pong.wait()
     out["machine"] = _floor_verdict(out)
-    runs = ROS_RUNS if not wanted else tuple(r for r in ROS_RUNS if r.key in wanted or r.controller in wanted)
-    for key, ctl, model, ctl_params, rec, sim_params, rec_params in runs:
+    runs = runs_in_order(wanted)
+    for key, ctl, model, ctl_params, rec, sim_params, rec_params, sessions in runs:
         opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": ctl, "model": model, "steps": steps,
                 "initial_vx": 2.5 if model == "2d" else 8.2215, "initial_z": 1.075 if model == "2d" else 0.886,
                 "models_dir": models, "record": rec, "bags_dir": os.path.join(tmp, "bags"),
                 "run_dir": os.path.join(tmp, key.replace("/", "_")), "real_time_factor": rtf, "timeout": 7200.0,
-                "controller_params": dict(ctl_params), "recorder_params": dict(rec_params),
+                "controller_params": dict(ctl_params), "recorder_params": dict(rec_params), "node_sessions": sessions,
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
                                "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **sim_params}}
         freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
