@@ -826,17 +826,13 @@ def test_histogram_percentiles_are_hdrhistograms_own_from_one_pass():
 def test_the_recorders_graph_polling_backs_off_while_nothing_new_appears():
     from slip_core.runtime.spin import PollBackoff
 
-    b = PollBackoff(base=0.0625, longest=1.0)  # binary fractions: the timer grid is exact
-    assert b.due(0.0)
+    b = PollBackoff(base=0.0625, longest=1.0)  # binary fractions: the sums are exact
     t, looks = 0.0, []
-    while t < 4.0:  # a settled graph: each look finds nothing
-        if b.due(t):
-            looks.append(t)
-            b.looked(t, found=False)
-        t += 0.0625
+    while t < 4.0:  # a timer that takes each returned wait as its period; a settled graph: each look finds nothing
+        looks.append(t)
+        t += b.looked(found=False)
     assert looks == [0.0, 0.125, 0.375, 0.875, 1.875, 2.875, 3.875]  # doubling, capped at 1 s
-    b.looked(4.0, found=True)  # a new topic: back to the fast rate
-    assert not b.due(4.0) and b.due(4.0625)
+    assert b.looked(found=True) == 0.0625  # a new topic: back to the fast rate
     with pytest.raises(ValueError):
         PollBackoff(base=0.5, longest=0.1)
 

@@ -17,7 +17,6 @@ import json
 import os
 import re
 import sys
-import time
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -150,8 +149,7 @@ class Recorder(Node):
         executor twenty times a second (~1.4 ms of Python each, 3 % of a core), and each one that fell on an
         apex took the core from the controller's solve for that long (session 24's scheduler trace).
         """
-        self.discovery.looked(time.monotonic(), self._discover())
-        period = round(self.discovery.interval * 1e9)
+        period = round(self.discovery.looked(self._discover()) * 1e9)
         if self._discovery_timer.timer_period_ns != period:
             self._discovery_timer.timer_period_ns = period
             self._discovery_timer.reset()

@@ -59,30 +59,26 @@ class BusyPoll:
 
 @dataclass
 class PollBackoff:
-    """How often to look for something new (a recorder's topics on the graph), on the node clock (s).
+    """How long to wait before the next look for something new (a recorder's topics on the graph), s.
 
-    Every ``base`` s while looks find something, then twice as long after each look that found nothing,
-    up to ``longest`` s: a graph that has settled costs a look a second, not twenty.
+    ``base`` s after a look that found something, then twice as long after each look that found nothing, up
+    to ``longest`` s: a graph that has settled costs a wake-up a second, not twenty. The caller's timer takes
+    ``interval`` as its period.
     """
 
     base: float = 0.05
     longest: float = 1.0
     interval: float = field(default=0.0, init=False)
-    next_at: float = field(default=-math.inf, init=False)
 
     def __post_init__(self) -> None:
         if not 0 < self.base <= self.longest:
             raise ValueError(f"poll backoff: expected 0 < base ({self.base}) <= longest ({self.longest})")
         self.interval = self.base
 
-    def due(self, now: float) -> bool:
-        """Return True when it is time to look again."""
-        return now >= self.next_at
-
-    def looked(self, now: float, found: bool) -> None:
-        """Record a look at ``now``: the next one comes after ``base`` s if it found something, else backs off."""
+    def looked(self, found: bool) -> float:
+        """Record a look; return the wait before the next one (s): ``base`` if it found something, else backed off."""
         self.interval = self.base if found else min(self.longest, 2.0 * self.interval)
-        self.next_at = now + self.interval
+        return self.interval
 
 
 @dataclass

@@ -44,6 +44,18 @@ IDLE_BURST_S, IDLE_BURST_EVERY_S = 0.002, 0.1
 IDLE_BURST_CASES = ("alone", "idle, same session", "idle, own session")
 
 
+def _busy_loop_gaps(seconds: float, threshold: float) -> list[float]:
+    """Spin for ``seconds`` s; return every gap (s) longer than ``threshold`` s between two reads of the clock."""
+    gaps = []
+    t0 = last = time.perf_counter()
+    while last - t0 < seconds:
+        t = time.perf_counter()
+        if t - last > threshold:
+            gaps.append(t - last)
+        last = t
+    return gaps
+
+
 def _idle_bursts(cpu: int, own_session: bool, stop) -> None:
     os.sched_setaffinity(0, {cpu})
     if own_session:
@@ -62,8 +74,8 @@ def idle_burst_delay(case: str, seconds: float = 5.0) -> dict:
     and the longest gap (ms). "alone" runs no bursts: the floor (steal, interrupts)."""
     import multiprocessing
 
-    cpu = min(os.sched_getaffinity(0))
     before = os.sched_getaffinity(0)
+    cpu = min(before)
     ctx = multiprocessing.get_context("fork")
     stop = ctx.Event()
     worker = None
@@ -71,14 +83,8 @@ def idle_burst_delay(case: str, seconds: float = 5.0) -> dict:
         worker = ctx.Process(target=_idle_bursts, args=(cpu, case.endswith("own session"), stop), daemon=True)
         worker.start()
     os.sched_setaffinity(0, {cpu})
-    gaps = []
     try:
-        t0 = last = time.perf_counter()
-        while last - t0 < seconds:
-            t = time.perf_counter()
-            if t - last > 2e-4:
-                gaps.append(t - last)
-            last = t
+        gaps = _busy_loop_gaps(seconds, 2e-4)
     finally:
         os.sched_setaffinity(0, before)
         stop.set()
@@ -104,14 +110,7 @@ def bench_machine(seconds: float = 20.0, tasks: int = 100, gap: float = 0.3) -> 
     from ...sweeps.progress import progress as tqdm
 
     cpu0 = psutil.cpu_times()
-    gaps = []
-    t0 = last = time.perf_counter()
-    while last - t0 < seconds:
-        t = time.perf_counter()
-        if t - last > 0.002:
-            gaps.append(t - last)
-        last = t
-    g = np.array(gaps) * 1e3
+    g = np.array(_busy_loop_gaps(seconds, 0.002)) * 1e3
     per_min = 60.0 / seconds
     out: dict = {"busy_loop_seconds": seconds,
                  "freezes_per_minute": {f">{b}ms": float((g > b).sum() * per_min) for b in (5, 20, 50, 100)},
