@@ -194,6 +194,40 @@ def test_replay_republishes_over_ros(bag):
     assert out["steps"] == list(range(12))
 
 
+def test_a_batch_recorder_stopped_by_sigint_keeps_what_dds_had_queued(tmp_path):
+    """drain_period > 0 takes messages in batches; a stop takes one more, so nothing that had come is lost."""
+    import signal
+    import time
+
+    from slip_core.io.launcher import Launch
+
+    launch = Launch(str(tmp_path / "run"))
+    bags = {"batch": str(tmp_path / "batch"), "each": str(tmp_path / "each")}
+    batch = launch.start("rec-batch", "slip_bringup", "slip_recorder",
+                         {"bag_dir": bags["batch"], "topics": ["/chatter_a"], "drain_period": 1.0})
+    launch.start("rec-each", "slip_bringup", "slip_recorder", {"bag_dir": bags["each"], "topics": ["/chatter_a"]})
+    talker = subprocess.Popen([sys.executable, f"{HELPERS}/talker.py", "4", "/chatter_a", "--subscribers=2"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert talker.stdout.readline().strip() == "publishing"
+        time.sleep(2.5)  # mid-stretch, up to a second after the batch recorder's last batch
+        stopped = time.time_ns()
+        batch.popen.send_signal(signal.SIGINT)
+        assert batch.popen.wait(timeout=10) == 0
+        assert talker.wait(timeout=60) == 0
+    finally:
+        talker.kill()
+        launch.stop()
+    got = {k: read_bag(v) for k, v in bags.items()}
+    each = [m.data for m, t in zip(got["each"].messages["/chatter_a"], got["each"].log_times["/chatter_a"])
+            if t < stopped - 20_000_000]  # what had come 20 ms before the stop (the two recorders' stamps differ)
+    kept = [m.data for m in got["batch"].messages["/chatter_a"]]
+    assert len(each) > 30 and kept[:len(each)] == each == [str(k) for k in range(len(each))]
+    with open(batch.log, encoding="utf-8") as fh:
+        summary = json.loads(fh.read().strip().splitlines()[-1])
+    assert 0 < summary["batches"] < len(kept)  # it woke per batch, not per message
+
+
 def test_the_recorder_takes_topics_by_list_or_records_them_all(tmp_path):
     from slip_core.io.launcher import Launch
 

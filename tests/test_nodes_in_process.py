@@ -196,6 +196,47 @@ def test_a_settled_recorder_wakes_as_its_backoff_says_and_comes_back_for_a_new_t
         ex.shutdown()
 
 
+def test_a_batch_recorder_takes_all_that_dds_queued_in_one_batch_with_the_times_it_arrived(ros, tmp_path):
+    """drain_period > 0: nothing is taken until the batch; then every queued message, stamped when DDS got it."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from slip_bringup.recorder import Recorder
+    from slip_core.io.bags import read_bag
+
+    _start({"bag_dir": str(tmp_path / "bag"), "topics": ["/slip/apex_state"], "models_dir": MODELS,
+            "drain_period": 0.25})
+    rec = Recorder()
+    other = rclpy.create_node("slip_test_publisher")
+    pub = other.create_publisher(ApexState, "/slip/apex_state", 10)
+    ex = SingleThreadedExecutor()
+    ex.add_node(rec)
+    try:
+        end = time.monotonic() + 30.0
+        while "/slip/apex_state" not in rec.subs and time.monotonic() < end:  # batches until a look finds it
+            time.sleep(0.05)
+            rec.take_batch(ex)
+        while not pub.get_subscription_count() and time.monotonic() < end:  # DDS's discovery, no spin needed
+            time.sleep(0.05)
+        sent = []
+        for k in range(6):
+            pub.publish(ApexState(step=k))
+            sent.append(time.time())
+            time.sleep(0.1)
+        assert not rec.bag.topics["/slip/apex_state"].count  # queued in DDS, not taken
+        assert rec.take_batch(ex) >= 6  # one batch takes them all
+        assert rec.bag.topics["/slip/apex_state"].count == 6
+        assert rec.drain.apexes.period == pytest.approx(0.1, abs=0.05)  # the apex rhythm, from DDS's stamps
+        assert rec.drain.last_apex == pytest.approx(sent[-1], abs=0.05)  # not the batch's time, 0.1 s later
+    finally:
+        rec.bag.close()
+        ex.shutdown()
+        other.destroy_node()
+    got = read_bag(str(tmp_path / "bag"))
+    assert [m.step for m in got.messages["/slip/apex_state"]] == list(range(6))
+    gaps = [(b - a) * 1e-9 for a, b in zip(got.log_times["/slip/apex_state"], got.log_times["/slip/apex_state"][1:])]
+    assert min(gaps) > 0.02  # each stamped as it arrived, 0.1 s apart, not all at the batch (µs apart)
+
+
 def test_the_simulator_node_steps_with_the_command_it_takes_and_the_fallback_on_a_miss(ros, tmp_path):
     from slip_sim_node.node import SlipSim
 

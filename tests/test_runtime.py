@@ -837,6 +837,26 @@ def test_the_recorders_graph_polling_backs_off_while_nothing_new_appears():
         PollBackoff(base=0.5, longest=0.1)
 
 
+def test_a_batch_recorder_wakes_mid_way_between_apexes_once_it_knows_their_period():
+    from slip_core.runtime.spin import DrainSchedule
+
+    d = DrainSchedule(period=0.25, phase=0.5)  # binary fractions: the sums are exact
+    assert d.next_at(10.0) == 10.25  # no apex yet: every period
+    d.heard(10.0)
+    assert d.next_at(10.0) == 10.25  # one apex: no period yet
+    d.heard(10.5)
+    # the apex period is 0.5 s: the batch goes mid-way, 0.25 s after the last apex, and a period later after it
+    assert [d.next_at(t) for t in (10.5, 10.625, 10.75, 10.8125)] == [10.75, 10.75, 10.75, 11.25]
+    d.heard(11.0)
+    assert d.next_at(11.0078125) == 11.25  # the next apex moves the point with it
+    assert d.next_at(12.25) == 12.25  # apexes missed for a while: still mid-step on their rhythm
+    assert d.next_at(12.5) == 12.75  # 3 periods without an apex (the simulator paused): every period again
+    with pytest.raises(ValueError):
+        DrainSchedule(period=0.0)
+    with pytest.raises(ValueError):
+        DrainSchedule(phase=1.0)
+
+
 def test_a_stop_by_signal_is_clean_in_any_form_and_any_other_error_is_not():
     from slip_core.runtime.monitoring import stopped_by_shutdown
 

@@ -1,7 +1,7 @@
 """Publishes std_msgs/String on each topic given, 20 times a second, for a number of seconds.
 
 ``--subscribers=N`` first waits (up to 60 s) until every topic has N matched subscriptions, so recorders
-that are still starting miss nothing of the timed stretch.
+that are still starting miss nothing of the timed stretch; it prints "publishing" as the stretch begins.
 """
 
 import sys
@@ -22,6 +22,7 @@ def main():
         if time.monotonic() > give_up:
             sys.exit(f"talker: fewer than {wanted} subscribers after 60 s")
         rclpy.spin_once(node, timeout_sec=0.05)
+    print("publishing", flush=True)
     end = time.monotonic() + seconds
     k = 0
     while time.monotonic() < end:

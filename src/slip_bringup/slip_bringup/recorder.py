@@ -7,7 +7,12 @@ recorder discovers them on the graph: for each new topic it reads the QoS its pu
 hash (RIHS01) from the graph, writes them to the channel and metadata.yaml, and subscribes with a QoS that
 matches every publisher (reliable and transient-local only when all of them are).  Callbacks are raw
 (serialized), so recording never deserializes and never blocks the control loop; a timer flushes the open
-chunk every ``flush_period`` seconds, so a crash or ``kill -9`` loses at most that much.
+chunk every ``flush_period`` seconds, so a crash or ``kill -9`` loses at most that much (plus one batch).
+
+With ``drain_period`` > 0 the recorder does not wake for each message: it sleeps, then takes in one batch all
+that DDS has queued for it (slip_core.runtime.spin.DrainSchedule: mid-way between apexes once they come). DDS
+stamps each message as it arrives, so the bag is the same; what changes is that the recorder's Python no longer
+runs at the moment an apex is being answered. A stop (SIGINT, SIGTERM) takes the last batch before the bag closes.
 """
 
 from __future__ import annotations
@@ -16,21 +21,25 @@ import importlib
 import json
 import os
 import re
+import select
+import signal
 import sys
+import time
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ShutdownException, SingleThreadedExecutor, TimeoutException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions, install_signal_handlers
 
 from slip_core.artifacts.files import default_models_dir
 from slip_core.io.bags import BagWriter
 from slip_core.runtime import topics
 from slip_core.runtime.monitoring import freeze_heap, ignore_further_interrupts, stopped_by_shutdown
 from slip_core.runtime.realtime import run_in_background
-from slip_core.runtime.spin import PollBackoff
+from slip_core.runtime.spin import DrainSchedule, PollBackoff
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
 PARAMETERS = [
@@ -66,6 +75,12 @@ PARAMETERS = [
                     "(nice alone does not promise that), and it ranks below the nodes of its own session (one "
                     "scheduling group under the kernel's autogroup; `slip demo` and `ros2 launch` start them in "
                     "one); false: the normal scheduler at `nice`")),
+    ("drain_period", 0.0, ParameterDescriptor(
+        description="0: take each message as it arrives (the executor wakes for every one, ~1 ms of Python each, "
+                    "at the apex's moment); > 0: sleep, then take all that DDS has queued in one batch, once per "
+                    "apex period mid-way between apexes once the apex topic is recorded, every this many s before "
+                    "that. Reception stamps come from DDS: the bag is the same",
+        floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0, step=0.0)])),
     ("flush_period", 0.5, ParameterDescriptor(
         description="flush the open chunk this often, s (bounds what a crash loses)",
         floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0, step=0.0)])),
@@ -123,7 +138,10 @@ class Recorder(Node):
         self.exclude = re.compile(g("exclude_regex")) if g("exclude_regex") else None
         self.bag = BagWriter(bag_dir, meta)
         self.subs = {}
+        self._callbacks = {}
         self.skipped: dict[str, str] = {}
+        self.drain = DrainSchedule(g("drain_period")) if g("drain_period") > 0 else None
+        self.batches = 0  # batches taken (drain_period > 0)
         self.discovery = PollBackoff(g("discovery_period"), max(g("discovery_period"), g("discovery_max_period")))
         self._discovery_timer = self.create_timer(self.discovery.interval, self._look)
         self._look()
@@ -177,7 +195,8 @@ class Recorder(Node):
                 self.get_logger().warning(f"not recording {topic} ({type_name}): {e}")
                 continue
             qos = matching_qos([p.qos_profile for p in pubs])
-            self.subs[topic] = self.create_subscription(cls, topic, self._cb(topic), qos, raw=True)
+            self._callbacks[topic] = self._cb(topic)
+            self.subs[topic] = self.create_subscription(cls, topic, self._callbacks[topic], qos, raw=True)
             found = True
         return found
 
@@ -192,12 +211,70 @@ class Recorder(Node):
     def _cb(self, topic: str):
         def cb(data: bytes, info) -> None:
             self.bag.write(topic, data, int(info["received_timestamp"]), int(info["source_timestamp"]))
-        return cb
+
+        def apex_cb(data: bytes, info) -> None:
+            cb(data, info)
+            self.drain.heard(int(info["received_timestamp"]) * 1e-9)
+        apex = self.drain is not None and topic == self.resolve_topic_name(topics.APEX_STATE)
+        return apex_cb if apex else cb
+
+    def record_in_batches(self, ex: SingleThreadedExecutor) -> None:
+        """Sleep until the drain schedule's next batch, take it, and so on until SIGINT or SIGTERM."""
+        stop: list[int] = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, _frame: stop.append(signum))
+        woken, wake = os.pipe()  # the signal's byte (set_wakeup_fd) ends the sleep at once, as asyncio's loop does
+        os.set_blocking(wake, False)
+        signal.set_wakeup_fd(wake)
+        try:
+            while not stop and rclpy.ok():  # a stop during the sleep still gets the batch after it
+                now = time.time()  # the clock DDS stamps receptions with
+                select.select([woken], [], [], max(0.0, self.drain.next_at(now) - now))
+                self.take_batch(ex)
+        finally:
+            signal.set_wakeup_fd(-1)
+            os.close(woken)
+            os.close(wake)
+
+    def take_batch(self, ex: SingleThreadedExecutor) -> int:
+        """Run the ready timers and take every message DDS has queued, never waiting; return how many ran.
+
+        A wait set reports a subscription ready once however many messages it holds (rclcpp#2655: one message
+        per subscription per wait, and with Fast DDS the next wait at once does not see the rest), so after the
+        executor's pass each subscription is taken until it is empty, as rclpy's wait_for_message takes.
+        """
+        self.batches += 1
+        n = run_ready_callbacks(ex)
+        for topic, sub in list(self.subs.items()):
+            cb = self._callbacks[topic]
+            while True:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                cb(*taken)
+                n += 1
+        return n
+
+
+def run_ready_callbacks(ex: SingleThreadedExecutor) -> int:
+    """Run every callback the executor finds ready, never waiting; return how many ran."""
+    n = 0
+    while True:
+        try:
+            handler, _, _ = ex.wait_for_ready_callbacks(timeout_sec=0.0)
+        except (TimeoutException, ShutdownException):
+            return n
+        handler()
+        if handler.exception() is not None:
+            raise handler.exception()
+        n += 1
 
 
 def main(args: list[str] | None = None) -> int:
     """Record until shut down; close the bag cleanly on SIGINT."""
-    rclpy.init(args=args if args is not None else sys.argv)
+    # the handlers are chosen once the parameters are read: a batch recorder keeps its context up past a stop
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = Recorder()
     except (ValueError, OSError) as e:
@@ -214,15 +291,18 @@ def main(args: list[str] | None = None) -> int:
             node.get_logger().warning(f"scheduling: SCHED_IDLE refused ({e.strerror}); recording at nice "
                                       f"{node.get_parameter('nice').value}")
     freeze_heap()
+    if node.drain is None:
+        install_signal_handlers(SignalHandlerOptions.ALL)
     try:
-        ex.spin()
+        node.record_in_batches(ex) if node.drain is not None else ex.spin()
     except BaseException as e:  # noqa: BLE001 - a stop by signal in any of its forms is clean; anything else is not
         if not stopped_by_shutdown(e, rclpy.ok):
             raise
     finally:
         ignore_further_interrupts()
         node.bag.close()
-        print(json.dumps({"bag": node.bag.dir, "messages": {t: v.count for t, v in node.bag.topics.items()}}))
+        print(json.dumps({"bag": node.bag.dir, "messages": {t: v.count for t, v in node.bag.topics.items()},
+                          "batches": node.batches}))
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -142,6 +142,40 @@ class PeriodEstimate:
 
 
 @dataclass
+class DrainSchedule:
+    """When a recorder that sleeps between batches next takes what DDS has queued for it (s, system clock).
+
+    Once apexes come, mid-way between them: ``phase`` of the apex period after the last apex was received, so
+    the batch's Python (~1 ms per executor wake-up here) never runs beside an apex's solve on a 2-core machine.
+    Every ``period`` s before the first two apexes, and when they stop for ``stale`` periods. The reception
+    stamps come from DDS, so the bag's times do not depend on when the batch is taken.
+    """
+
+    period: float = 0.25
+    phase: float = 0.5
+    stale: float = 3.0
+    apexes: PeriodEstimate = field(default_factory=PeriodEstimate)
+    last_apex: float = field(default=math.nan, init=False)
+
+    def __post_init__(self) -> None:
+        if not self.period > 0 or not 0 < self.phase < 1:
+            raise ValueError(f"drain schedule: expected period > 0 ({self.period}) and 0 < phase < 1 ({self.phase})")
+
+    def heard(self, received: float) -> None:
+        """Record one apex message's reception time (s)."""
+        self.apexes.add(received)
+        self.last_apex = received if math.isnan(self.last_apex) else max(self.last_apex, received)
+
+    def next_at(self, now: float) -> float:
+        """Return when to take the next batch (s): the next mid-step point after ``now``, else ``period`` s on."""
+        p = self.apexes.period
+        if math.isnan(p) or not now - self.last_apex < self.stale * p:
+            return now + self.period
+        at = self.last_apex + self.phase * p
+        return at + p * max(0, math.ceil((now - at) / p))
+
+
+@dataclass
 class ArrivalEstimate:
     """When an answer tends to come after its request: the shortest of the last ``window`` delays (s).
 

@@ -57,11 +57,13 @@ BOOST_EVEN = {**BOOST, "boost_steps": "even"}
 #: The simulator's parameters of a run on the MuJoCo plant.
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
-#: The first sixteen are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
+#: The first rows are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path
 #: (inline vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording,
 #: the recorder's graph polling every 50 ms (default since session 24: backed off to 1 s), a session per node
-#: (default since session 24: one shared session, one scheduling group); the real-time scheduling of both
-#: nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command
+#: (default since session 24: one shared session, one scheduling group), the recorder woken by each message against
+#: one that takes them in batches mid-way between apexes (both explicit, whichever is the default); the
+#: real-time scheduling of both nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the
+#: simulator's wait for the command
 #: hot from the earliest recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex
 #: (default: 2 ms), alone and with both nodes under SCHED_FIFO, the recorder on the normal scheduler at
 #: nice 10 (default: SCHED_IDLE), and both (session 17's defaults). Then nlqr-nn expecting the apex one period
@@ -85,6 +87,10 @@ ROS_RUNS = (
     RosRun("nlqr-p2/recorder-poll-50ms/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            recorder_params={"discovery_max_period": 0.05}),
     RosRun("nlqr-p2/own-sessions/record", "nlqr-p2", "2d", {"spin": "busy_poll"}, node_sessions="own"),
+    RosRun("nlqr-p2/recorder-each-message/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           recorder_params={"drain_period": 0.0}),
+    RosRun("nlqr-p2/recorder-batches/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
+           recorder_params={"drain_period": 0.25}),
     RosRun("nlqr-p2/fifo/record", "nlqr-p2", "2d", {"spin": "busy_poll", "sched_priority": RT_PRIORITY},
            sim_params={"sched_priority": RT_PRIORITY}),
     RosRun("nlqr-p2/mlock/record", "nlqr-p2", "2d", {"spin": "busy_poll", "lock_memory": True},
