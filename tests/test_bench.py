@@ -70,11 +70,14 @@ def test_each_run_is_judged_against_its_own_steal_share_as_well_as_the_floor():
            "nlqr-nn/busy_poll/record": {"latency_p99_ms": 6.0, "latency_max_ms": 12.0, "steal_share": STEAL_NOISY / 4,
                                         "stages_ms": {"sim_timer": {"p99": 0.8}}},
            "deadbeat/busy_poll/record": {"latency_p99_ms": 9.0, "latency_max_ms": 12.0, "steal_share": 0.076,
-                                         "stages_ms": {"sim_timer": {"p99": 3.0}}}}
+                                         "stages_ms": {"sim_timer": {"p99": 3.0}}},
+           "nlqr-nn/busy_poll/record@2": {"latency_p99_ms": 8.0, "latency_max_ms": 12.0,  # a repeat, judged alike
+                                          "stages_ms": {"sim_timer": {"p99": 0.9}}}}
     v = judge_targets(out)
-    nn, db = v["nlqr-nn/busy_poll/record"], v["deadbeat/busy_poll/record"]
+    nn, db, again = v["nlqr-nn/busy_poll/record"], v["deadbeat/busy_poll/record"], v["nlqr-nn/busy_poll/record@2"]
     assert nn["floor_during_run"] == "quiet" and nn["latency_p99_over_idle_round_trip_p99"]["met"]
     assert nn["sim_timer_p99_ms"]["met"] and not db["sim_timer_p99_ms"]["met"]
+    assert not again["latency_p99_over_idle_round_trip_p99"]["met"] and again["sim_timer_p99_ms"]["met"]
     assert db["floor_during_run"].startswith("noisy (the hypervisor stole 7.6 % of CPU time)")
 
 
@@ -274,12 +277,13 @@ def test_the_sched_idle_burst_floor_puts_the_process_back_as_it_was():
         assert not multiprocessing.active_children()
 
 
-def test_the_ros_runs_go_in_the_order_named_each_once():
+def test_the_ros_runs_go_in_the_order_named_and_a_key_named_again_runs_again():
     from slip_core.reports.bench.ros import ROS_RUNS, runs_in_order
 
     keys = [r.key for r in runs_in_order(("nlqr-p2/own-sessions/record", "nlqr-p2/busy_poll/record",
                                           "nlqr-p2/own-sessions/record"))]
-    assert keys == ["nlqr-p2/own-sessions/record", "nlqr-p2/busy_poll/record"]  # a crossover: B before A
+    assert keys == ["nlqr-p2/own-sessions/record", "nlqr-p2/busy_poll/record",  # B before A, and B again:
+                    "nlqr-p2/own-sessions/record@2"]  # its results apart from the first's
     every_exact = [r.key for r in ROS_RUNS if r.controller == "nlqr-exact"]  # a controller names all its runs
     assert len(every_exact) > 2
     keys = [r.key for r in runs_in_order((every_exact[-1], "nlqr-exact"))]

@@ -219,8 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ros", action="store_true", help="also run the ROS 2 section (real-time runs, minutes)")
     p.add_argument("--ros-steps", type=int, help="steps per real-time run in the ros section (default 1000)")
     p.add_argument("--soak-steps", type=int, help="soak section: lockstep steps (default 10000)")
-    p.add_argument("--ros-runs", help="ros section: only these runs (keys such as nlqr-p2/blocking/record, or "
-                                      "controller names; comma-separated)")
+    p.add_argument("--ros-runs", help="ros section: only these runs, in this order (keys such as "
+                                      "nlqr-p2/blocking/record, or controller names; comma-separated; a key named "
+                                      "again runs again, its results as key@2)")
     p.add_argument("--ros-real-time-factor", type=float, help="real_time_factor of those runs (default 1.0)")
     p.add_argument("--ros-sched-trace", action="store_true", default=None,
                    help="ros section: record the kernel's context switches beside each run (tracefs, root) and "

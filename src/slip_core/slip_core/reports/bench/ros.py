@@ -139,12 +139,19 @@ ROS_RUNS = (
 
 
 def runs_in_order(wanted: tuple[str, ...] = ()) -> tuple[RosRun, ...]:
-    """Return the runs named (a run's key, or a controller for all of its runs) in the order named, each once; all
-    of them with none named. Named in the order B, A, a crossover of an earlier A, B cancels a drifting floor."""
+    """Return the runs named (a run's key, or a controller for all of its runs not named yet) in the order named;
+    all of them with none named. A key named again runs again, as ``key@2`` (A, B, B, A: a crossover inside one
+    invocation cancels a drifting floor)."""
     if not wanted:
         return ROS_RUNS
-    named = {r.key: r for w in wanted for r in ROS_RUNS if w in (r.key, r.controller)}  # dicts keep the order
-    return tuple(named.values())
+    runs: list[RosRun] = []
+    times: dict[str, int] = {}
+    for w in wanted:
+        for r in ROS_RUNS:
+            if w == r.key or (w == r.controller and r.key not in times):
+                times[r.key] = times.get(r.key, 0) + 1
+                runs.append(r if times[r.key] == 1 else r._replace(key=f"{r.key}@{times[r.key]}"))
+    return tuple(runs)
 
 
 def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (), sched_trace: bool = False) -> dict:
@@ -333,9 +340,10 @@ def judge_targets(out: dict) -> dict:
     rtt = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
     verdicts: dict = {"limits": TARGETS, "floor": out.get("machine", {}).get("verdict", "not measured"),
                       "idle_round_trip_p99_ms": rtt}
-    for r in ROS_RUNS:
-        row = out.get(r.key)
-        if not isinstance(row, dict) or r.sim_params.get("plant.engine"):
+    runs = {r.key: r for r in ROS_RUNS}
+    for key, row in out.items():
+        r = runs.get(key.split("@")[0])  # a run and its repeats (key@2, ...)
+        if r is None or not isinstance(row, dict) or r.sim_params.get("plant.engine"):
             continue
         stages = row.get("stages_ms", {})
         checks: dict = {}
@@ -356,7 +364,7 @@ def judge_targets(out: dict) -> dict:
         stack = row.get("during_the_run", {}).get("misses", {}).get("stack")
         check("stack_misses", stack, TARGETS["stack_misses"])
         checks["floor_during_run"] = _run_floor(row)
-        verdicts[r.key] = checks
+        verdicts[key] = checks
     return verdicts
 
 
