@@ -205,7 +205,8 @@ def test_a_batch_recorder_stopped_by_sigint_keeps_what_dds_had_queued(tmp_path):
     bags = {"batch": str(tmp_path / "batch"), "each": str(tmp_path / "each")}
     batch = launch.start("rec-batch", "slip_bringup", "slip_recorder",
                          {"bag_dir": bags["batch"], "topics": ["/chatter_a"], "drain_period": 1.0})
-    launch.start("rec-each", "slip_bringup", "slip_recorder", {"bag_dir": bags["each"], "topics": ["/chatter_a"]})
+    launch.start("rec-each", "slip_bringup", "slip_recorder",
+                 {"bag_dir": bags["each"], "topics": ["/chatter_a"], "drain_period": 0.0})
     talker = subprocess.Popen([sys.executable, f"{HELPERS}/talker.py", "4", "/chatter_a", "--subscribers=2"],
                               stdout=subprocess.PIPE, text=True)
     try:

@@ -30,4 +30,5 @@
     error_solve_p99: 0.100      # s
 /**/slip_recorder:
   ros__parameters:
-    flush_period: 0.5           # s: what a crash can lose at most
+    flush_period: 0.5           # s: what a crash can lose at most (plus one batch)
+    drain_period: 0.25          # s: take messages in batches mid-way between apexes (0: wake for each one)

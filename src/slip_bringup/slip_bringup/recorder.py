@@ -9,10 +9,11 @@ matches every publisher (reliable and transient-local only when all of them are)
 (serialized), so recording never deserializes and never blocks the control loop; a timer flushes the open
 chunk every ``flush_period`` seconds, so a crash or ``kill -9`` loses at most that much (plus one batch).
 
-With ``drain_period`` > 0 the recorder does not wake for each message: it sleeps, then takes in one batch all
-that DDS has queued for it (slip_core.runtime.spin.DrainSchedule: mid-way between apexes once they come). DDS
-stamps each message as it arrives, so the bag is the same; what changes is that the recorder's Python no longer
-runs at the moment an apex is being answered. A stop (SIGINT, SIGTERM) takes the last batch before the bag closes.
+With ``drain_period`` > 0 (the default) the recorder does not wake for each message: it sleeps, then takes in one
+batch all that DDS has queued for it (slip_core.runtime.spin.DrainSchedule: mid-way between apexes once they
+come). DDS stamps each message as it arrives, so the bag is the same; what changes is that the recorder's Python
+no longer runs at the moment an apex is being answered. A stop (SIGINT, SIGTERM) takes the last batch before the
+bag closes.
 """
 
 from __future__ import annotations
@@ -75,11 +76,12 @@ PARAMETERS = [
                     "(nice alone does not promise that), and it ranks below the nodes of its own session (one "
                     "scheduling group under the kernel's autogroup; `slip demo` and `ros2 launch` start them in "
                     "one); false: the normal scheduler at `nice`")),
-    ("drain_period", 0.0, ParameterDescriptor(
-        description="0: take each message as it arrives (the executor wakes for every one, ~1 ms of Python each, "
-                    "at the apex's moment); > 0: sleep, then take all that DDS has queued in one batch, once per "
-                    "apex period mid-way between apexes once the apex topic is recorded, every this many s before "
-                    "that. Reception stamps come from DDS: the bag is the same",
+    ("drain_period", 0.25, ParameterDescriptor(
+        description="> 0: sleep, then take all that DDS has queued in one batch, once per apex period mid-way "
+                    "between apexes once the apex topic is recorded, every this many s before that (the default "
+                    "since session 25); 0: take each message as it arrives (the executor wakes for every one, "
+                    "~1 ms of Python each, at the moment an apex is being answered). Reception stamps come from "
+                    "DDS: the bag is the same",
         floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0, step=0.0)])),
     ("flush_period", 0.5, ParameterDescriptor(
         description="flush the open chunk this often, s (bounds what a crash loses)",

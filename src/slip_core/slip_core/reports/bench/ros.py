@@ -61,7 +61,7 @@ ENGINE = {"plant.engine": "mujoco"}
 #: (inline vs worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording,
 #: the recorder's graph polling every 50 ms (default since session 24: backed off to 1 s), a session per node
 #: (default since session 24: one shared session, one scheduling group), the recorder woken by each message against
-#: one that takes them in batches mid-way between apexes (both explicit, whichever is the default); the
+#: one that takes them in batches mid-way between apexes (default since session 25; both rows explicit); the
 #: real-time scheduling of both nodes, each setting alone (SCHED_FIFO, mlockall, one CPU per node); the
 #: simulator's wait for the command
 #: hot from the earliest recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex
