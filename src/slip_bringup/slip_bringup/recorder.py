@@ -243,7 +243,8 @@ class Recorder(Node):
 
         A wait set reports a subscription ready once however many messages it holds (rclcpp#2655: one message
         per subscription per wait, and with Fast DDS the next wait at once does not see the rest), so after the
-        executor's pass each subscription is taken until it is empty, as rclpy's wait_for_message takes.
+        executor's pass each subscription is taken until it is empty, with its handle's take_message as rclpy's
+        wait_for_message takes one.
         """
         self.batches += 1
         n = run_ready_callbacks(ex)
