@@ -220,23 +220,15 @@ class Recorder(Node):
         apex = self.drain is not None and topic == self.resolve_topic_name(topics.APEX_STATE)
         return apex_cb if apex else cb
 
-    def record_in_batches(self, ex: SingleThreadedExecutor) -> None:
-        """Sleep until the drain schedule's next batch, take it, and so on until SIGINT or SIGTERM."""
-        stop: list[int] = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, _frame: stop.append(signum))
-        woken, wake = os.pipe()  # the signal's byte (set_wakeup_fd) ends the sleep at once, as asyncio's loop does
-        os.set_blocking(wake, False)
-        signal.set_wakeup_fd(wake)
-        try:
-            while not stop and rclpy.ok():  # a stop during the sleep still gets the batch after it
-                now = time.time()  # the clock DDS stamps receptions with
-                select.select([woken], [], [], max(0.0, self.drain.next_at(now) - now))
-                self.take_batch(ex)
-        finally:
-            signal.set_wakeup_fd(-1)
-            os.close(woken)
-            os.close(wake)
+    def record_in_batches(self, ex: SingleThreadedExecutor, stop: StopRequest) -> None:
+        """Sleep until the drain schedule's next batch, take it, and so on until a stop is requested; a stop at any
+        moment still gets one batch after it."""
+        while rclpy.ok():
+            now = time.time()  # the clock DDS stamps receptions with
+            stop.sleep(max(0.0, self.drain.next_at(now) - now))
+            self.take_batch(ex)
+            if stop.requested:
+                return
 
     def take_batch(self, ex: SingleThreadedExecutor) -> int:
         """Run the ready timers and take every message DDS has queued, never waiting; return how many ran.
@@ -260,6 +252,36 @@ class Recorder(Node):
         return n
 
 
+class StopRequest:
+    """From its creation on, SIGINT and SIGTERM only ask the recorder to stop, whatever it is doing then (starting,
+    sleeping, taking a batch): the context stays up for the last batch, and a signal early in the start-up is no
+    KeyboardInterrupt escaping before the bag can close."""
+
+    def __init__(self) -> None:
+        self.signals: list[int] = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, _frame: self.signals.append(signum))
+        self._woken, self._wake = os.pipe()  # the signal's byte (set_wakeup_fd) ends a sleep at once, as in asyncio
+        os.set_blocking(self._wake, False)
+        signal.set_wakeup_fd(self._wake)
+
+    @property
+    def requested(self) -> bool:
+        """Return True once a stop signal has come."""
+        return bool(self.signals)
+
+    def sleep(self, seconds: float) -> None:
+        """Sleep ``seconds`` s, or until a stop signal comes."""
+        if not self.signals:
+            select.select([self._woken], [], [], seconds)
+
+    def close(self) -> None:
+        """Stop ending sleeps (the signal handlers stay: they only record)."""
+        signal.set_wakeup_fd(-1)
+        os.close(self._woken)
+        os.close(self._wake)
+
+
 def run_ready_callbacks(ex: SingleThreadedExecutor) -> int:
     """Run every callback the executor finds ready, never waiting; return how many ran."""
     n = 0
@@ -276,8 +298,9 @@ def run_ready_callbacks(ex: SingleThreadedExecutor) -> int:
 
 def main(args: list[str] | None = None) -> int:
     """Record until shut down; close the bag cleanly on SIGINT."""
-    # the handlers are chosen once the parameters are read: a batch recorder keeps its context up past a stop
+    # rclpy's handlers would shut the context down at SIGINT: a batch recorder keeps it up for its last batch
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopRequest()
     try:
         node = Recorder()
     except (ValueError, OSError) as e:
@@ -294,15 +317,21 @@ def main(args: list[str] | None = None) -> int:
             node.get_logger().warning(f"scheduling: SCHED_IDLE refused ({e.strerror}); recording at nice "
                                       f"{node.get_parameter('nice').value}")
     freeze_heap()
-    if node.drain is None:
+    if node.drain is None:  # the executor's wait must wake at a signal: rclpy's handlers, from here on
+        stop.close()
         install_signal_handlers(SignalHandlerOptions.ALL)
     try:
-        node.record_in_batches(ex) if node.drain is not None else ex.spin()
+        if node.drain is not None:
+            node.record_in_batches(ex, stop)
+        elif not stop.requested:  # (a stop before rclpy's handlers: nothing to spin for)
+            ex.spin()
     except BaseException as e:  # noqa: BLE001 - a stop by signal in any of its forms is clean; anything else is not
         if not stopped_by_shutdown(e, rclpy.ok):
             raise
     finally:
         ignore_further_interrupts()
+        if node.drain is not None:
+            stop.close()
         node.bag.close()
         print(json.dumps({"bag": node.bag.dir, "messages": {t: v.count for t, v in node.bag.topics.items()},
                           "batches": node.batches}))
