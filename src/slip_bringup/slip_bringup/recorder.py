@@ -140,7 +140,6 @@ class Recorder(Node):
         self.exclude = re.compile(g("exclude_regex")) if g("exclude_regex") else None
         self.bag = BagWriter(bag_dir, meta)
         self.subs = {}
-        self._callbacks = {}
         self.skipped: dict[str, str] = {}
         self.drain = DrainSchedule(g("drain_period")) if g("drain_period") > 0 else None
         self.batches = 0  # batches taken (drain_period > 0)
@@ -197,8 +196,7 @@ class Recorder(Node):
                 self.get_logger().warning(f"not recording {topic} ({type_name}): {e}")
                 continue
             qos = matching_qos([p.qos_profile for p in pubs])
-            self._callbacks[topic] = self._cb(topic)
-            self.subs[topic] = self.create_subscription(cls, topic, self._callbacks[topic], qos, raw=True)
+            self.subs[topic] = self.create_subscription(cls, topic, self._cb(topic), qos, raw=True)
             found = True
         return found
 
@@ -240,14 +238,13 @@ class Recorder(Node):
         """
         self.batches += 1
         n = run_ready_callbacks(ex)
-        for topic, sub in list(self.subs.items()):
-            cb = self._callbacks[topic]
+        for sub in list(self.subs.values()):
             while True:
                 with sub.handle:
                     taken = sub.handle.take_message(sub.msg_type, sub.raw)
                 if taken is None:
                     break
-                cb(*taken)
+                sub.callback(*taken)
                 n += 1
         return n
 
