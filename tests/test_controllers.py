@@ -552,6 +552,56 @@ def test_nlqr_p2_solves_its_quartic_exactly_never_worse_than_the_zoom_grid(model
         x = res.apex_2d[0]
 
 
+def test_nlqr_nn_runs_the_zoom_search_in_one_compiled_call_with_the_zoom_searchs_answers(models_dir):
+    """nlqr-nn's search is the zoom search's stages in one compiled call: along a pushed trajectory of the exact map
+    it calls the model through Python not once, and each answer is the zoom search's on the same model. Only the
+    float32 activations' rounding (numba's tanhf, numpy's SIMD tanh) may differ: each predicted output by at most
+    twice ``Surrogate.nn_error_bound``, each cost by what that moves a quadratic cost, and a control only where
+    two candidates' costs tie to within that (a different grid point, at no higher cost)."""
+    from slip_core.control.nlqr import SURROGATE_SEARCH, NetworkSearch
+
+    compiled = make_controller("nlqr-nn", models_dir, PAPER_2D)
+    zoom = make_controller("nlqr-nn", models_dir, PAPER_2D)
+    assert isinstance(compiled.search, NetworkSearch)
+    zoom.search = SURROGATE_SEARCH
+    model, reg = compiled.model, compiled.reg
+    delta = 2.0 * model.nn_error_bound()
+    calls = []
+    predict = compiled._predict
+    compiled._predict = lambda s, u: (calls.append(len(u)), predict(s, u))[1]
+    rng = np.random.default_rng(5)
+    x = np.array([2.5, 1.075])
+    for i in range(60):
+        if i % 5 == 4:
+            x = x + rng.normal(0.0, (0.05, 0.005))
+        a, b = compiled.solve(x), zoom.solve(x)
+        assert not a.fallback and not b.fallback and a.reason == "" and a.solve_time > 0
+        e = np.abs(np.asarray(b.predicted_state) - reg.x0)
+        tol = float(np.sum(reg.state_weights * (2.0 * e * delta + delta * delta)))
+        assert abs(a.predicted_cost - b.predicted_cost) <= tol
+        u = np.array([[a.touchdown_angle]])
+        assert np.all(np.abs(np.asarray(a.predicted_state) - model.predict_controls(x, u)[0]) <= delta)
+        res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
+        assert res.codes[0] == 0
+        x = res.apex_2d[0]
+    assert calls == []
+
+
+def test_the_network_search_hands_a_caller_without_the_state_to_the_zoom_search(models_dir):
+    """A plain ``evaluate`` (no state to compile the search at) gets the zoom search itself: the same rows, the
+    same answer."""
+    from slip_core.control.nlqr import SURROGATE_SEARCH, NetworkSearch
+
+    t1 = math.radians(25.0)
+    reg, evaluate, rows = _search_problem(lambda th: 3.0 * (th - t1) + 50.0 * (th - t1) ** 3)
+    network = NetworkSearch(SURROGATE_SEARCH, make_controller("nlqr-nn", models_dir, PAPER_2D).model.nn_layers())
+    out = network.run(evaluate, reg, 0.0, math.inf, None)
+    zoom_rows, rows[:] = list(rows), []
+    ref = SURROGATE_SEARCH.run(evaluate, reg, 0.0, math.inf, None)
+    assert zoom_rows == rows == list(SURROGATE_SEARCH.points)
+    assert out.u[0] == ref.u[0] and out.cost == ref.cost
+
+
 @pytest.mark.parametrize("seed", range(40))
 def test_real_cubic_roots_are_the_polynomials_real_roots(seed):
     """Three separated real roots, or one real root and a complex pair, or a quadratic or a line: every real root

@@ -17,6 +17,7 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -133,6 +134,19 @@ def _nn_evaluate(z: np.ndarray, packed: tuple[np.ndarray, np.ndarray], a: dict[s
     return _nn_output(hidden, a["w2"], a["b2"], a["y_mean"], a["y_scale"])
 
 
+class NetworkLayers(NamedTuple):
+    """A one-hidden-layer tanh network's arrays as prediction uses them (inputs standardised by x_mean, x_scale)."""
+
+    w1: np.ndarray  # (n_in, n_out * h): every output's first layer side by side
+    b1: np.ndarray  # (n_out * h,)
+    w2: np.ndarray  # (n_out, h)
+    b2: np.ndarray  # (n_out,)
+    x_mean: np.ndarray  # (n_in,) states then controls
+    x_scale: np.ndarray
+    y_mean: np.ndarray  # (n_out,)
+    y_scale: np.ndarray
+
+
 @dataclass
 class Surrogate:
     """A fitted surrogate of the step map, evaluated from plain arrays."""
@@ -211,6 +225,15 @@ class Surrogate:
             u = np.asarray(control, dtype=float).ravel()
             ok = ok and np.all(np.isfinite(u)) and np.all(u >= lo[ns:] - 1e-12) and np.all(u <= hi[ns:] + 1e-12)
         return bool(ok)
+
+    def nn_layers(self) -> NetworkLayers:
+        """Return an NN surrogate's layers as its prediction uses them (first layer packed, every output's side by
+        side), and its input and output scaling: what a compiled search over its controls needs."""
+        if self.kind != "nn":
+            raise ValueError(f"a {self.kind} surrogate has no layers")
+        a = self.arrays
+        w1, b1 = self._nn_packed
+        return NetworkLayers(w1, b1, a["w2"], a["b2"], a["x_mean"], a["x_scale"], a["y_mean"], a["y_scale"])
 
     def nn_error_bound(self) -> np.ndarray:
         """Return the most the float32 activations move each output of an NN surrogate (outputs' SI units)."""

@@ -39,6 +39,7 @@ from .nlqr import (
     SURROGATE_SEARCH_2U,
     SURROGATE_SEARCH_4U,
     GaussNewtonSearch,
+    NetworkSearch,
     SprinterNLQR,
     ZoomSearch,
     exact_predictor,
@@ -122,8 +123,12 @@ def _make_2d(name: str, models_dir: str, params: SlipParams, enforce_touchdown: 
         reg = reg_for(model.control_names)
         if len(model.control_names) > 1:
             search = SURROGATE_SEARCH_2U
-        else:  # a polynomial of degree 2 has its cost's exact minimum
-            search = P2_SEARCH if model.kind == "p2" else SURROGATE_SEARCH
+        elif model.kind == "p2":  # a polynomial of degree 2 has its cost's exact minimum
+            search = P2_SEARCH
+        elif model.kind == "nn":  # the zoom search's stages in one compiled call
+            search = NetworkSearch(SURROGATE_SEARCH, model.nn_layers())
+        else:
+            search = SURROGATE_SEARCH
         return NLQR(reg, name, surrogate_predictor(model), lambda s: model.in_domain(s, margin=0.1), search,
                     fallback=OneStepLQR(reg_for()), model=model)
     raise ValueError(f"unknown controller {name!r}; known: {', '.join(CONTROLLER_NAMES)}")

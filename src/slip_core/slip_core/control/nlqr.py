@@ -22,7 +22,9 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 import numpy as np
+from numba import njit
 
+from ..artifacts.surrogate import NetworkLayers
 from ..numerics.budget import StepCost
 from ..physics.maps import CONTROL_NAMES, RowThreads, step_batch
 from ..physics.params import RegulatorWeights
@@ -493,6 +495,131 @@ class QuarticSearch:
         return SearchResult(grid[k].copy(), x_next[k].copy(), float(j[k]), 1, 1) if math.isfinite(j[k]) else None
 
 
+class AtState:
+    """A model's predictions at one apex state: ``evaluate(controls (N, n_u)) -> (x_next, feasible)``, with the
+    state kept (``state``) for a search that evaluates the model itself (:class:`NetworkSearch`)."""
+
+    __slots__ = ("predict", "state")
+
+    def __init__(self, predict, state: np.ndarray) -> None:
+        self.predict, self.state = predict, state
+
+    def __call__(self, controls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (the predicted next states (N, n_x), True where the step succeeds (N,)) of the candidates."""
+        return self.predict(self.state, controls)
+
+
+@njit(cache=True, nogil=True)
+def _network_costs(base, w_u, u_mean, u_scale, w2, b2, y_mean, y_scale, x0, q, r, u0, u, x_out, j_out):
+    """Fill x_out (N, n_out) with a one-hidden-layer tanh network's outputs for the candidate controls u (N,), and
+    j_out (N,) with their NLQR costs (inf where an output is not finite), as ``Surrogate.predict_controls`` and
+    ``Regulator.cost`` compute them: pre-activations summed in float64 (``base``: the state's part) and rounded to
+    float32, tanh in float32, the outputs summed in float64."""
+    n_out, h = w2.shape
+    for i in range(u.shape[0]):
+        zu = (u[i] - u_mean) / u_scale
+        ok = True
+        for o in range(n_out):
+            acc = b2[o]
+            for k in range(h):
+                m = o * h + k
+                acc += math.tanh(np.float32(base[m] + zu * w_u[m])) * w2[o, k]
+            x_out[i, o] = acc * y_scale[o] + y_mean[o]
+            ok = ok and math.isfinite(x_out[i, o])
+        j = 0.0
+        for o in range(n_out):
+            d = x_out[i, o] - x0[o]
+            j += d * d * q[o]
+        du = u[i] - u0
+        j += du * du * r
+        j_out[i] = j if ok and math.isfinite(j) else math.inf
+
+
+@njit(cache=True, nogil=True)
+def _network_zoom(state, w1, b1, w2, b2, x_mean, x_scale, y_mean, y_scale, x0, q, r, u0, box_lo, box_hi,
+                  points, warm):
+    """Return (u, x_next, cost, stages) of ZoomSearch.run on one control of a tanh network: the same grids (``points``
+    per stage, ``warm`` added to the first unless NaN), the same zoom to one cell either side of the best."""
+    ns, n_out = state.shape[0], w2.shape[0]
+    base = b1.copy()
+    for k in range(ns):
+        zk = (state[k] - x_mean[k]) / x_scale[k]
+        for m in range(base.shape[0]):
+            base[m] += zk * w1[k, m]
+    w_u = w1[ns]
+    lo, hi = box_lo, box_hi
+    best_u, best_j, best_x = math.nan, math.inf, np.full(n_out, math.nan)
+    stages = 0
+    for s in range(points.shape[0]):
+        n = points[s]
+        rows = n + 1 if (s == 0 and not math.isnan(warm)) else n
+        grid = np.empty(rows)
+        step = (hi - lo) / (n - 1)
+        for i in range(n):  # as numpy's linspace: i * step + lo, the last point hi exactly
+            grid[i] = i * step + lo
+        grid[n - 1] = hi
+        if rows > n:
+            grid[n] = warm
+        x = np.empty((rows, n_out))
+        j = np.empty(rows)
+        _network_costs(base, w_u, x_mean[ns], x_scale[ns], w2, b2, y_mean, y_scale, x0, q, r, u0, grid, x, j)
+        k = 0
+        for i in range(1, rows):  # the first of equal minima, as numpy's argmin
+            if j[i] < j[k]:
+                k = i
+        if j[k] < best_j:
+            best_u, best_j = grid[k], j[k]
+            best_x[:] = x[k]
+        stages += 1
+        if not math.isfinite(best_j):
+            break  # nothing feasible: zooming cannot help
+        cell = (hi - lo) / (n - 1)
+        lo, hi = max(box_lo, best_u - cell), min(box_hi, best_u + cell)
+    return best_u, best_x, best_j, stages
+
+
+@dataclass(frozen=True)
+class NetworkSearch:
+    """The zoom search on one control of a one-hidden-layer tanh network (the NN surrogate), in one compiled call.
+
+    The same grids, warm start and zoom as ``zoom``, so the same answer up to the activations' float32 rounding
+    (numba's tanhf against numpy's SIMD tanh: within ``Surrogate.nn_error_bound`` of the outputs). What it saves
+    is the ~40 numpy calls of three zoom stages, each of which costs microseconds hot and far more on caches the
+    rest of the machine has cooled between two apexes. The call is not cut by the budget between stages, as the
+    zoom search's stages are: all of them take about as long as one stage's numpy calls. Several controls, or a
+    caller without the state (a plain ``evaluate``), get ``zoom`` itself.
+    """
+
+    zoom: ZoomSearch
+    layers: NetworkLayers
+
+    @property
+    def points(self) -> tuple[int | tuple[int, ...], ...]:
+        """Return the zoom search's stages (what a budget-cut message counts)."""
+        return self.zoom.points
+
+    def run(self, evaluate, reg: Regulator, t0: float, budget: float, warm: np.ndarray | None,
+            bounds: np.ndarray | None = None) -> SearchResult:
+        """Return the zoom search's SearchResult over the box (default reg.bounds), computed in one compiled call."""
+        box = reg.bounds if bounds is None else bounds
+        state = getattr(evaluate, "state", None)
+        if box.shape[0] != 1 or state is None or reg.u0.size != 1:
+            return self.zoom.run(evaluate, reg, t0, budget, warm, box)
+        lo, hi = float(box[0, 0]), float(box[0, 1])
+        w = float(warm[0]) if warm is not None and lo <= warm[0] <= hi else math.nan
+        n = self.layers
+        u, x, j, stages = _network_zoom(np.asarray(state, dtype=float), n.w1, n.b1, n.w2, n.b2, n.x_mean, n.x_scale,
+                                        n.y_mean, n.y_scale, reg.x0, reg.state_weights, float(reg.control_weights[0]),
+                                        float(reg.u0[0]), lo, hi, self._stages, w)
+        if not math.isfinite(j):
+            return SearchResult(None, None, math.inf, stages, len(self.points))
+        return SearchResult(np.array([u]), x, float(j), stages, len(self.points))
+
+    @property
+    def _stages(self) -> np.ndarray:
+        return np.array([int(np.asarray(p).ravel()[0]) for p in self.zoom.points], dtype=np.int64)
+
+
 class NLQR(Controller):
     """One-step NLQR on a model of the step map, with a declared fallback for states it cannot answer."""
 
@@ -531,7 +658,7 @@ class NLQR(Controller):
         if box is None:
             return as_fallback(self.fallback, s, self.name, "no touchdown angle reaches the ground from this apex",
                                t0, budget)
-        found = self.search.run(lambda grid: self._predict(s, grid), self.reg, t0, budget, self._warm, box)
+        found = self.search.run(AtState(self._predict, s), self.reg, t0, budget, self._warm, box)
         if found.u is None or not math.isfinite(found.cost):
             return as_fallback(self.fallback, s, self.name, "no feasible control found", t0, budget)
         self._warm = found.u

@@ -37,6 +37,16 @@ class Regulator:
         object.__setattr__(self, "_r", np.resize(np.asarray(self.weights.control, dtype=float),
                                                  len(self.control_names)) / scale**2)
 
+    @property
+    def state_weights(self) -> np.ndarray:
+        """Return Q's diagonal as :meth:`cost` applies it (per state, 1 / state unit squared)."""
+        return self._q
+
+    @property
+    def control_weights(self) -> np.ndarray:
+        """Return R's diagonal as :meth:`cost` applies it, per control (1 / control unit squared: stiffness scaled)."""
+        return self._r
+
     def cost(self, x_next: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Return the one-step costs (N,) of predicted next states (N, 2) and controls (N, n_u).
 
