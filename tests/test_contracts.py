@@ -119,14 +119,6 @@ def test_keep_warm_solves_at_every_hot_poll_and_warm_up_once_per_window():
     assert not WarmKeeping(every_poll=True).due(0.0, ready=False)  # inactive, or no apex seen yet: never
 
 
-def test_with_a_guard_no_warming_solve_is_expected_to_run_into_the_last_stretch_before_the_apex():
-    """warm_guard: the simulator's clock wait (its last 2 ms before publishing) keeps its core; a warming solve
-    whose p99 would reach into the guard does not start, one that ends before it does."""
-    keep = WarmKeeping(every_poll=True, guard=0.003)
-    keep.arm(10.0, 0.002)  # the apex at t = 10 s; a warming solve's p99 is 2 ms; none may run after 9.997
-    assert [keep.due(0.0, True, now) for now in (9.990, 9.9949, 9.9951, 9.998)] == [True, True, False, False]
-
-
 def test_no_warming_solve_starts_unless_it_is_expected_to_end_before_the_apex():
     keep = WarmKeeping(every_poll=True)
     keep.arm(10.0, 0.002)  # the apex is published at t = 10 s; a warming solve's p99 is 2 ms

@@ -96,7 +96,7 @@ class SlipController(LifecycleNode):
         self.spin_mode = s.spin
         self.answer_mode = s.answer
         keep_warm = s.keep_warm and self.model == "2d"
-        self.warming = WarmKeeping(every_poll=keep_warm, guard=s.warm_guard)
+        self.warming = WarmKeeping(every_poll=keep_warm)
         self.poll_lead = 0.004 if (s.warm_up or keep_warm) else 0.002  # s of polling before an expected apex
         self.poll = BusyPoll(lead=self.poll_lead)
         self.boost = PriorityBoost(s.boost_priority, s.boost_steps)  # SCHED_FIFO over each apex's solve and command

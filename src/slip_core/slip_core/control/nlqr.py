@@ -11,7 +11,8 @@ small grid around the warm start, checked against a coarse scan of the whole box
 and the whole grid runs only where that check fails. On a smooth surrogate with four controls (the 3D
 deadbeat's NLQR) one coarse grid is followed by projected Gauss-Newton steps on the cost's residuals
 (``GaussNewtonSearch``): the best grid cell's local minimum, as good as the zoom stages' answer in fewer model
-calls.
+calls. On the NN surrogate's one control the zoom search's stages run in one compiled call on the network's own
+weights (``NetworkSearch``): the same grids and answers, without a numpy call per stage.
 """
 
 from __future__ import annotations

@@ -235,9 +235,6 @@ CONTROLLER_PARAMETERS = (
     P("keep_warm", True, "2D, busy_poll, inline answers: keep solving the last apex (2 ms budget, answers "
                          "discarded) while the poll window is open, so the solver is hot when the real apex "
                          "arrives (docs/bench has the in-node solve times with and without)"),
-    P("warm_guard", 0.0, "keep_warm, warm_up: no warming solve is expected to run in the last this-many s before an "
-                         "announced apex (the simulator's clock wait before it, apex_lead, keeps its core), s",
-      0.0, 0.05),
     P("announced_apex", True, "expect the next apex when the simulator's StepOutcome says it comes "
                               "(next_apex_time), not one estimated apex period after the last: the poll window, "
                               "the warming solves and the diagnostics are placed around it"),

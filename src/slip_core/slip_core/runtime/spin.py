@@ -87,14 +87,12 @@ class WarmKeeping:
 
     Keeps the solver's code and data in cache for the real apex. ``every_poll`` (keep_warm): at every
     poll of the hot window; else (warm_up): once, as the window opens. Each solve gets ``budget`` s, and
-    none starts unless it is expected to end (``expected`` s, its p99 so far) ``guard`` s before the apex is
-    published (``until``, node clock): a real apex never waits behind a warming solve it could have been spared, and
-    with a guard the simulator's last stretch before the apex (its clock wait) does not share a core with one.
+    none starts unless it is expected to end (``expected`` s, its p99 so far) before the apex is published
+    (``until``, node clock): a real apex never waits behind a warming solve it could have been spared.
     """
 
     every_poll: bool = False
     budget: float = 0.002
-    guard: float = 0.0  # s before the apex by which a warming solve is expected to have ended
     until: float = math.inf  # node clock (s): when the next apex is published; no warming solve runs then
     expected: float = 0.002  # s: how long a warming solve tends to take (its p99 so far; the budget before any)
     _hot: bool = field(default=False, init=False)
@@ -110,7 +108,7 @@ class WarmKeeping:
         ``ready``: the controller can solve (configured for warming, active, an apex seen).
         """
         hot = timeout == 0.0
-        go = ready and hot and (self.every_poll or not self._hot) and now + self.expected <= self.until - self.guard
+        go = ready and hot and (self.every_poll or not self._hot) and now + self.expected <= self.until
         self._hot = hot
         return go
 

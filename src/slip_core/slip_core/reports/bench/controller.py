@@ -70,6 +70,7 @@ def bench_controller(repeat: int = 300, exact_repeat: int = 60, baseline_repeat:
                                                 / out["nlqr-exact"]["p50"])
     out["nlqr-exact_search_ab"] = exact_search_ab(models)
     out["nlqr-exact_rows_ab"] = exact_rows_ab(models)
+    out["nlqr-nn_search_ab"] = network_search_ab(models)
     out["targets_p99_ms"] = {"nlqr-p2": 0.3, "nlqr-gp": 3.0, "nlqr-nn": 3.0, "nlqr-exact": 20.0,
                              "deadbeat_law_read": 0.1}
     return out
@@ -129,6 +130,58 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
         out[f"cost_{k}_minus_local_first"] = {"max": float(gap.max()), "min": float(gap.min()),
                                               "default_worse_by_over_1e-9": int(np.sum(gap < -1e-9))}
     out["searches"] = ctls["local_first"].stats()
+    return out
+
+
+#: Bytes a cooled solve of network_search_ab touches first (float64 ones, added to): the L2 of this kind of machine
+#: (1 MB per core) many times over, and half its L3, as the other processes do between two apexes.
+COOLING_BYTES = 16 * 2**20
+
+
+def network_search_ab(models: str, steps: int = 5) -> dict:
+    """Return nlqr-nn's solve times (ms) along its own rollouts from the paper's conditions: the zoom search in one
+    compiled call (the default) against the same zoom search through numpy, alternated state by state, back to back
+    ("hot") and after touching COOLING_BYTES ("cooled": the caches as an apex finds them); with the cost each
+    numpy answer differs from the compiled one by (the activations' float32 rounding only)."""
+    import math
+
+    from ...control.factory import make_controller
+    from ...control.nlqr import SURROGATE_SEARCH
+    from ...physics.maps import step_batch
+    from ..evaluation import initial_conditions
+
+    ctls = {"compiled": make_controller("nlqr-nn", models, PAPER_2D), "numpy": make_controller("nlqr-nn", models,
+                                                                                             PAPER_2D)}
+    ctls["numpy"].search = SURROGATE_SEARCH
+    for c in ctls.values():
+        c.solve(np.array([2.5, 1.075]))
+    junk = np.zeros(COOLING_BYTES // 8)
+    times: dict[str, list[float]] = {f"{k}_{h}": [] for h in ("hot", "cooled") for k in ctls}
+    gaps = []
+    for n, ic in enumerate(initial_conditions()):
+        x = np.array(ic, dtype=float)
+        for _ in range(steps):
+            answers = {}
+            for k in rotated(list(ctls), n):
+                ctls[k].reset()
+                answers[k] = ctls[k].solve(x, math.inf)
+                times[f"{k}_hot"].append(answers[k].solve_time)
+                junk += 1.0
+                ctls[k].reset()
+                times[f"{k}_cooled"].append(ctls[k].solve(x, math.inf).solve_time)
+            a = answers["compiled"]
+            gaps.append(abs(answers["numpy"].predicted_cost - a.predicted_cost))
+            if a.fallback:
+                break
+            res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
+            if res.codes[0] != 0:
+                break
+            x = res.apex_2d[0]
+    out = {k: summary(np.array(v), 1e3, "ms") for k, v in times.items()}
+    for h in ("hot", "cooled"):
+        for q in ("p50", "p99"):
+            out[f"ratio_numpy_over_compiled_{h}_{q}"] = out[f"numpy_{h}"][q] / out[f"compiled_{h}"][q]
+    out["cost_difference_max"] = float(max(gaps))
     return out
 
 

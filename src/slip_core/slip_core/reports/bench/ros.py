@@ -58,31 +58,29 @@ BOOST_EVEN = {**BOOST, "boost_steps": "even"}
 ENGINE = {"plant.engine": "mujoco"}
 #: The real-time runs of the ros section.
 #: The first rows are nlqr-p2's A/Bs against the defaults: the spin (busy poll vs blocking), the answer path (inline vs
-#: worker), keep-warm (the default) against a cold solver and a single warm-up solve, warming solves kept out of the
-#: last 3 ms before an apex (the simulator's clock wait) and let run up to it, recording, the recorder's graph polling
-#: every 50 ms (default since session 24: backed off to 1 s), a session per node (default since session 24: one shared
-#: session, one scheduling group), the recorder woken by each message against one that takes them in batches mid-way
-#: between apexes (default since session 25; both rows explicit); the real-time scheduling of both nodes, each setting
-#: alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command hot from the earliest recent
-#: answer (default: never hot, blocking), its clock wait from 10 ms before an apex (default: 2 ms), alone and with both
-#: nodes under SCHED_FIFO, the recorder on the normal scheduler at nice 10 (default: SCHED_IDLE), and both (session 17's
-#: defaults). Then nlqr-nn expecting the apex one period after the last instead of when the simulator announces it; the
-#: 2D deadbeat with the recorder at nice 10; nlqr-exact's command window (never hot, the default, vs at the apex and at
-#: the earliest answer) and its search on two threads (the default) vs one, and answered in the apex callback (inline,
-#: the default since session 22) against a worker and watchdog; the 3D deadbeat answering in the apex callback (inline)
-#: against its worker and watchdog (the default for a controller whose solve is not ``bounded``), and both its nodes
-#: under SCHED_FIFO. The ``boost`` and ``no-boost`` pairs (nlqr-p2, the 3D deadbeat, nlqr-exact) run both nodes with the
-#: apex's critical sections at SCHED_FIFO (``boost_priority``) and without; ``boost-even`` boosts the even steps only, a
-#: same-run A/B against the odd ones (``boosted_against_control``). The last two step the MuJoCo plant in the simulator
-#: (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the learned one).
+#: worker), keep-warm (the default) against a cold solver and a single warm-up solve, recording, the recorder's graph
+#: polling every 50 ms (default since session 24: backed off to 1 s), a session per node (default since session 24: one
+#: shared session, one scheduling group), the recorder woken by each message against one that takes them in batches
+#: mid-way between apexes (default since session 25; both rows explicit); the real-time scheduling of both nodes, each
+#: setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command hot from the earliest
+#: recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex (default: 2 ms), alone and
+#: with both nodes under SCHED_FIFO, the recorder on the normal scheduler at nice 10 (default: SCHED_IDLE), and both
+#: (session 17's defaults). Then nlqr-nn expecting the apex one period after the last instead of when the simulator
+#: announces it; the 2D deadbeat with the recorder at nice 10; nlqr-exact's command window (never hot, the default, vs
+#: at the apex and at the earliest answer) and its search on two threads (the default) vs one, and answered in the apex
+#: callback (inline, the default since session 22) against a worker and watchdog; the 3D deadbeat answering in the apex
+#: callback (inline) against its worker and watchdog (the default for a controller whose solve is not ``bounded``), and
+#: both its nodes under SCHED_FIFO. The ``boost`` and ``no-boost`` pairs (nlqr-p2, the 3D deadbeat, nlqr-exact) run both
+#: nodes with the apex's critical sections at SCHED_FIFO (``boost_priority``) and without; ``boost-even`` boosts the
+#: even steps only, a same-run A/B against the odd ones (``boosted_against_control``). The last two step the MuJoCo
+#: plant in the simulator (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the
+#: learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
     RosRun("nlqr-p2/worker/record", "nlqr-p2", "2d", {"spin": "busy_poll", "answer": "worker"}),
     RosRun("nlqr-p2/warm-up-once/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False, "warm_up": True}),
     RosRun("nlqr-p2/cold/record", "nlqr-p2", "2d", {"spin": "busy_poll", "keep_warm": False}),
-    RosRun("nlqr-p2/warm-guard-3ms/record", "nlqr-p2", "2d", {"spin": "busy_poll", "warm_guard": 0.003}),
-    RosRun("nlqr-p2/warm-guard-0/record", "nlqr-p2", "2d", {"spin": "busy_poll", "warm_guard": 0.0}),
     RosRun("nlqr-p2/busy_poll/no-record", "nlqr-p2", "2d", {"spin": "busy_poll"}, record=False),
     RosRun("nlqr-p2/recorder-poll-50ms/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            recorder_params={"discovery_max_period": 0.05}),
