@@ -82,6 +82,17 @@ def rotated(keys: list[str], i: int) -> list[str]:
     return keys[k:] + keys[:k]
 
 
+def next_apex(x: np.ndarray, command) -> np.ndarray | None:
+    """Return the apex (vx m/s, z m) the exact map reaches from x under the command; None after a fallback or a fall
+    (a rollout of the controller's own answers ends there)."""
+    from ...physics.maps import step_batch
+
+    if command.fallback:
+        return None
+    res = step_batch(x[None, :], np.array([command.control()]), PAPER_2D)
+    return res.apex_2d[0] if res.codes[0] == 0 else None
+
+
 def exact_search_ab(models: str, steps: int = 5) -> dict:
     """Return nlqr-exact's solve times (ms) along its own rollouts from the paper's conditions, as the node sees
     apexes: the local-first search refined by parabolic stencils (the default) against the same refined by Brent
@@ -92,7 +103,6 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
 
     from ...control.factory import make_controller
     from ...control.nlqr import EXACT_GLOBAL_SEARCH, EXACT_SEARCH
-    from ...physics.maps import step_batch
     from ..evaluation import initial_conditions
 
     searches = {"local_first": EXACT_SEARCH, "local_first_brent": dataclasses.replace(EXACT_SEARCH, refine="brent"),
@@ -116,12 +126,9 @@ def exact_search_ab(models: str, steps: int = 5) -> dict:
             a = answers["local_first"]
             for k in gaps:
                 gaps[k].append(answers[k].predicted_cost - a.predicted_cost)
-            if a.fallback:
+            x = next_apex(x, a)
+            if x is None:
                 break
-            res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
-            if res.codes[0] != 0:
-                break
-            x = res.apex_2d[0]
     out = {k: summary(np.array(v), 1e3, "ms") for k, v in times.items()}
     for k in gaps:
         out[f"ratio_{k}_over_local_first_p50"] = out[k]["p50"] / out["local_first"]["p50"]
@@ -147,7 +154,6 @@ def network_search_ab(models: str, steps: int = 5) -> dict:
 
     from ...control.factory import make_controller
     from ...control.nlqr import SURROGATE_SEARCH
-    from ...physics.maps import step_batch
     from ..evaluation import initial_conditions
 
     ctls = {"compiled": make_controller("nlqr-nn", models, PAPER_2D), "numpy": make_controller("nlqr-nn", models,
@@ -171,12 +177,9 @@ def network_search_ab(models: str, steps: int = 5) -> dict:
                 times[f"{k}_cooled"].append(ctls[k].solve(x, math.inf).solve_time)
             a = answers["compiled"]
             gaps.append(abs(answers["numpy"].predicted_cost - a.predicted_cost))
-            if a.fallback:
+            x = next_apex(x, a)
+            if x is None:
                 break
-            res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
-            if res.codes[0] != 0:
-                break
-            x = res.apex_2d[0]
     out = {k: summary(np.array(v), 1e3, "ms") for k, v in times.items()}
     for h in ("hot", "cooled"):
         for q in ("p50", "p99"):
