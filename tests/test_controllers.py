@@ -529,6 +529,19 @@ def test_the_quartic_search_hands_a_model_that_is_not_quadratic_to_the_zoom_sear
     assert (out.stages, out.planned) == (3, 3) and math.isfinite(out.cost)
 
 
+def _along_a_pushed_trajectory(answer, seed: int, steps: int = 60) -> None:
+    """Call ``answer(x)`` at each apex of the exact map from (2.5, 1.075), pushed in (vx, z) every fifth step, and
+    step with the command it returns (each one must step without a fall)."""
+    rng = np.random.default_rng(seed)
+    x = np.array([2.5, 1.075])
+    for i in range(steps):
+        if i % 5 == 4:
+            x = x + rng.normal(0.0, (0.05, 0.005))
+        res = step_batch(x[None, :], np.array([answer(x).control()]), PAPER_2D)
+        assert res.codes[0] == 0
+        x = res.apex_2d[0]
+
+
 def test_nlqr_p2_solves_its_quartic_exactly_never_worse_than_the_zoom_grid(models_dir):
     """The real p2 surrogate passes the check at every apex here, and its answer costs no more (on the same model)
     than the zoom search's best candidate, along a pushed trajectory of the exact map."""
@@ -538,18 +551,15 @@ def test_nlqr_p2_solves_its_quartic_exactly_never_worse_than_the_zoom_grid(model
     zoom = make_controller("nlqr-p2", models_dir, PAPER_2D)
     assert isinstance(quartic.search, QuarticSearch)
     zoom.search = SURROGATE_SEARCH
-    rng = np.random.default_rng(3)
-    x = np.array([2.5, 1.075])
-    for i in range(60):
-        if i % 5 == 4:
-            x = x + rng.normal(0.0, (0.05, 0.005))
+
+    def answer(x):
         a, b = quartic.solve(x), zoom.solve(x)
         assert not a.fallback and not b.fallback
         assert a.predicted_cost <= b.predicted_cost + 1e-12
         assert a.reason == "" and a.solve_time > 0
-        res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
-        assert res.codes[0] == 0
-        x = res.apex_2d[0]
+        return a
+
+    _along_a_pushed_trajectory(answer, seed=3)
 
 
 def test_nlqr_nn_runs_the_zoom_search_in_one_compiled_call_with_the_zoom_searchs_answers(models_dir):
@@ -569,11 +579,8 @@ def test_nlqr_nn_runs_the_zoom_search_in_one_compiled_call_with_the_zoom_searchs
     calls = []
     predict = compiled._predict
     compiled._predict = lambda s, u: (calls.append(len(u)), predict(s, u))[1]
-    rng = np.random.default_rng(5)
-    x = np.array([2.5, 1.075])
-    for i in range(60):
-        if i % 5 == 4:
-            x = x + rng.normal(0.0, (0.05, 0.005))
+
+    def answer(x):
         a, b = compiled.solve(x), zoom.solve(x)
         assert not a.fallback and not b.fallback and a.reason == "" and a.solve_time > 0
         e = np.abs(np.asarray(b.predicted_state) - reg.x0)
@@ -581,9 +588,9 @@ def test_nlqr_nn_runs_the_zoom_search_in_one_compiled_call_with_the_zoom_searchs
         assert abs(a.predicted_cost - b.predicted_cost) <= tol
         u = np.array([[a.touchdown_angle]])
         assert np.all(np.abs(np.asarray(a.predicted_state) - model.predict_controls(x, u)[0]) <= delta)
-        res = step_batch(x[None, :], np.array([a.control()]), PAPER_2D)
-        assert res.codes[0] == 0
-        x = res.apex_2d[0]
+        return a
+
+    _along_a_pushed_trajectory(answer, seed=5)
     assert calls == []
 
 

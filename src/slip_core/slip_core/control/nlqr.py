@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -574,8 +574,7 @@ def _network_zoom(state, w1, b1, w2, b2, x_mean, x_scale, y_mean, y_scale, x0, q
         stages += 1
         if not math.isfinite(best_j):
             break  # nothing feasible: zooming cannot help
-        cell = (hi - lo) / (n - 1)
-        lo, hi = max(box_lo, best_u - cell), min(box_hi, best_u + cell)
+        lo, hi = max(box_lo, best_u - step), min(box_hi, best_u + step)  # one cell either side
     return best_u, best_x, best_j, stages
 
 
@@ -593,6 +592,11 @@ class NetworkSearch:
 
     zoom: ZoomSearch
     layers: NetworkLayers
+    stages: np.ndarray = field(init=False, repr=False, compare=False)  # points per stage, as the kernel takes them
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "stages", np.array([int(np.asarray(p).ravel()[0]) for p in self.zoom.points],
+                                                    dtype=np.int64))
 
     @property
     def points(self) -> tuple[int | tuple[int, ...], ...]:
@@ -604,21 +608,17 @@ class NetworkSearch:
         """Return the zoom search's SearchResult over the box (default reg.bounds), computed in one compiled call."""
         box = reg.bounds if bounds is None else bounds
         state = getattr(evaluate, "state", None)
-        if box.shape[0] != 1 or state is None or reg.u0.size != 1:
+        if box.shape[0] != 1 or state is None:
             return self.zoom.run(evaluate, reg, t0, budget, warm, box)
         lo, hi = float(box[0, 0]), float(box[0, 1])
         w = float(warm[0]) if warm is not None and lo <= warm[0] <= hi else math.nan
         n = self.layers
         u, x, j, stages = _network_zoom(np.asarray(state, dtype=float), n.w1, n.b1, n.w2, n.b2, n.x_mean, n.x_scale,
                                         n.y_mean, n.y_scale, reg.x0, reg.state_weights, float(reg.control_weights[0]),
-                                        float(reg.u0[0]), lo, hi, self._stages, w)
+                                        float(reg.u0[0]), lo, hi, self.stages, w)
         if not math.isfinite(j):
             return SearchResult(None, None, math.inf, stages, len(self.points))
         return SearchResult(np.array([u]), x, float(j), stages, len(self.points))
-
-    @property
-    def _stages(self) -> np.ndarray:
-        return np.array([int(np.asarray(p).ravel()[0]) for p in self.zoom.points], dtype=np.int64)
 
 
 class NLQR(Controller):
