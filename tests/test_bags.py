@@ -5,6 +5,7 @@ import os
 import shutil
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -101,16 +102,42 @@ def test_kill_9_recorder_keeps_everything_but_the_last_flush(tmp_path):
     assert os.path.isfile(os.path.join(p["bag"], "metadata.yaml"))  # refreshed at every flush
 
 
+def _chunks(mcap_file: Path) -> list[tuple[int, int, Counter]]:
+    """Return (first byte, end byte, messages per topic) of each chunk, from the file's own chunk and message index."""
+    import io
+
+    from mcap.reader import StreamReader, make_reader
+    from mcap.records import MessageIndex
+
+    data = mcap_file.read_bytes()
+    with open(mcap_file, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    rows = []
+    for ci in sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset):
+        counts = Counter()
+        for channel, at in ci.message_index_offsets.items():
+            index = next(r for r in StreamReader(io.BytesIO(data[at:]), skip_magic=True).records
+                         if isinstance(r, MessageIndex))
+            counts[summary.channels[channel].topic] += len(index.records)
+        rows.append((ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, counts))
+    return rows
+
+
 def test_truncated_bag_is_read_up_to_the_last_chunk(bag, tmp_path):
-    d = tmp_path / "cut"
-    shutil.copytree(bag, d)
-    f = d / (os.path.basename(bag) + "_0.mcap")
-    data = f.read_bytes()
-    f.write_bytes(data[: int(len(data) * 0.6)])
-    c = read_bag(str(d))
-    assert c.truncated and any("ends early" in p for p in c.problems)
-    rep = analyze(c)
-    assert 0 < rep["steps"] <= 12
+    f = Path(bag) / (os.path.basename(bag) + "_0.mcap")
+    chunks = _chunks(f)
+    # the recorder batches, so which chunk the steps land in varies by run: cut where they are
+    k = max(i for i, (_, _, n) in enumerate(chunks) if n["/slip/step_outcome"])
+    start, end, _ = chunks[k]
+    for cut, whole in (((start + end) // 2, chunks[:k]), (end, chunks[: k + 1])):  # inside chunk k; just after it
+        d = tmp_path / f"cut{cut}"
+        shutil.copytree(bag, d)
+        (d / f.name).write_bytes(f.read_bytes()[:cut])
+        c = read_bag(str(d))
+        assert c.truncated and any("ends early" in p for p in c.problems)
+        assert {t: len(m) for t, m in c.messages.items()} == +sum((n for _, _, n in whole), Counter())
+        assert analyze(c)["steps"] == sum(n["/slip/step_outcome"] for _, _, n in whole)
+    assert analyze(c)["steps"] > 0
     r = subprocess.run([sys.executable, "-m", "slip_core", "bag", "analyze", str(d)], capture_output=True,
                        text=True)
     assert r.returncode == 0 and "ends early" in r.stdout
