@@ -675,6 +675,57 @@ def test_real_time_settings_reach_every_thread_or_are_refused_in_one_line():
         assert e.value.strerror.startswith(why) and "\n" not in e.value.strerror
 
 
+def test_main_thread_cpu_pins_the_calling_thread_alone_and_a_thread_it_starts_takes_the_node_cpus_back():
+    """Real OS calls on a thread of this process: the pin reaches the caller only, and a worker it starts (which
+    inherits the pin) takes back every CPU the process's threads have between them."""
+    import threading
+
+    from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime, take_node_cpus
+
+    every = os.sched_getaffinity(0)
+    if len(every) < 2:
+        pytest.skip("one CPU: a pin to it changes nothing")
+    seen: dict[str, object] = {}
+
+    def main_thread() -> None:
+        seen["done"] = apply_realtime(RealtimeSettings(main_cpu=min(every)))
+        seen["main"] = os.sched_getaffinity(0)
+
+        def worker() -> None:
+            seen["inherited"] = os.sched_getaffinity(0)
+            seen["taken"] = take_node_cpus()
+            seen["worker"] = os.sched_getaffinity(0)
+
+        w = threading.Thread(target=worker)
+        w.start()
+        w.join()
+
+    t = threading.Thread(target=main_thread)
+    t.start()
+    t.join()
+    assert seen["done"] == [f"main thread on CPU {min(every)}"] and seen["main"] == {min(every)}
+    assert os.sched_getaffinity(0) == every  # the test's own thread is as it was
+    assert seen["inherited"] == {min(every)} and seen["taken"] == seen["worker"] == every
+    with pytest.raises(RealtimeRefused) as e:  # a CPU outside the node's own affinity
+        apply_realtime(RealtimeSettings(cpus="1", main_cpu=0))
+    assert e.value.strerror == "main_thread_cpu=0: not one of the node's CPUs [1]"
+
+
+def test_the_node_cpus_a_worker_takes_skip_a_thread_that_has_ended():
+    from slip_core.runtime.realtime import OsCalls, take_node_cpus
+
+    set_to = []
+
+    def affinity(tid: int) -> set[int]:
+        if tid == 12:
+            raise ProcessLookupError(tid)
+        return {0} if tid == 11 else {1, 2}
+
+    calls = OsCalls(threads=lambda: [11, 12, 13], get_affinity=affinity, this_thread=lambda: 14,
+                    set_affinity=lambda t, c: set_to.append((t, c)))
+    assert take_node_cpus(calls) == {0, 1, 2} and set_to == [(14, {0, 1, 2})]
+
+
 def test_the_recorder_can_run_every_thread_under_sched_idle_even_one_that_has_ended():
     from slip_core.runtime.realtime import OsCalls, run_in_background
 

@@ -167,6 +167,8 @@ SIM_PARAMETERS = (
       0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
+    P("main_thread_cpu", -1, "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
+                             "threads and the node's workers keep the node's CPUs (-1 = not pinned)", -1, 1023),
     P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the main thread over the apex's critical "
                                         "section only: from the guard before an apex (apex_lead + 3 ms) to its "
                                         "publish, 1-98 (0 = off; where the OS refuses it, one warning and the "
@@ -250,6 +252,8 @@ CONTROLLER_PARAMETERS = (
       0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
+    P("main_thread_cpu", -1, "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
+                             "threads and the node's workers keep the node's CPUs (-1 = not pinned)", -1, 1023),
     P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the thread that answers an apex, over its "
                                         "solve and command only, 1-98 (0 = off; where the OS refuses it, one "
                                         "warning and the normal scheduler)", 0, 98),

@@ -1,8 +1,10 @@
 """Real-time scheduling of a node process, the way ros2_control and realtime_tools set it up.
 
-Three settings, each off by default: a SCHED_FIFO priority for every thread of the process (those
-started later inherit it), memory locking (``mlockall``: no page fault on the control path) and a CPU
-affinity. ``apply_realtime`` applies them at start-up and raises :class:`RealtimeRefused` with one
+Four settings, each off by default: a SCHED_FIFO priority for every thread of the process (those
+started later inherit it), memory locking (``mlockall``: no page fault on the control path), a CPU
+affinity, and a CPU for the main thread alone (``main_thread_cpu``: the thread that runs the node's
+callbacks; DDS's threads keep the node's CPUs, and a thread the node starts later takes them back with
+:func:`take_node_cpus`). ``apply_realtime`` applies them at start-up and raises :class:`RealtimeRefused` with one
 line where the OS does not allow one (no CAP_SYS_NICE and no rtprio limit, an affinity outside the
 machine, a memlock limit too low). The OS calls are passed in, so the refusals are tested without
 changing the test process.
@@ -60,6 +62,8 @@ class OsCalls:
     available_cpus: Callable[[], set[int]] = lambda: set(range(os.cpu_count() or 1))
     lock_memory: Callable[[], None] = lambda: _mlockall(MCL_CURRENT | MCL_FUTURE)
     set_idle: Callable[[int], None] = lambda tid: os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+    this_thread: Callable[[], int] = threading.get_native_id
+    get_affinity: Callable[[int], set[int]] = os.sched_getaffinity
 
 
 def _each_thread(call: Callable[[int], None], tid: int) -> None:
@@ -77,12 +81,14 @@ class RealtimeSettings:
     priority: int = 0  # SCHED_FIFO priority 1..99 for every thread (nodes: 1..98; 99 is the freeze probe's); 0 = normal
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE)
     cpus: str = ""  # CPU affinity, '0' or '0,1' or '0-1'; '' = any CPU
+    main_cpu: int = -1  # the calling (main) thread alone on this CPU, the others as they are; -1 = not pinned
     calls: OsCalls = field(default_factory=OsCalls, compare=False, repr=False)
 
     @classmethod
     def from_parameters(cls, get: Callable[[str], object]) -> RealtimeSettings:
-        """Return the settings a node's sched_priority, lock_memory and cpu_affinity parameters give."""
-        return cls(int(get("sched_priority")), bool(get("lock_memory")), str(get("cpu_affinity")))
+        """Return the settings a node's sched_priority, lock_memory, cpu_affinity and main_thread_cpu give."""
+        return cls(int(get("sched_priority")), bool(get("lock_memory")), str(get("cpu_affinity")),
+                   int(get("main_thread_cpu")))
 
 
 def apply_realtime(s: RealtimeSettings) -> list[str]:
@@ -97,6 +103,13 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
         for tid in s.calls.threads():
             _each_thread(lambda t: s.calls.set_affinity(t, cpus), tid)
         done.append(f"CPUs {sorted(cpus)}")
+    if s.main_cpu >= 0:
+        allowed = parse_cpus(s.cpus) if s.cpus else s.calls.available_cpus()
+        if s.main_cpu not in allowed:
+            raise RealtimeRefused(errno.EINVAL, f"main_thread_cpu={s.main_cpu}: not one of the node's CPUs "
+                                                f"{sorted(allowed)}")
+        s.calls.set_affinity(s.calls.this_thread(), {s.main_cpu})
+        done.append(f"main thread on CPU {s.main_cpu}")
     if s.lock_memory:
         try:
             s.calls.lock_memory()
@@ -114,6 +127,25 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
                                   "CAP_SYS_NICE or an rtprio limit: ulimit -r, or /etc/security/limits.conf)") from None
         done.append(f"SCHED_FIFO {s.priority}")
     return done
+
+
+def take_node_cpus(calls: OsCalls | None = None) -> set[int]:
+    """Give the calling thread every CPU the process's threads have between them; return that set.
+
+    A thread inherits its starter's affinity, so one that a main thread pinned by ``main_thread_cpu`` starts
+    would share that one CPU with it: the node's workers call this first, to run where DDS's threads may.
+    Without a pin it changes nothing.
+    """
+    calls = calls or OsCalls()
+    cpus: set[int] = set()
+    for tid in calls.threads():
+        try:
+            cpus |= calls.get_affinity(tid)
+        except ProcessLookupError:
+            pass  # the thread ended since it was listed
+    if cpus:
+        calls.set_affinity(calls.this_thread(), cpus)
+    return cpus
 
 
 def run_in_background(calls: OsCalls | None = None) -> str:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from ..control.command import Command, Controller
 from ..control.exploration import Exploration
 from .monitoring import DeadlineMonitor, Rolling, Thresholds
+from .realtime import take_node_cpus
 
 #: An apex delivery delay outside [0, this) s cannot be one (a clock across machines is off): ignored.
 MAX_DELIVERY_DELAY = 1.0
@@ -92,7 +93,7 @@ class WorkerThread:
     """Runs solves on one background thread: ``submit(solve, done)`` calls ``done(command, error)`` there."""
 
     def __init__(self) -> None:
-        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solve")
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="solve", initializer=take_node_cpus)
 
     def __call__(self, solve: Callable[[], Command], done) -> None:
         """Start solve() on the worker; done(result, None) or done(None, error) follows on the worker."""

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from ..control.command import Controller
 from ..control.factory import warm_up
+from .realtime import take_node_cpus
 
 
 @dataclass
@@ -64,7 +65,11 @@ class ControllerSwitch:
                     self._ready = out
 
         if background:
-            threading.Thread(target=work, name=f"build-{name}", daemon=True).start()
+            def build_in_background() -> None:
+                take_node_cpus()  # not the one CPU a pinned main thread (its starter) has
+                work()
+
+            threading.Thread(target=build_in_background, name=f"build-{name}", daemon=True).start()
         else:
             work()
 

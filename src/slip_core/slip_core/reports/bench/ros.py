@@ -62,7 +62,8 @@ ENGINE = {"plant.engine": "mujoco"}
 #: polling every 50 ms (default since session 24: backed off to 1 s), a session per node (default since session 24: one
 #: shared session, one scheduling group), the recorder woken by each message against one that takes them in batches
 #: mid-way between apexes (default since session 25; both rows explicit); the real-time scheduling of both nodes, each
-#: setting alone (SCHED_FIFO, mlockall, one CPU per node); the simulator's wait for the command hot from the earliest
+#: setting alone (SCHED_FIFO, mlockall, one CPU per node), and the two main threads alone on a CPU each (DDS's threads
+#: free); the simulator's wait for the command hot from the earliest
 #: recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex (default: 2 ms), alone and
 #: with both nodes under SCHED_FIFO, the recorder on the normal scheduler at nice 10 (default: SCHED_IDLE), and both
 #: (session 17's defaults). Then nlqr-nn expecting the apex one period after the last instead of when the simulator
@@ -95,6 +96,8 @@ ROS_RUNS = (
            sim_params={"lock_memory": True}),
     RosRun("nlqr-p2/affinity/record", "nlqr-p2", "2d", {"spin": "busy_poll", "cpu_affinity": "1"},
            sim_params={"cpu_affinity": "0"}),
+    RosRun("nlqr-p2/main-threads-apart/record", "nlqr-p2", "2d", {"spin": "busy_poll", "main_thread_cpu": 1},
+           sim_params={"main_thread_cpu": 0}),
     RosRun("nlqr-p2/sim-window-earliest/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}),
     RosRun("nlqr-p2/recorder-nice/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
