@@ -70,7 +70,8 @@ ENGINE = {"plant.engine": "mujoco"}
 #: announces it; the 2D deadbeat with the recorder at nice 10; nlqr-exact's command window (never hot, the default, vs
 #: at the apex and at the earliest answer) and its search on two threads (the default) vs one, and answered in the apex
 #: callback (inline, the default since session 22) against a worker and watchdog; the 3D deadbeat answering in the apex
-#: callback (inline) against its worker and watchdog (the default for a controller whose solve is not ``bounded``), and
+#: callback (inline) against its worker and watchdog (the default for a controller whose solve is not ``bounded``), its
+#: two main threads on a CPU each, and
 #: both its nodes under SCHED_FIFO. The ``boost`` and ``no-boost`` pairs (nlqr-p2, the 3D deadbeat, nlqr-exact) run both
 #: nodes with the apex's critical sections at SCHED_FIFO (``boost_priority``) and without; ``boost-even`` boosts the
 #: even steps only, a same-run A/B against the odd ones (``boosted_against_control``). The last two step the MuJoCo
@@ -128,6 +129,8 @@ ROS_RUNS = (
     RosRun("nlqr-exact/worker/record", "nlqr-exact", "2d", {"spin": "busy_poll", "answer": "worker"}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
     RosRun("deadbeat-3d/inline/record", "deadbeat", "3d", {"spin": "busy_poll", "answer": "inline"}),
+    RosRun("deadbeat-3d/main-threads-apart/record", "deadbeat", "3d", {"spin": "busy_poll", "main_thread_cpu": 1},
+           sim_params={"main_thread_cpu": 0}),
     RosRun("deadbeat-3d/no-boost/record", "deadbeat", "3d", {"spin": "busy_poll", **NO_BOOST}, sim_params=NO_BOOST),
     RosRun("deadbeat-3d/boost/record", "deadbeat", "3d", {"spin": "busy_poll", **BOOST}, sim_params=BOOST),
     RosRun("deadbeat-3d/boost-even/record", "deadbeat", "3d", {"spin": "busy_poll", **BOOST_EVEN},
