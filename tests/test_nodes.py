@@ -216,28 +216,32 @@ def test_the_controller_runs_under_sched_fifo_on_its_cpu_or_refuses_an_affinity_
         log.close()
 
 
-@pytest.mark.parametrize("package, exe_name", [("slip_controller_node", "slip_controller"),
-                                               ("slip_sim_node", "slip_sim")])
-def test_main_thread_cpu_pins_the_main_thread_alone(tmp_path, package, exe_name):
-    """The thread that runs the callbacks is on the CPU asked for; every other thread (DDS's) keeps them all."""
+@pytest.mark.parametrize("package, exe_name, main_thread_cpu", [
+    ("slip_controller_node", "slip_controller", "1"), ("slip_sim_node", "slip_sim", "1"),
+    ("slip_controller_node", "slip_controller", None), ("slip_sim_node", "slip_sim", None)])
+def test_main_thread_cpu_pins_the_main_thread_alone(tmp_path, package, exe_name, main_thread_cpu):
+    """The thread that runs the callbacks is on the CPU asked for (by default, 'auto': the simulator's on the
+    lowest CPU, the controller's on the highest); every other thread (DDS's) keeps them all."""
     import signal
     import time
 
     every = os.sched_getaffinity(0)
     if len(every) < 2:
         pytest.skip("one CPU: a pin to it changes nothing")
+    cpu = int(main_thread_cpu) if main_thread_cpu else (min(every) if exe_name == "slip_sim" else max(every))
     exe = os.path.join(WS, "install", package, "lib", package, exe_name)
     log = open(tmp_path / "node.log", "w")
     args = ["-p", f"models_dir:={MODELS}"] if exe_name == "slip_controller" else ["-p", "steps:=100000"]
-    p = subprocess.Popen([exe, "--ros-args", "-p", "main_thread_cpu:=1", *args], stdout=log,
-                         stderr=subprocess.STDOUT, start_new_session=True)
+    if main_thread_cpu:
+        args += ["-p", f"main_thread_cpu:={main_thread_cpu}"]
+    p = subprocess.Popen([exe, "--ros-args", *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         end = time.monotonic() + 120
-        while "real-time: main thread on CPU 1" not in (tmp_path / "node.log").read_text():
+        while f"real-time: main thread on CPU {cpu}" not in (tmp_path / "node.log").read_text():
             assert p.poll() is None and time.monotonic() < end, (tmp_path / "node.log").read_text()
             time.sleep(0.2)
         others = [int(t) for t in os.listdir(f"/proc/{p.pid}/task") if int(t) != p.pid]
-        assert os.sched_getaffinity(p.pid) == {1}  # the main thread's id is the process's
+        assert os.sched_getaffinity(p.pid) == {cpu}  # the main thread's id is the process's
         assert others and all(os.sched_getaffinity(t) == every for t in others)
     finally:
         os.killpg(p.pid, signal.SIGINT)

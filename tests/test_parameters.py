@@ -224,3 +224,14 @@ def test_slip_demo_takes_a_number_for_a_text_parameter_as_ros2_run_does():
     bad = subprocess.run([sys.executable, "-m", "slip_core", "demo", "--check", "--controller-param",
                           "cpu_affinity=x9"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "cpu_affinity" in bad.stderr, bad.stderr
+
+
+@pytest.mark.parametrize("value, ok", [("1", True), ("any", True), ("auto", True), ("x1", False), ("-1", False)])
+def test_main_thread_cpu_takes_auto_any_or_a_cpu_and_names_anything_else_in_one_line(value, ok):
+    r = subprocess.run([sys.executable, "-m", "slip_core", "demo", "--check", "--sim-param",
+                        f"main_thread_cpu={value}"], capture_output=True, text=True, timeout=120)
+    if ok:
+        assert r.returncode == 0, r.stderr
+    else:
+        assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+        assert f"main_thread_cpu {value!r}: expected 'auto', 'any' or a CPU number" in r.stderr, r.stderr

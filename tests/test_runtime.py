@@ -680,7 +680,7 @@ def test_main_thread_cpu_pins_the_calling_thread_alone_and_a_thread_it_starts_ta
     inherits the pin) takes back every CPU the process's threads have between them."""
     import threading
 
-    from slip_core.runtime.realtime import RealtimeRefused, RealtimeSettings, apply_realtime, take_node_cpus
+    from slip_core.runtime.realtime import OsCalls, RealtimeRefused, RealtimeSettings, apply_realtime, take_node_cpus
 
     every = os.sched_getaffinity(0)
     if len(every) < 2:
@@ -688,7 +688,7 @@ def test_main_thread_cpu_pins_the_calling_thread_alone_and_a_thread_it_starts_ta
     seen: dict[str, object] = {}
 
     def main_thread() -> None:
-        seen["done"] = apply_realtime(RealtimeSettings(main_cpu=min(every)))
+        seen["done"] = apply_realtime(RealtimeSettings(main_thread=str(min(every))))
         seen["main"] = os.sched_getaffinity(0)
 
         def worker() -> None:
@@ -706,9 +706,34 @@ def test_main_thread_cpu_pins_the_calling_thread_alone_and_a_thread_it_starts_ta
     assert seen["done"] == [f"main thread on CPU {min(every)}"] and seen["main"] == {min(every)}
     assert os.sched_getaffinity(0) == every  # the test's own thread is as it was
     assert seen["inherited"] == {min(every)} and seen["taken"] == seen["worker"] == every
-    with pytest.raises(RealtimeRefused) as e:  # a CPU outside the node's own affinity
-        apply_realtime(RealtimeSettings(cpus="1", main_cpu=0))
-    assert e.value.strerror == "main_thread_cpu=0: not one of the node's CPUs [1]"
+    touched = []  # a CPU outside the node's own affinity: refused before anything is applied
+    calls = OsCalls(threads=lambda: [7], available_cpus=lambda: {0, 1}, set_affinity=lambda t, c: touched.append(t))
+    with pytest.raises(RealtimeRefused) as e:
+        apply_realtime(RealtimeSettings(cpus="1", main_thread="0", calls=calls))
+    assert e.value.strerror == "main_thread_cpu='0': CPU 0 is not one of the node's CPUs [1]" and touched == []
+
+
+def test_main_thread_cpu_auto_puts_the_two_main_threads_apart_and_pins_nothing_on_one_cpu():
+    from slip_core.runtime.realtime import OsCalls, RealtimeRefused, RealtimeSettings, apply_realtime, main_thread_cpu
+
+    assert (main_thread_cpu("auto", "sim", {0, 1, 2, 3}), main_thread_cpu("auto", "controller", {0, 1, 2, 3})) == (0, 3)
+    assert main_thread_cpu("auto", "sim", {2, 5}) == 2 and main_thread_cpu("auto", "controller", {2, 5}) == 5
+    assert main_thread_cpu("auto", "sim", {1}) == main_thread_cpu("auto", "controller", {1}) == -1  # one CPU
+    assert main_thread_cpu("any", "sim", {0, 1}) == -1 and main_thread_cpu("3", "controller", {0, 1}) == 3
+    with pytest.raises(ValueError, match="main_thread_cpu 'x1': expected 'auto', 'any' or a CPU number"):
+        main_thread_cpu("x1", "sim", {0, 1})
+    pinned = []
+    calls = OsCalls(threads=lambda: [7, 8], this_thread=lambda: 7, process_cpus=lambda: {0, 1},
+                    set_affinity=lambda t, c: pinned.append((t, c)), available_cpus=lambda: {0, 1})
+    for role, cpu in (("sim", 0), ("controller", 1)):  # the default, on a node of two CPUs
+        pinned.clear()
+        assert apply_realtime(RealtimeSettings(main_thread="auto", role=role, calls=calls)) == [
+            f"main thread on CPU {cpu}"] and pinned == [(7, {cpu})]
+    pinned.clear()  # with cpu_affinity naming one CPU, auto pins nothing more
+    assert apply_realtime(RealtimeSettings(cpus="1", main_thread="auto", calls=calls)) == ["CPUs [1]"]
+    assert pinned == [(7, {1}), (8, {1})]
+    with pytest.raises(RealtimeRefused, match="main_thread_cpu 'one': expected"):
+        apply_realtime(RealtimeSettings(main_thread="one", calls=calls))
 
 
 def test_the_node_cpus_a_worker_takes_skip_a_thread_that_has_ended():

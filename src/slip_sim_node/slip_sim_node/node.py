@@ -403,7 +403,7 @@ def main(args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 130
     try:  # every thread exists now (DDS's too): the real-time settings reach them all
-        rt = apply_realtime(RealtimeSettings.from_parameters(node.live.current.value))
+        rt = apply_realtime(RealtimeSettings.from_parameters(node.live.current.value, "sim"))
     except RealtimeRefused as e:
         node.get_logger().error(f"refusing to start: {e.strerror}")
         node.destroy_node()

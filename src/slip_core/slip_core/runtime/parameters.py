@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from ..artifacts.files import default_models_dir
 from ..control.factory import CONTROLLER_NAMES, CONTROLLER_NAMES_3D
 from .apex_clock import APEX_LEAD
-from .realtime import BOOST_PRIORITY, BOOST_STEPS, parse_cpus
+from .realtime import BOOST_PRIORITY, BOOST_STEPS, MAIN_THREAD_AUTO, main_thread_cpu, parse_cpus
 from .sim_loop import COMMAND_WINDOWS
 from .simulation import FALLBACKS, ON_FALL
 from .spin import SPIN_MODES
@@ -167,8 +167,10 @@ SIM_PARAMETERS = (
       0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
-    P("main_thread_cpu", -1, "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
-                             "threads and the node's workers keep the node's CPUs (-1 = not pinned)", -1, 1023),
+    P("main_thread_cpu", "auto", "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
+                                 "threads and the node's workers keep the node's CPUs: 'auto' (on two CPUs or more, "
+                                 "the simulator's on the lowest, the controller's on the highest), 'any' (not "
+                                 "pinned) or a CPU number"),
     P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the main thread over the apex's critical "
                                         "section only: from the guard before an apex (apex_lead + 3 ms) to its "
                                         "publish, 1-98 (0 = off; where the OS refuses it, one warning and the "
@@ -252,8 +254,10 @@ CONTROLLER_PARAMETERS = (
       0, 98),
     P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
     P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
-    P("main_thread_cpu", -1, "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
-                             "threads and the node's workers keep the node's CPUs (-1 = not pinned)", -1, 1023),
+    P("main_thread_cpu", "auto", "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
+                                 "threads and the node's workers keep the node's CPUs: 'auto' (on two CPUs or more, "
+                                 "the simulator's on the lowest, the controller's on the highest), 'any' (not "
+                                 "pinned) or a CPU number"),
     P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the thread that answers an apex, over its "
                                         "solve and command only, 1-98 (0 = off; where the OS refuses it, one "
                                         "warning and the normal scheduler)", 0, 98),
@@ -286,8 +290,18 @@ def check_cpu_affinity(values: dict) -> str:
     return ""
 
 
+def check_main_thread_cpu(values: dict) -> str:
+    """Return why main_thread_cpu is not 'auto', 'any' or a CPU number ('' when it is)."""
+    try:
+        main_thread_cpu(str(values.get("main_thread_cpu", MAIN_THREAD_AUTO)), "sim", {0, 1})
+    except ValueError as e:
+        return str(e)
+    return ""
+
+
 #: Rules beyond one entry's type, range and choices (each: values -> reason or '').
-CROSS_CHECKS = {"slip_controller": (check_controller_for_model, check_cpu_affinity), "slip_sim": (check_cpu_affinity,)}
+CROSS_CHECKS = {"slip_controller": (check_controller_for_model, check_cpu_affinity, check_main_thread_cpu),
+                "slip_sim": (check_cpu_affinity, check_main_thread_cpu)}
 
 
 class StartupRefused(ValueError):

@@ -1,15 +1,16 @@
 """Real-time scheduling of a node process, the way ros2_control and realtime_tools set it up.
 
-Four settings, each off by default: a SCHED_FIFO priority for every thread of the process (those
-started later inherit it), memory locking (``mlockall``: no page fault on the control path), a CPU
-affinity, and a CPU for the main thread alone (``main_thread_cpu``: the thread that runs the node's
-callbacks; DDS's threads keep the node's CPUs, and a thread the node starts later takes them back with
-:func:`take_node_cpus`). ``apply_realtime`` applies them at start-up and raises :class:`RealtimeRefused` with one
-line where the OS does not allow one (no CAP_SYS_NICE and no rtprio limit, an affinity outside the
-machine, a memlock limit too low). The OS calls are passed in, so the refusals are tested without
-changing the test process.
+Four settings: a SCHED_FIFO priority for every thread of the process (those started later inherit it),
+memory locking (``mlockall``: no page fault on the control path), a CPU affinity, each off by default, and
+a CPU for the main thread alone (``main_thread_cpu``: the thread that runs the node's callbacks; DDS's
+threads keep the node's CPUs, and a thread the node starts later takes them back with
+:func:`take_node_cpus`). The last one is on by default ('auto', :func:`main_thread_cpu`): on two CPUs or
+more the simulator's main thread and the controller's never share a core. ``apply_realtime`` applies them
+at start-up and raises :class:`RealtimeRefused` with one line where the OS does not allow one (no
+CAP_SYS_NICE and no rtprio limit, an affinity outside the machine, a memlock limit too low). The OS calls
+are passed in, so the refusals are tested without changing the test process.
 
-A fourth, :class:`PriorityBoost`, is narrower: SCHED_FIFO for one thread over one critical section
+A fifth, :class:`PriorityBoost`, is narrower: SCHED_FIFO for one thread over one critical section
 (the simulator's, from the guard before an apex to its publish; the controller's solve and command), its
 own policy back after it. Nothing of the node waits on another thread inside such a section, so a
 boosted thread cannot starve the DDS threads it depends on, as a whole process at SCHED_FIFO that
@@ -63,6 +64,7 @@ class OsCalls:
     lock_memory: Callable[[], None] = lambda: _mlockall(MCL_CURRENT | MCL_FUTURE)
     set_idle: Callable[[int], None] = lambda tid: os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
     this_thread: Callable[[], int] = threading.get_native_id
+    process_cpus: Callable[[], set[int]] = lambda: os.sched_getaffinity(0)
     get_affinity: Callable[[int], set[int]] = os.sched_getaffinity
 
 
@@ -81,35 +83,67 @@ class RealtimeSettings:
     priority: int = 0  # SCHED_FIFO priority 1..99 for every thread (nodes: 1..98; 99 is the freeze probe's); 0 = normal
     lock_memory: bool = False  # mlockall(MCL_CURRENT | MCL_FUTURE)
     cpus: str = ""  # CPU affinity, '0' or '0,1' or '0-1'; '' = any CPU
-    main_cpu: int = -1  # the calling (main) thread alone on this CPU, the others as they are; -1 = not pinned
+    main_thread: str = "any"  # the calling (main) thread alone on a CPU: 'auto', 'any' or a CPU (main_thread_cpu)
+    role: str = "controller"  # which node asks ('sim' or 'controller'): where 'auto' puts its main thread
     calls: OsCalls = field(default_factory=OsCalls, compare=False, repr=False)
 
     @classmethod
-    def from_parameters(cls, get: Callable[[str], object]) -> RealtimeSettings:
+    def from_parameters(cls, get: Callable[[str], object], role: str) -> RealtimeSettings:
         """Return the settings a node's sched_priority, lock_memory, cpu_affinity and main_thread_cpu give."""
         return cls(int(get("sched_priority")), bool(get("lock_memory")), str(get("cpu_affinity")),
-                   int(get("main_thread_cpu")))
+                   str(get("main_thread_cpu")), role)
+
+
+#: ``main_thread_cpu``'s words: on two CPUs or more, the simulator's main thread on the node's lowest CPU and the
+#: controller's on its highest; or not pinned.
+MAIN_THREAD_AUTO, MAIN_THREAD_ANY = "auto", "any"
+
+
+def main_thread_cpu(text: str, role: str, cpus: set[int]) -> int:
+    """Return the CPU for the main thread of a node in ``role`` ('sim' or 'controller') with CPUs ``cpus``; -1 for
+    none (not pinned). ValueError naming a bad value.
+
+    'auto' pins only where the node has two CPUs or more: the simulator's main thread on the lowest, the
+    controller's on the highest. Apart, neither busy thread can preempt the other on a core that the kernel
+    would not move it from while the other core idles (session 27's A/B: the simulator's apex p99 0.14 against
+    0.71-0.88 ms, nlqr-p2's end-to-end p99 lower in every pair). 'any' pins nothing; a number is that CPU.
+    """
+    t = str(text).strip()
+    if t == MAIN_THREAD_ANY:
+        return -1
+    if t == MAIN_THREAD_AUTO:
+        if len(cpus) < 2:
+            return -1
+        return min(cpus) if role == "sim" else max(cpus)
+    if not t.isdigit():
+        raise ValueError(f"main_thread_cpu {text!r}: expected 'auto', 'any' or a CPU number like '1'")
+    return int(t)
 
 
 def apply_realtime(s: RealtimeSettings) -> list[str]:
     """Apply the settings to this process; return what was applied (one phrase each), RealtimeRefused if refused."""
     done = []
-    if s.cpus:
-        cpus = parse_cpus(s.cpus)
+    cpus = parse_cpus(s.cpus) if s.cpus else set()
+    if cpus or s.cpus:
         missing = cpus - s.calls.available_cpus()
         if missing or not cpus:
             raise RealtimeRefused(errno.EINVAL, f"cpu_affinity={s.cpus!r}: this machine has CPUs "
                                                 f"{sorted(s.calls.available_cpus())}, not {sorted(missing)}")
+    allowed = cpus or s.calls.process_cpus()
+    try:  # checked before anything is applied: a refusal leaves the process as it was
+        main = main_thread_cpu(s.main_thread, s.role, allowed)
+    except ValueError as e:
+        raise RealtimeRefused(errno.EINVAL, str(e)) from None
+    if main >= 0 and main not in allowed:
+        raise RealtimeRefused(errno.EINVAL, f"main_thread_cpu={s.main_thread!r}: CPU {main} is not one of the "
+                                            f"node's CPUs {sorted(allowed)}")
+    if cpus:
         for tid in s.calls.threads():
             _each_thread(lambda t: s.calls.set_affinity(t, cpus), tid)
         done.append(f"CPUs {sorted(cpus)}")
-    if s.main_cpu >= 0:
-        allowed = parse_cpus(s.cpus) if s.cpus else s.calls.available_cpus()
-        if s.main_cpu not in allowed:
-            raise RealtimeRefused(errno.EINVAL, f"main_thread_cpu={s.main_cpu}: not one of the node's CPUs "
-                                                f"{sorted(allowed)}")
-        s.calls.set_affinity(s.calls.this_thread(), {s.main_cpu})
-        done.append(f"main thread on CPU {s.main_cpu}")
+    if main >= 0:
+        s.calls.set_affinity(s.calls.this_thread(), {main})
+        done.append(f"main thread on CPU {main}")
     if s.lock_memory:
         try:
             s.calls.lock_memory()

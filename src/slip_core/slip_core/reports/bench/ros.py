@@ -62,21 +62,21 @@ ENGINE = {"plant.engine": "mujoco"}
 #: polling every 50 ms (default since session 24: backed off to 1 s), a session per node (default since session 24: one
 #: shared session, one scheduling group), the recorder woken by each message against one that takes them in batches
 #: mid-way between apexes (default since session 25; both rows explicit); the real-time scheduling of both nodes, each
-#: setting alone (SCHED_FIFO, mlockall, one CPU per node), and the two main threads alone on a CPU each (DDS's threads
-#: free); the simulator's wait for the command hot from the earliest
-#: recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex (default: 2 ms), alone and
-#: with both nodes under SCHED_FIFO, the recorder on the normal scheduler at nice 10 (default: SCHED_IDLE), and both
-#: (session 17's defaults). Then nlqr-nn expecting the apex one period after the last instead of when the simulator
-#: announces it; the 2D deadbeat with the recorder at nice 10; nlqr-exact's command window (never hot, the default, vs
-#: at the apex and at the earliest answer) and its search on two threads (the default) vs one, and answered in the apex
-#: callback (inline, the default since session 22) against a worker and watchdog; the 3D deadbeat answering in the apex
-#: callback (inline) against its worker and watchdog (the default for a controller whose solve is not ``bounded``), its
-#: two main threads on a CPU each, and
-#: both its nodes under SCHED_FIFO. The ``boost`` and ``no-boost`` pairs (nlqr-p2, the 3D deadbeat, nlqr-exact) run both
-#: nodes with the apex's critical sections at SCHED_FIFO (``boost_priority``) and without; ``boost-even`` boosts the
-#: even steps only, a same-run A/B against the odd ones (``boosted_against_control``). The last two step the MuJoCo
-#: plant in the simulator (its cost per hop; with $SLIP_MODELS at models fitted to the engine's bags, nlqr-p2-kd is the
-#: learned one).
+#: setting alone (SCHED_FIFO, mlockall, one CPU per node), and the two main threads on a CPU each (DDS's threads free;
+#: the default since session 27, 'auto', here explicit) against neither pinned; the simulator's wait for the command
+#: hot from the earliest recent answer (default: never hot, blocking), its clock wait from 10 ms before an apex
+#: (default: 2 ms), alone and with both nodes under SCHED_FIFO, the recorder on the normal scheduler at nice 10
+#: (default: SCHED_IDLE), and both (session 17's defaults). Then nlqr-nn expecting the apex one period after the last
+#: instead of when the simulator announces it; the 2D deadbeat with the recorder at nice 10; nlqr-exact's command
+#: window (never hot, the default, vs at the apex and at the earliest answer) and its search on two threads (the
+#: default) vs one, and answered in the apex callback (inline, the default since session 22) against a worker and
+#: watchdog; the 3D deadbeat answering in the apex callback (inline) against its worker and watchdog (the default for a
+#: controller whose solve is not ``bounded``), its two main threads on a CPU each (the default on 2 CPUs, explicit) and
+#: neither pinned, and both its nodes under SCHED_FIFO. The ``boost`` and ``no-boost`` pairs (nlqr-p2, the 3D deadbeat,
+#: nlqr-exact) run both nodes with the apex's critical sections at SCHED_FIFO (``boost_priority``) and without;
+#: ``boost-even`` boosts the even steps only, a same-run A/B against the odd ones (``boosted_against_control``). The
+#: last two step the MuJoCo plant in the simulator (its cost per hop; with $SLIP_MODELS at models fitted to the
+#: engine's bags, nlqr-p2-kd is the learned one).
 ROS_RUNS = (
     RosRun("nlqr-p2/busy_poll/record", "nlqr-p2", "2d", {"spin": "busy_poll"}),
     RosRun("nlqr-p2/blocking/record", "nlqr-p2", "2d", {"spin": "blocking"}),
@@ -97,8 +97,10 @@ ROS_RUNS = (
            sim_params={"lock_memory": True}),
     RosRun("nlqr-p2/affinity/record", "nlqr-p2", "2d", {"spin": "busy_poll", "cpu_affinity": "1"},
            sim_params={"cpu_affinity": "0"}),
-    RosRun("nlqr-p2/main-threads-apart/record", "nlqr-p2", "2d", {"spin": "busy_poll", "main_thread_cpu": 1},
-           sim_params={"main_thread_cpu": 0}),
+    RosRun("nlqr-p2/main-threads-apart/record", "nlqr-p2", "2d", {"spin": "busy_poll", "main_thread_cpu": "1"},
+           sim_params={"main_thread_cpu": "0"}),
+    RosRun("nlqr-p2/main-threads-free/record", "nlqr-p2", "2d", {"spin": "busy_poll", "main_thread_cpu": "any"},
+           sim_params={"main_thread_cpu": "any"}),
     RosRun("nlqr-p2/sim-window-earliest/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
            sim_params={"command_window": "earliest"}),
     RosRun("nlqr-p2/recorder-nice/record", "nlqr-p2", "2d", {"spin": "busy_poll"},
@@ -129,8 +131,10 @@ ROS_RUNS = (
     RosRun("nlqr-exact/worker/record", "nlqr-exact", "2d", {"spin": "busy_poll", "answer": "worker"}),
     RosRun("deadbeat-3d/busy_poll/record", "deadbeat", "3d", {"spin": "busy_poll"}),
     RosRun("deadbeat-3d/inline/record", "deadbeat", "3d", {"spin": "busy_poll", "answer": "inline"}),
-    RosRun("deadbeat-3d/main-threads-apart/record", "deadbeat", "3d", {"spin": "busy_poll", "main_thread_cpu": 1},
-           sim_params={"main_thread_cpu": 0}),
+    RosRun("deadbeat-3d/main-threads-apart/record", "deadbeat", "3d", {"spin": "busy_poll", "main_thread_cpu": "1"},
+           sim_params={"main_thread_cpu": "0"}),
+    RosRun("deadbeat-3d/main-threads-free/record", "deadbeat", "3d", {"spin": "busy_poll", "main_thread_cpu": "any"},
+           sim_params={"main_thread_cpu": "any"}),
     RosRun("deadbeat-3d/no-boost/record", "deadbeat", "3d", {"spin": "busy_poll", **NO_BOOST}, sim_params=NO_BOOST),
     RosRun("deadbeat-3d/boost/record", "deadbeat", "3d", {"spin": "busy_poll", **BOOST}, sim_params=BOOST),
     RosRun("deadbeat-3d/boost-even/record", "deadbeat", "3d", {"spin": "busy_poll", **BOOST_EVEN},
