@@ -1103,10 +1103,14 @@ def test_the_run_queue_clock_counts_the_time_another_process_held_this_threads_c
     try:
         assert hog.stdout.readline().strip() == "spinning"
         os.sched_setaffinity(0, {core})
-        w0, c0, q0 = time.time(), time.thread_time(), run_queue_time()
-        while time.time() - w0 < 0.4:
+        # the wall clock is read first at the start and last at the end, so whatever the other two count (a
+        # preemption between two reads included) lies inside the wall time
+        w0, c0, q0 = time.perf_counter(), time.thread_time(), run_queue_time()
+        while time.perf_counter() - w0 < 0.4:
             pass
-        wall, cpu, queued = time.time() - w0, time.thread_time() - c0, run_queue_time() - q0
+        queued = run_queue_time() - q0
+        cpu = time.thread_time() - c0
+        wall = time.perf_counter() - w0
     finally:
         os.sched_setaffinity(0, old)
         hog.wait(10)
