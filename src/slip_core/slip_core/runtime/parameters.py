@@ -111,6 +111,19 @@ def check_overrides(params: tuple[Param, ...], values: dict, node: str) -> list[
     return out
 
 
+#: Both nodes' real-time scheduling (slip_core.runtime.realtime): the main thread's CPU on by default ('auto'), the
+#: rest off; each refused in one line where the OS does not allow it.
+SCHEDULING_PARAMETERS = (
+    P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",
+      0, 98),
+    P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
+    P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
+    P("main_thread_cpu", "auto", "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
+                                 "threads and the node's workers keep the node's CPUs: 'auto' (on two CPUs or more, "
+                                 "the simulator's on the lowest, the controller's on the highest), 'any' (not "
+                                 "pinned) or a CPU number"),
+)
+
 SIM_PARAMETERS = (
     P("markers", False, "publish visualization_msgs/MarkerArray on /slip/markers: body, leg, foot, ground track "
                         "and the commanded touchdown angle, from the exact trajectory (Foxglove, RViz)"),
@@ -161,16 +174,7 @@ SIM_PARAMETERS = (
                                 "recorder have the cores), 'earliest' (at the earliest of the last 16 answers' "
                                 "delays) or 'apex' (as soon as the apex is out)",
       choices=COMMAND_WINDOWS),
-    # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
-    # does not allow it
-    P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",
-      0, 98),
-    P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
-    P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
-    P("main_thread_cpu", "auto", "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
-                                 "threads and the node's workers keep the node's CPUs: 'auto' (on two CPUs or more, "
-                                 "the simulator's on the lowest, the controller's on the highest), 'any' (not "
-                                 "pinned) or a CPU number"),
+    *SCHEDULING_PARAMETERS,
     P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the main thread over the apex's critical "
                                         "section only: from the guard before an apex (apex_lead + 3 ms) to its "
                                         "publish, 1-98 (0 = off; where the OS refuses it, one warning and the "
@@ -248,16 +252,7 @@ CONTROLLER_PARAMETERS = (
     P("solver_threads", 2, "threads over which the exact map's candidates are spread (nlqr-exact, nlqr-exact-kd "
                            "and the 2D deadbeat's exact fallback; the same answers, sooner: docs/bench has the "
                            "times); 1 = serial", 1, 64),
-    # real-time scheduling (slip_core.runtime.realtime), each off by default; refused in one line where the OS
-    # does not allow it
-    P("sched_priority", 0, "SCHED_FIFO priority of every thread of the node, 1-98 (0 = the normal scheduler)",
-      0, 98),
-    P("lock_memory", False, "lock the process's memory (mlockall): no page fault on the control path"),
-    P("cpu_affinity", "", "CPUs the node may run on, e.g. '1' or '0,1' ('' = any)"),
-    P("main_thread_cpu", "auto", "CPU for the node's main thread alone, the one that runs its callbacks; DDS's "
-                                 "threads and the node's workers keep the node's CPUs: 'auto' (on two CPUs or more, "
-                                 "the simulator's on the lowest, the controller's on the highest), 'any' (not "
-                                 "pinned) or a CPU number"),
+    *SCHEDULING_PARAMETERS,
     P("boost_priority", BOOST_PRIORITY, "SCHED_FIFO priority of the thread that answers an apex, over its "
                                         "solve and command only, 1-98 (0 = off; where the OS refuses it, one "
                                         "warning and the normal scheduler)", 0, 98),

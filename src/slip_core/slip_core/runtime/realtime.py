@@ -124,7 +124,7 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
     """Apply the settings to this process; return what was applied (one phrase each), RealtimeRefused if refused."""
     done = []
     cpus = parse_cpus(s.cpus) if s.cpus else set()
-    if cpus or s.cpus:
+    if s.cpus:
         missing = cpus - s.calls.available_cpus()
         if missing or not cpus:
             raise RealtimeRefused(errno.EINVAL, f"cpu_affinity={s.cpus!r}: this machine has CPUs "
