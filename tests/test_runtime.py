@@ -479,16 +479,18 @@ def test_freeze_probe_sees_a_stopped_machine_and_misses_are_attributed_by_it(tmp
         time.sleep(0.01)
     time.sleep(0.05)  # into the loop
     fifo = os.sched_getscheduler(p.pid) == os.SCHED_FIFO
-    t_stop = time.time()
     p.send_signal(signal.SIGSTOP)
+    stopped = time.time()  # the probe is stopped from here (the signal is sent) ...
     time.sleep(0.08)
+    resumed = time.time()  # ... to here at least: the test itself may be preempted around either read
     p.send_signal(signal.SIGCONT)
-    t_cont = time.time()
     time.sleep(0.2)
     p.terminate()
     assert p.wait(timeout=10) == 0
     freezes = read_freezes(str(out))
-    assert any(f.start <= t_stop + 0.002 and f.end >= t_cont - 0.002 and f.end - f.start >= 0.07 for f in freezes)
+    # the freeze was due (last wake-up + 1 ms) before the stop took hold, and the probe woke after it resumed;
+    # 2 ms for the stop to land on the probe's CPU after kill() returns (an interrupt to that CPU)
+    assert any(f.start <= stopped + 0.002 and f.end >= resumed and f.end - f.start >= 0.07 for f in freezes), freezes
     written = json.loads(out.read_text())
     assert written["wakeups"] > 100
     # root (as the nodes run here and in CI) takes SCHED_FIFO; anyone else is refused in one line and probes anyway

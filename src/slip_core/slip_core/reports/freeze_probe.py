@@ -1,9 +1,10 @@
 """A light freeze probe beside a real-time run, and the rule that puts a deadline miss down to the machine.
 
 The floor's busy loop sees every freeze but takes a whole core, which a two-core stack cannot spare
-while it runs.  This probe sleeps 1 ms at a time and records every wake-up that came later than a
-threshold: the scheduler did not run it, so the machine was frozen for the others too.  It costs
-about 1 % of a core.  Windows are on the system clock (``time.time``), the clock of the step stamps.
+while it runs.  This probe sleeps 1 ms at a time and records every wake-up that came more than a
+threshold after it was due (the wake-up before it plus the sleep): the scheduler did not run it, so the
+machine was frozen for the others too.  It costs about 1 % of a core.  Windows are on the system clock
+(``time.time``), the clock of the step stamps.
 
 A miss is the machine's only where the probe froze inside the step's window (apex to the step being
 applied); every other miss is the stack's.  Run it as ``python -m slip_core.reports.freeze_probe OUT``
@@ -53,14 +54,16 @@ def probe(out_path: str, threshold: float = FREEZE_THRESHOLD, period: float = PE
             scheduler = f"normal (refused: {e.strerror})"
     freezes: list[list[float]] = []
     wakeups = 0
-    t_start = time.time()
+    t_start = last = time.time()
     while not stop:
-        due = time.time() + period
         time.sleep(period)
         woke = time.time()
         wakeups += 1
-        if woke - due > threshold:
-            freezes.append([due, woke])
+        # late against the last wake-up, not against a 'due' read before the sleep: a stop that lands
+        # between the wake-up and the next read would otherwise be lost
+        if woke - (last + period) > threshold:
+            freezes.append([last + period, woke])
+        last = woke
     with open(out_path, "w", encoding="utf-8") as fh:
         json.dump({"threshold_s": threshold, "period_s": period, "start": t_start, "end": time.time(),
                    "wakeups": wakeups, "scheduler": scheduler, "freezes": freezes}, fh)
