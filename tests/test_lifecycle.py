@@ -9,7 +9,7 @@ from ros_tools import wait_progress
 
 from conftest import HELPERS, MODELS
 from slip_core.io.bags import read_bag
-from slip_core.io.launcher import Launch, find_executable, wait_for_file
+from slip_core.io.launcher import Launch, drive_lifecycle, find_executable, wait_for_file
 from slip_core.runtime.topics import DEMO_TOPIC_REGEX
 
 pytestmark = pytest.mark.ros
@@ -25,6 +25,24 @@ def _call(service_type, name, request_yaml):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_a_controller_that_dies_before_its_services_ends_the_lifecycle_wait_with_its_own_reason(tmp_path):
+    """A controller that exits at start-up (here a value its table refuses, which `slip demo --check` would have
+    caught first) has no lifecycle services to answer: the launcher says so with its exit status and its one-line
+    reason instead of asking a dead node until the timeout (issue 25: `slip demo` then failed after 90 s with
+    only "timed out")."""
+    launch = Launch(str(tmp_path / "run"), namespace="/dead_on_start")
+    launch.start("controller", "slip_controller_node", "slip_controller",
+                 {"controller": "nlqr-p2", "models_dir": MODELS, "autostart": False, "keep_warm": "often"})
+    try:
+        with pytest.raises(RuntimeError) as e:
+            drive_lifecycle(launch, "controller", "/dead_on_start/slip_controller", ("configure", "activate"), 120)
+    finally:
+        launch.stop()
+    msg = str(e.value)
+    assert msg.startswith("controller did not become active: controller exited with status 1: "), msg
+    assert "refusing to start" in msg and "keep_warm" in msg, msg
 
 
 def test_configure_activate_deactivate_and_the_simulators_fallback_takes_over(tmp_path):

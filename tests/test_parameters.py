@@ -11,7 +11,7 @@ from ros_tools import start_stack, wait_progress
 
 from conftest import HELPERS
 from slip_core.io.bags import read_bag
-from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS
+from slip_core.runtime.parameters import CONTROLLER_PARAMETERS, SIM_PARAMETERS, startup_values
 from slip_core.runtime.settings import ControllerSettings, LiveSettings, SimSettings
 from slip_core.runtime.sim_loop import LoopConfig, SimLoop
 from slip_core.runtime.simulation import ModelDefaults, SimConfig
@@ -224,6 +224,16 @@ def test_slip_demo_takes_a_number_for_a_text_parameter_as_ros2_run_does():
     bad = subprocess.run([sys.executable, "-m", "slip_core", "demo", "--check", "--controller-param",
                           "cpu_affinity=x9"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "cpu_affinity" in bad.stderr, bad.stderr
+
+
+def test_a_start_up_value_takes_its_entrys_type_as_the_node_declares_it():
+    """ROS reads `diagnostics_period:=60` as an integer and `cpu_affinity:=1` as a number: the node declares each
+    with its entry's type (a real number, a text), so it starts, and a later `ros2 param set ... 2.5` is the same
+    type (an integer declared as one would refuse it)."""
+    v = startup_values(CONTROLLER_PARAMETERS, {"diagnostics_period": 60, "cpu_affinity": 1}, "slip_controller")
+    assert type(v["diagnostics_period"]) is float and v["diagnostics_period"] == 60.0
+    assert v["cpu_affinity"] == "1"
+    assert type(startup_values(SIM_PARAMETERS, {"steps": 7}, "slip_sim")["steps"]) is int
 
 
 @pytest.mark.parametrize("value, ok", [("1", True), ("any", True), ("auto", True), ("x1", False), ("-1", False)])

@@ -35,6 +35,9 @@ def test_executables_installed_where_ros2_run_looks(pkg, exe):
 @pytest.mark.parametrize("pkg,exe,params", [
     ("slip_sim_node", "slip_sim", ["-p", "steps:=1", "-p", "wait_for_controller:=60.0"]),
     ("slip_controller_node", "slip_controller", []),
+    # an integer for a real-valued parameter, as ROS reads `:=60`: rclpy refuses it for a double ("expecting
+    # type 'DOUBLE'"), and the controller died at start (issue 25's `diagnostics_period:=60`); the node takes 60.0
+    ("slip_controller_node", "slip_controller", ["-p", "diagnostics_period:=60"]),
     ("slip_bringup", "slip_recorder", []),
 ])
 def test_executables_start(tmp_path, pkg, exe, params):

@@ -110,14 +110,22 @@ class Launch:
             return "".join(fh.readlines()[-lines:])
 
 
+def exited(launch: Launch) -> str:
+    """Return '<name> exited with status N: <its last log line>' for the first process of launch that has ended,
+    else ''."""
+    for p in launch.procs:
+        if p.popen.poll() is not None:
+            last = (launch.tail(p.name).strip().splitlines() or ["(no output)"])[-1]
+            return f"{p.name} exited with status {p.popen.returncode}: {last}"
+    return ""
+
+
 def wait_for_file(path: str, launch: Launch, timeout: float) -> None:
     """Wait until path exists (a node's readiness marker); raise if a process died or time ran out."""
     end = time.monotonic() + timeout
     while not os.path.exists(path):
-        for p in launch.procs:
-            if p.popen.poll() is not None:
-                last = (launch.tail(p.name).strip().splitlines() or ["(no output)"])[-1]
-                raise RuntimeError(f"{p.name} exited with status {p.popen.returncode}: {last}")
+        if gone := exited(launch):
+            raise RuntimeError(gone)
         if time.monotonic() > end:
             raise RuntimeError(f"timed out waiting for {os.path.basename(path)}")
         time.sleep(0.05)
@@ -133,13 +141,26 @@ def read_json(path: str) -> dict:
 
 
 def drive_lifecycle(launch: Launch, name: str, node: str, transitions: tuple[str, ...], timeout: float) -> None:
-    """Drive a managed node through transitions (slip_lifecycle); RuntimeError naming the node's reason if one fails."""
-    r = subprocess.run([find_executable("slip_bringup", "slip_lifecycle"), node, *transitions], capture_output=True,
-                       text=True, timeout=timeout, stdin=subprocess.DEVNULL)
-    if r.returncode != 0:
+    """Drive a managed node through transitions (slip_lifecycle); RuntimeError naming the node's reason if one fails.
+
+    A process of the launch that ends meanwhile (a node that died before its lifecycle services came up) ends
+    the wait at once with its status and last log line, rather than after ``timeout`` s of asking a dead node.
+    """
+    life = subprocess.Popen([find_executable("slip_bringup", "slip_lifecycle"), node, *transitions],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
+    end = time.monotonic() + timeout
+    while life.poll() is None:
+        gone = exited(launch)
+        if gone or time.monotonic() > end:
+            life.kill()
+            life.communicate()
+            raise RuntimeError(f"{name} did not become active: {gone or f'no answer in {timeout:g} s'}")
+        time.sleep(0.05)
+    _, err = life.communicate()
+    if life.returncode != 0:
         time.sleep(0.2)  # let the node's log reach its file
         why = [ln for ln in launch.tail(name, 40).splitlines() if "refusing" in ln or "ERROR" in ln]
-        raise RuntimeError(f"{name} did not become active ({(r.stderr.strip() or 'lifecycle failed')}): "
+        raise RuntimeError(f"{name} did not become active ({(err.strip() or 'lifecycle failed')}): "
                            f"{why[-1].strip() if why else launch.tail(name, 1).strip()}")
 
 
