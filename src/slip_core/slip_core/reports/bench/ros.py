@@ -158,8 +158,18 @@ def runs_in_order(wanted: tuple[str, ...] = ()) -> tuple[RosRun, ...]:
         for r in ROS_RUNS:
             if w == r.key or (w == r.controller and r.key not in times):
                 times[r.key] = times.get(r.key, 0) + 1
-                runs.append(r if times[r.key] == 1 else r._replace(key=f"{r.key}@{times[r.key]}"))
+                runs.append(r._replace(key=repeat_key(r.key, times[r.key])))
     return tuple(runs)
+
+
+def repeat_key(key: str, n: int) -> str:
+    """Return the key of a run's n-th run in one invocation: the key itself for the first, ``key@n`` after."""
+    return key if n == 1 else f"{key}@{n}"
+
+
+def run_key(key: str) -> str:
+    """Return the run a result's key names (``key@2``, a repeat, names ``key``)."""
+    return key.partition("@")[0]
 
 
 def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (), sched_trace: bool = False) -> dict:
@@ -350,7 +360,7 @@ def judge_targets(out: dict) -> dict:
                       "idle_round_trip_p99_ms": rtt}
     runs = {r.key: r for r in ROS_RUNS}
     for key, row in out.items():
-        r = runs.get(key.split("@")[0])  # a run and its repeats (key@2, ...)
+        r = runs.get(run_key(key))  # a run and its repeats alike
         if r is None or not isinstance(row, dict) or r.sim_params.get("plant.engine"):
             continue
         stages = row.get("stages_ms", {})
