@@ -219,12 +219,14 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (),
             pong.wait()
     out["machine"] = _floor_verdict(out)
     runs = runs_in_order(wanted)
-    for key, ctl, model, ctl_params, rec, sim_params, rec_params, sessions in runs:
-        opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": ctl, "model": model, "steps": steps,
+    for r in runs:
+        key, model, ctl_params, sim_params = r.key, r.model, r.controller_params, r.sim_params
+        opts = {"run_id": f"bench-{key.replace('/', '-')}", "controller": r.controller, "model": model, "steps": steps,
                 "initial_vx": 2.5 if model == "2d" else 8.2215, "initial_z": 1.075 if model == "2d" else 0.886,
-                "models_dir": models, "record": rec, "bags_dir": os.path.join(tmp, "bags"),
+                "models_dir": models, "record": r.record, "bags_dir": os.path.join(tmp, "bags"),
                 "run_dir": os.path.join(tmp, key.replace("/", "_")), "real_time_factor": rtf, "timeout": 7200.0,
-                "controller_params": dict(ctl_params), "recorder_params": dict(rec_params), "node_sessions": sessions,
+                "controller_params": dict(ctl_params), "recorder_params": dict(r.recorder_params),
+                "node_sessions": r.node_sessions,
                 "sim_params": {"spin": ctl_params.get("spin", "busy_poll"), "perturb_every": 5,
                                "perturb_std_vx": 0.05, "perturb_std_z": 0.005, **sim_params}}
         freezes_file = os.path.join(tmp, f"freezes_{key.replace('/', '_')}.json")
@@ -291,14 +293,15 @@ def bench_ros(steps: int = 1000, rtf: float = 1.0, wanted: tuple[str, ...] = (),
     idle = {name: _solve_after_idle(name, models) for name in sorted({r.controller for r in runs if r.model == "2d"})}
     out["solve_after_idle_0.3s"] = idle
     rtt_idle = out.get("transport_round_trip_after_idle_0.3s", {}).get("p99")
-    for key, ctl, model, ctl_params, *_ in runs:
-        row = out[key]
-        threads = int(ctl_params.get("solver_threads", 2))
-        bench_key = "nlqr-exact/2-threads" if ctl == "nlqr-exact" and threads == 2 else ctl
-        b = bench_solve.get(bench_key, {}).get("p50") if model == "2d" else None
+    for r in runs:
+        row = out[r.key]
+        threads = int(r.controller_params.get("solver_threads", 2))
+        bench_key = "nlqr-exact/2-threads" if r.controller == "nlqr-exact" and threads == 2 else r.controller
+        b = bench_solve.get(bench_key, {}).get("p50") if r.model == "2d" else None
         if b and row.get("in_node_solve_p50_ms"):
             row["in_node_over_bench_solve_p50"] = row["in_node_solve_p50_ms"] / b
-            row["in_node_over_solve_after_idle_p50"] = row["in_node_solve_p50_ms"] / idle[ctl]["after_idle"]["p50"]
+            after_idle = idle[r.controller]["after_idle"]["p50"]
+            row["in_node_over_solve_after_idle_p50"] = row["in_node_solve_p50_ms"] / after_idle
         if rtt_idle and row.get("latency_p99_ms"):
             row["latency_p99_over_idle_round_trip_p99"] = row["latency_p99_ms"] / rtt_idle
     if "nlqr-p2/busy_poll/record" in out and "nlqr-p2/busy_poll/no-record" in out:
