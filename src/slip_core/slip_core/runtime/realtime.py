@@ -130,7 +130,9 @@ def apply_realtime(s: RealtimeSettings) -> list[str]:
             raise RealtimeRefused(errno.EINVAL, f"cpu_affinity={s.cpus!r}: this machine has CPUs "
                                                 f"{sorted(s.calls.available_cpus())}, not {sorted(missing)}")
     allowed = cpus or s.calls.process_cpus()
-    try:  # checked before anything is applied: a refusal leaves the process as it was
+    # the values are checked before anything is applied, so a bad one leaves the process as it was; the OS's
+    # own refusals (mlockall, SCHED_FIFO) can only come from trying, after the CPUs are set (the node then exits)
+    try:
         main = main_thread_cpu(s.main_thread, s.role, allowed)
     except ValueError as e:
         raise RealtimeRefused(errno.EINVAL, str(e)) from None
